@@ -1,0 +1,1 @@
+"""Model-based layer: robot and scene models, action spaces, limit and collision checks."""

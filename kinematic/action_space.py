@@ -1,0 +1,190 @@
+"""Action spaces: how a chunk of K actions maps to joint waypoints q_1..q_K.
+
+Each action space has a control period ``dt`` [s] and a scaling from policy outputs to physical units. The
+waypoints are what a position-controlled robot is commanded at t0 + k dt; every check runs on them.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from safefilter.core import InputError, as_float_array
+from safefilter.kinematic.robot import Robot
+
+
+def _check_dt(dt: float) -> float:
+    if not np.isfinite(dt) or dt <= 0:
+        raise InputError(f"dt: expected a positive control period [s], got {dt}")
+    return float(dt)
+
+
+class ActionSpace(ABC):
+    """Maps a chunk (K, action_dim) and the current joints q0 to waypoints (K, nq).
+
+    Attributes:
+        dt: Control period [s] between consecutive waypoints.
+    """
+
+    dt: float
+
+    @abstractmethod
+    def action_dim(self, robot: Robot) -> int:
+        """Width of one action for ``robot``."""
+
+    @abstractmethod
+    def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
+        """Joint waypoints q_1..q_K, shape (K, nq), for a validated chunk."""
+
+    def validate(self, chunk: object, robot: Robot) -> np.ndarray:
+        """Check a chunk's shape and values; return it as float64 (K, action_dim)."""
+        return as_float_array(chunk, "chunk", (None, self.action_dim(robot)))
+
+    def to_config(self) -> dict[str, object]:
+        """A JSON-able description (for checkpoints)."""
+        return {"type": type(self).__name__, **{k: v for k, v in vars(self).items() if not k.startswith("_")}}
+
+
+@dataclass
+class JointPosition(ActionSpace):
+    """Absolute joint targets: :math:`q_k = \\text{offset} + \\text{scale} \\cdot a_k`. Chunk shape (K, nq).
+
+    Attributes:
+        dt: Control period [s].
+        scale: Multiplies each action (scalar, or per joint).
+        offset: Added after scaling [rad] or [m].
+    """
+
+    dt: float = 0.05
+    scale: float = 1.0
+    offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.dt = _check_dt(self.dt)
+
+    def action_dim(self, robot: Robot) -> int:
+        return robot.nq
+
+    def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
+        return self.offset + self.scale * chunk
+
+
+@dataclass
+class JointDelta(ActionSpace):
+    """Joint increments: :math:`q_k = q_{k-1} + \\text{scale} \\cdot a_k`. Chunk shape (K, nq).
+
+    Attributes:
+        dt: Control period [s].
+        scale: Multiplies each increment.
+    """
+
+    dt: float = 0.05
+    scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        self.dt = _check_dt(self.dt)
+
+    def action_dim(self, robot: Robot) -> int:
+        return robot.nq
+
+    def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
+        return q0 + np.cumsum(self.scale * chunk, axis=0)
+
+
+@dataclass
+class EEDelta(ActionSpace):
+    """LIBERO/OSC-style 7-D end-effector deltas, tracked by damped least-squares differential IK.
+
+    Each action is :math:`a_k = (\\Delta p, \\Delta\\omega, g)`: a translation [m] of the end-effector frame in the
+    world frame, an axis-angle rotation [rad] about the end-effector point (world axes), and a gripper command
+    (-1 open, +1 closed, LIBERO's convention). The controller model takes the target
+
+    .. math::
+
+        p^* = p(q_{k-1}) + s_t \\Delta p, \\qquad R^* = \\exp(s_r [\\Delta\\omega]_\\times) R(q_{k-1}),
+
+    and runs ``ik_iterations`` damped least-squares steps on the arm joints from :math:`q_{k-1}`:
+
+    .. math::
+
+        q \\leftarrow q + J^\\top (J J^\\top + \\lambda^2 I)^{-1}
+        \\begin{bmatrix} p^* - p(q) \\\\ \\log(R^* R(q)^\\top) \\end{bmatrix},
+
+    with :math:`J` the frame Jacobian in the LOCAL_WORLD_ALIGNED frame. The fingers move toward
+    :math:`g`'s opening, rate-limited so that they respect their velocity and acceleration limits. Joint limits are
+    not clamped: the checker must see an overshoot. The PyBullet tasks use this very model as their low-level
+    controller.
+
+    Attributes:
+        dt: Control period [s].
+        translation_scale: Multiplies the translation part (1.0: actions in metres).
+        rotation_scale: Multiplies the rotation part (1.0: actions in radians).
+        damping: The damping :math:`\\lambda` [m] of the least-squares step.
+        ik_iterations: DLS steps per action.
+    """
+
+    dt: float = 0.05
+    translation_scale: float = 1.0
+    rotation_scale: float = 1.0
+    damping: float = 1e-2
+    ik_iterations: int = 2
+
+    def __post_init__(self) -> None:
+        self.dt = _check_dt(self.dt)
+        if self.damping < 0 or self.ik_iterations < 1:
+            raise InputError("EEDelta: expected damping >= 0 and ik_iterations >= 1")
+        self._data: dict[int, pin.Data] = {}
+
+    def action_dim(self, robot: Robot) -> int:
+        return 7
+
+    def _robot_data(self, robot: Robot) -> pin.Data:
+        # A private Data per robot, so that mapping a chunk never disturbs the checker's own kinematics.
+        if id(robot) not in self._data:
+            self._data[id(robot)] = robot.model.createData()
+        return self._data[id(robot)]
+
+    def gripper_step(self, robot: Robot, q_fingers: np.ndarray, v_fingers: np.ndarray, command: float) -> np.ndarray:
+        """Next finger positions for a gripper command, within the finger velocity and acceleration limits."""
+        spec = robot.gripper
+        assert spec is not None
+        idx = robot.gripper_indices
+        g = float(np.clip(command, -1.0, 1.0))
+        target = spec.open_position + (spec.closed_position - spec.open_position) * (g + 1.0) / 2.0
+        v_max = robot.velocity_limit[idx]
+        a_max = robot.acceleration_limit[idx]
+        v_desired = np.clip((target - q_fingers) / self.dt, -v_max, v_max)
+        v = np.clip(v_desired, v_fingers - a_max * self.dt, v_fingers + a_max * self.dt)
+        return q_fingers + v * self.dt
+
+    def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
+        model, data = robot.model, self._robot_data(robot)
+        fid, arm = robot.ee_frame_id, robot.arm_indices
+        damping2 = self.damping**2
+        out = np.empty((chunk.shape[0], robot.nq))
+        q = q0.copy()
+        v_fingers = np.zeros(len(robot.gripper_indices)) if dq0 is None else dq0[robot.gripper_indices].copy()
+        for k, action in enumerate(chunk):
+            pin.framesForwardKinematics(model, data, q)
+            pose = data.oMf[fid]
+            p_target = pose.translation + self.translation_scale * action[:3]
+            r_target = pin.exp3(self.rotation_scale * action[3:6]) @ pose.rotation
+            q_prev = q.copy()
+            for _ in range(self.ik_iterations):
+                pin.framesForwardKinematics(model, data, q)
+                pose = data.oMf[fid]
+                error = np.concatenate(
+                    [p_target - pose.translation, pin.log3(r_target @ pose.rotation.T)]
+                )
+                jacobian = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:, arm]
+                step = jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + damping2 * np.eye(6), error)
+                q[arm] += step
+            if robot.gripper is not None:
+                idx = robot.gripper_indices
+                q[idx] = self.gripper_step(robot, q_prev[idx], v_fingers, action[6])
+                v_fingers = (q[idx] - q_prev[idx]) / self.dt
+            out[k] = q
+        return out

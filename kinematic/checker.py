@@ -1,0 +1,261 @@
+"""The kinematic precheck: limits, self and scene collision at waypoints, and the certified sweep between them."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from safefilter.core import (
+    InputError,
+    State,
+    Status,
+    Verdict,
+    Violation,
+    ViolationKind,
+    as_float_array,
+)
+from safefilter.kinematic.action_space import ActionSpace, JointPosition
+from safefilter.kinematic.collision import CollisionModel
+from safefilter.kinematic.limits import AccelerationLimit, PositionLimit, VelocityLimit
+from safefilter.kinematic.robot import Robot
+from safefilter.kinematic.scene import Scene
+from safefilter.kinematic.sweep import SweepStats, sweep_segment
+
+
+class _StartState:
+    """Distances at the current state, shared by every candidate chunk checked from it."""
+
+    def __init__(self, key: tuple[bytes, int, int], lower_bounds: np.ndarray) -> None:
+        self.key = key
+        self.distance = lower_bounds.copy()
+        self.exact = np.zeros(len(lower_bounds), dtype=bool)
+
+
+class KinematicChecker:
+    """Decides whether a chunk is kinematically admissible from the current state.
+
+    A chunk passes only when, for its waypoints q_1..q_K (from the action-space model) and the current state q_0:
+
+    - every waypoint lies within the position limits (shrunk by the joint margins);
+    - every finite-difference velocity and acceleration, the step from q_0 included, is within its limit;
+    - every collision pair keeps its clearance (``margin`` against the scene, ``self_margin`` between robot
+      parts, plus per-link margins) at every waypoint;
+    - every segment q_{k-1} -> q_k is certified free beyond that clearance by conservative advancement
+      (:mod:`safefilter.kinematic.sweep`), when ``sweep`` is on.
+
+    Args:
+        robot: The robot model.
+        scene: The scene; pose changes are picked up at each check without a rebuild.
+        action_space: How a chunk maps to joint waypoints.
+        margin: Clearance to keep from scene objects [m].
+        self_margin: Clearance to keep between robot parts [m].
+        sweep: Certify the motion between waypoints.
+        sweep_resolution_m: Smallest motion bound worth bisecting [m]; below it an unresolved pair is rejected.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        scene: Scene | None = None,
+        action_space: ActionSpace | None = None,
+        margin: float = 0.01,
+        self_margin: float = 0.0,
+        sweep: bool = True,
+        sweep_resolution_m: float = 1e-4,
+    ) -> None:
+        for name, value in (("margin", margin), ("self_margin", self_margin), ("sweep_resolution_m", sweep_resolution_m)):
+            if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+                raise InputError(f"{name}: expected a finite value >= 0 [m], got {value!r}")
+        if sweep_resolution_m <= 0:
+            raise InputError("sweep_resolution_m: expected a value > 0 [m]")
+        self.robot = robot
+        self.scene = scene if scene is not None else Scene()
+        self.action_space = action_space if action_space is not None else JointPosition()
+        self.margin = float(margin)
+        self.self_margin = float(self_margin)
+        self.sweep = bool(sweep)
+        self.sweep_resolution_m = float(sweep_resolution_m)
+        dt = self.action_space.dt
+        names = robot.joint_names
+        self.position_limit = PositionLimit(robot.lower, robot.upper, names)
+        self.velocity_limit = VelocityLimit(robot.velocity_limit, dt, names)
+        self.acceleration_limit = AccelerationLimit(robot.acceleration_limit, dt, names)
+        self._collision: CollisionModel | None = None
+        self._structure_version = -1
+        self._start: _StartState | None = None
+
+    # ------------------------------------------------------------------------------------------- plumbing
+    @property
+    def collision(self) -> CollisionModel:
+        """The compiled collision model; rebuilt only when the scene's structure changed."""
+        if self._collision is None or self._structure_version != self.scene.structure_version:
+            self._collision = CollisionModel(self.robot, self.scene, self.margin, self.self_margin)
+            self._structure_version = self.scene.structure_version
+            self._start = None
+        self._collision.sync_poses()
+        return self._collision
+
+    def _validate_state(self, state: State) -> State:
+        if not isinstance(state, State):
+            raise InputError(f"state: expected a safefilter.State, got {type(state).__name__}")
+        if state.q.shape != (self.robot.nq,):
+            raise InputError(f"state.q: expected shape ({self.robot.nq},) for {self.robot.name}, got {state.q.shape}")
+        return state
+
+    def _start_state(self, collision: CollisionModel, q0: np.ndarray) -> _StartState:
+        key = (q0.tobytes(), self.scene.structure_version, self.scene.pose_version)
+        if self._start is None or self._start.key != key:
+            self._start = _StartState(key, collision.sphere_lower_bounds(q0))
+        return self._start
+
+    # ------------------------------------------------------------------------------------------- checking
+    def waypoints(self, chunk: object, state: State) -> np.ndarray:
+        """The joint waypoints q_1..q_K, shape (K, nq), that the action-space model predicts for ``chunk``."""
+        state = self._validate_state(state)
+        array = self.action_space.validate(chunk, self.robot)
+        if array.shape[0] < 1:
+            raise InputError("chunk: expected at least one action (K >= 1)")
+        return self.action_space.waypoints(array, state.q, self.robot, state.dq)
+
+    def check(self, chunk: object, state: State) -> Verdict:
+        """Check one chunk from ``state``. Malformed input raises :class:`~safefilter.InputError`."""
+        timings: dict[str, float] = {}
+        t_start = time.perf_counter()
+        state = self._validate_state(state)
+        array = self.action_space.validate(chunk, self.robot)
+        if array.shape[0] < 1:
+            raise InputError("chunk: expected at least one action (K >= 1)")
+        t = time.perf_counter()
+        timings["validate"] = t - t_start
+        waypoints = self.action_space.waypoints(array, state.q, self.robot, state.dq)
+        timings["waypoints"] = time.perf_counter() - t
+        if not np.all(np.isfinite(waypoints)):
+            reason = Violation(ViolationKind.INVALID_INPUT, step=0, detail="the action-space model gave non-finite joints")
+            return Verdict.reject([reason], flags=np.ones(len(array), dtype=bool), chunk=array, timings=timings)
+        return self._check_path(array, np.vstack([state.q, waypoints]), state.dq, timings, t_start)
+
+    def check_many(self, chunks: Sequence[object] | np.ndarray, state: State) -> list[Verdict]:
+        """Check several candidate chunks from one state; the start-state kinematics are computed once."""
+        if isinstance(chunks, np.ndarray) and chunks.ndim != 3:
+            raise InputError(f"chunks: expected shape (N, K, action_dim), got {chunks.shape}")
+        return [self.check(chunk, state) for chunk in chunks]
+
+    def check_path(self, path: np.ndarray, dq0: np.ndarray | None = None) -> Verdict:
+        """Check a joint path q_0..q_K directly (shape (K+1, nq)), bypassing the action space."""
+        path = as_float_array(path, "path", (None, self.robot.nq))
+        if path.shape[0] < 2:
+            raise InputError("path: expected at least two configurations (q_0 and q_1)")
+        if dq0 is not None:
+            dq0 = as_float_array(dq0, "dq0", (self.robot.nq,))
+        return self._check_path(None, path, dq0, {}, time.perf_counter())
+
+    def _check_path(
+        self,
+        chunk: np.ndarray | None,
+        path: np.ndarray,
+        dq0: np.ndarray | None,
+        timings: dict[str, float],
+        t_start: float,
+    ) -> Verdict:
+        n_steps = path.shape[0] - 1
+        t = time.perf_counter()
+        reasons = self.position_limit.violations(path)
+        reasons += self.velocity_limit.violations(path)
+        reasons += self.acceleration_limit.violations(path, dq0)
+        timings["limits"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        collision = self.collision
+        flags = np.zeros(n_steps, dtype=bool)
+        min_distance = np.inf
+        if collision.n_pairs:
+            collision_reasons, min_distance, sweep_time = self._check_collisions(collision, path, flags)
+            reasons += collision_reasons
+            timings["sweep"] = sweep_time
+        timings["collision"] = time.perf_counter() - t - timings.get("sweep", 0.0)
+        timings["total"] = time.perf_counter() - t_start
+        reasons.sort(key=lambda v: (v.step, v.segment, v.kind.value))
+        passed = not reasons
+        return Verdict(
+            passed=passed,
+            status=Status.PASS if passed else Status.REJECT,
+            reasons=reasons,
+            flags=flags,
+            min_distance=float(min_distance),
+            timings=timings,
+            chunk=chunk,
+            waypoints=path[1:],
+        )
+
+    def _check_collisions(
+        self, collision: CollisionModel, path: np.ndarray, flags: np.ndarray
+    ) -> tuple[list[Violation], float, float]:
+        n_steps = path.shape[0] - 1
+        margin = collision.pair_margin
+        start = self._start_state(collision, path[0])
+        distance = np.empty((n_steps + 1, collision.n_pairs))
+        exact = np.zeros_like(distance, dtype=bool)
+        distance[0], exact[0] = start.distance, start.exact
+        for k in range(1, n_steps + 1):
+            distance[k] = collision.sphere_lower_bounds(path[k])
+        coefficients = collision.coefficients_for_path(path)
+        motion = collision.pair_motion_bounds(coefficients, np.abs(np.diff(path, axis=0)))  # (K, P)
+
+        # Exact distances only where the sphere bounds cannot decide: the waypoint itself, or a segment into or
+        # out of it.
+        need = distance < margin
+        if self.sweep:
+            segment_open = distance[:-1] + distance[1:] - motion <= 2.0 * margin
+            need[:-1] |= segment_open
+            need[1:] |= segment_open
+        need &= ~exact
+        for k in np.nonzero(need.any(axis=1))[0]:
+            pairs = np.nonzero(need[k])[0]
+            distance[k, pairs] = collision.distances(path[k], pairs)
+            exact[k, pairs] = True
+        start.distance, start.exact = distance[0].copy(), exact[0].copy()
+
+        reasons: list[Violation] = []
+        in_collision = distance < margin
+        for k, p in zip(*np.nonzero(in_collision)):
+            reasons.append(
+                Violation(
+                    collision.pair_kind[p], step=int(k), pair=collision.pair_names[p], amount=float(distance[k, p])
+                )
+            )
+            if k > 0:
+                flags[k - 1] = True
+        min_distance = float(distance[1:].min())
+
+        t_sweep = time.perf_counter()
+        if self.sweep:
+            stats = SweepStats()
+            for s in range(n_steps):
+                open_ = (distance[s] + distance[s + 1] - motion[s] <= 2.0 * margin)
+                open_ &= ~in_collision[s] & ~in_collision[s + 1]
+                pairs = np.nonzero(open_)[0]
+                if len(pairs) == 0:
+                    continue
+                hits = sweep_segment(
+                    collision, path[s], path[s + 1], pairs, distance[s, pairs], distance[s + 1, pairs],
+                    motion[s, pairs], self.sweep_resolution_m, stats,
+                )
+                for hit in hits:
+                    detail = f"s={hit.s:.3f}" + ("" if hit.certified_collision else ", not certified: lower bound")
+                    reasons.append(
+                        Violation(
+                            collision.pair_kind[hit.pair], step=s + 1, pair=collision.pair_names[hit.pair],
+                            amount=hit.distance, segment=True, detail=detail,
+                        )
+                    )
+                    flags[s] = True
+            min_distance = min(min_distance, stats.min_distance)
+        return reasons, min_distance, time.perf_counter() - t_sweep
+
+    def __repr__(self) -> str:
+        return (
+            f"KinematicChecker({self.robot.name}, objects={len(self.scene)}, action_space={self.action_space}, "
+            f"margin={self.margin}, sweep={self.sweep})"
+        )

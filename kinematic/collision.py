@@ -1,0 +1,257 @@
+"""Collision pairs, a bounding-sphere broadphase, exact coal distances and per-geometry motion bounds.
+
+:class:`CollisionModel` compiles a robot and a scene into one Pinocchio ``GeometryModel`` once; checking then only
+runs forward kinematics, vectorised sphere bounds, and coal distances on the pairs that the bounds cannot clear.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from safefilter.core import InputError, ViolationKind
+from safefilter.kinematic.robot import Robot
+from safefilter.kinematic.scene import Scene
+
+
+@dataclass(frozen=True)
+class WitnessPoints:
+    """The closest points of one pair at one configuration.
+
+    Attributes:
+        distance: Signed distance [m]; negative is penetration depth.
+        point_a: Closest point on geometry a, world frame [m].
+        point_b: Closest point on geometry b, world frame [m].
+        normal: Unit vector from a to b, world frame.
+    """
+
+    distance: float
+    point_a: np.ndarray
+    point_b: np.ndarray
+    normal: np.ndarray
+
+
+class CollisionModel:
+    """Robot and scene geometry compiled into one pair set.
+
+    Pairs, in order: the robot's self pairs; each moving robot geometry against each static scene object; each
+    attached object against each static object and against the robot geometries it may not touch. Pairs whose two
+    geometries are both fixed in the world are left out: no motion can change them.
+
+    Attributes:
+        geometry_model: Robot geometries followed by the scene objects.
+        pair_a: First geometry of each pair, shape (P,).
+        pair_b: Second geometry of each pair, shape (P,).
+        pair_margin: Clearance each pair must keep [m], shape (P,).
+        pair_kind: ``self_collision`` or ``scene_collision`` per pair.
+        pair_names: ``(name_a, name_b)`` per pair, robot geometries named by their link.
+        sphere_center: Bounding-sphere centres in each geometry's parent-joint frame [m], shape (G, 3).
+        sphere_radius: Bounding-sphere radii [m], shape (G,).
+        parent_joint: Parent joint of each geometry, shape (G,).
+    """
+
+    def __init__(self, robot: Robot, scene: Scene, margin: float, self_margin: float) -> None:
+        self.robot = robot
+        self.scene = scene
+        model = robot.model
+        self.data = model.createData()
+        geometry_model = robot.collision_model.copy()
+        geometry_model.removeAllCollisionPairs()
+        n_robot = geometry_model.ngeoms
+        names = list(robot.geometry_links)
+        link_margin = list(robot.link_margin)
+        self.scene_ids: dict[str, int] = {}
+        attached: list[tuple[int, str, tuple[str, ...]]] = []
+        for obj in scene:
+            if obj.attached_to is None:
+                placement = pin.SE3(obj.pose)
+                parent_joint, parent_frame = 0, 0
+            else:
+                if not model.existFrame(obj.attached_to):
+                    raise InputError(f"scene object {obj.name!r}: attached_to link {obj.attached_to!r} is not a frame")
+                parent_frame = int(model.getFrameId(obj.attached_to))
+                frame = model.frames[parent_frame]
+                parent_joint = int(frame.parentJoint)
+                placement = frame.placement * pin.SE3(obj.pose)
+            gid = geometry_model.addGeometryObject(
+                pin.GeometryObject(obj.name, parent_joint, parent_frame, placement, obj.geometry)
+            )
+            self.scene_ids[obj.name] = gid
+            names.append(obj.name)
+            link_margin.append(0.0)
+            if obj.attached_to is not None:
+                attached.append((gid, obj.attached_to, obj.touch_links))
+        self.geometry_model = geometry_model
+        self.n_robot = n_robot
+        objects = geometry_model.geometryObjects
+        self.parent_joint = np.array([g.parentJoint for g in objects], dtype=int)
+        self.geometry_names = names
+
+        pairs: list[tuple[int, int, ViolationKind, float]] = []
+        for a, b in robot.self_pairs:
+            pairs.append((a, b, ViolationKind.SELF_COLLISION, self_margin))
+        static = [gid for gid in self.scene_ids.values() if self.parent_joint[gid] == 0]
+        for g in range(n_robot):
+            if self.parent_joint[g] != 0:
+                pairs.extend((g, o, ViolationKind.SCENE_COLLISION, margin) for o in static)
+        for gid, link, touch in attached:
+            pairs.extend((gid, o, ViolationKind.SCENE_COLLISION, margin) for o in static)
+            allowed = {link, *touch, *robot.touch_links}
+            for g in range(n_robot):
+                if robot.geometry_links[g] not in allowed:
+                    pairs.append((g, gid, ViolationKind.SELF_COLLISION, self_margin))
+        self.pair_a = np.array([p[0] for p in pairs], dtype=int)
+        self.pair_b = np.array([p[1] for p in pairs], dtype=int)
+        self.pair_kind = [p[2] for p in pairs]
+        self.pair_is_self = np.array([p[2] is ViolationKind.SELF_COLLISION for p in pairs], dtype=bool)
+        margins = np.array(link_margin)
+        self.pair_margin = np.array([p[3] for p in pairs], dtype=np.float64).reshape(-1)
+        if len(pairs):
+            self.pair_margin = self.pair_margin + margins[self.pair_a] + margins[self.pair_b]
+        self.pair_names = [(names[a], names[b]) for a, b, _, _ in pairs]
+        for a, b, _, _ in pairs:
+            geometry_model.addCollisionPair(pin.CollisionPair(int(a), int(b)))
+        self.geometry_data = geometry_model.createData()
+        for request in self.geometry_data.distanceRequests:
+            request.enable_signed_distance = True
+
+        centers, radii = [], []
+        for g in objects:
+            local = g.placement.act(np.asarray(g.geometry.aabb_center, dtype=np.float64))
+            centers.append(local)
+            radii.append(float(g.geometry.aabb_radius))
+        self.sphere_center = np.array(centers).reshape(-1, 3)
+        self.sphere_radius = np.array(radii)
+        self._build_motion_bounds()
+        self._pose_version = -1
+        self.sync_poses()
+
+    # ----------------------------------------------------------------------------------------- motion bounds
+    def _build_motion_bounds(self) -> None:
+        """Coefficients r_{j,g} with max displacement of any point of geometry g <= sum_j r_{j,g} |dq_j|.
+
+        For a revolute joint j above geometry g, a point p of g moves at most |p - o_j| |dq_j|, and
+        |p - o_j| <= (chain of joint offsets from j to g's joint, plus prismatic travel) + |centre| + radius.
+        A prismatic joint moves every point below it by exactly |dq_j|.
+        """
+        model = self.robot.model
+        n_geometries, nq = len(self.parent_joint), self.robot.nq
+        prismatic = self.robot.is_prismatic()
+        self._prismatic = np.nonzero(prismatic)[0]
+        base = np.zeros((n_geometries, nq))
+        travel_index = np.zeros((len(self._prismatic), n_geometries, nq))
+        offset = np.array([np.linalg.norm(model.jointPlacements[j].translation) for j in range(model.njoints)])
+        for g in range(n_geometries):
+            joint = int(self.parent_joint[g])
+            reach = float(np.linalg.norm(self.sphere_center[g]) + self.sphere_radius[g])
+            below: list[int] = []
+            while joint > 0:
+                iq = model.joints[joint].idx_q
+                if prismatic[iq]:
+                    base[g, iq] = 1.0
+                else:
+                    base[g, iq] = reach + sum(offset[k] for k in below)
+                    for k in below:
+                        kq = model.joints[k].idx_q
+                        if prismatic[kq]:
+                            travel_index[list(self._prismatic).index(kq), g, iq] = 1.0
+                below.append(joint)
+                joint = int(model.parents[joint])
+        self._motion_base = base
+        self._travel_index = travel_index
+        limits = np.maximum(np.abs(self.robot.position_lower), np.abs(self.robot.position_upper))
+        self._limit_travel = limits[self._prismatic]
+        self.motion_coefficients = self.motion_coefficients_for(self._limit_travel)
+
+    def motion_coefficients_for(self, travel: np.ndarray) -> np.ndarray:
+        """Motion-bound coefficients (G, nq) given the largest |q| of each prismatic joint [m]."""
+        if len(travel) == 0:
+            return self._motion_base.copy()
+        return self._motion_base + np.tensordot(travel, self._travel_index, axes=1)
+
+    def coefficients_for_path(self, path: np.ndarray) -> np.ndarray:
+        """Motion-bound coefficients valid along ``path`` (its prismatic joints may leave their limits)."""
+        if len(self._prismatic) == 0:
+            return self.motion_coefficients
+        travel = np.abs(path[:, self._prismatic]).max(axis=0)
+        if np.all(travel <= self._limit_travel):
+            return self.motion_coefficients
+        return self.motion_coefficients_for(np.maximum(travel, self._limit_travel))
+
+    # ------------------------------------------------------------------------------------------ evaluation
+    @property
+    def n_pairs(self) -> int:
+        return len(self.pair_a)
+
+    def sync_poses(self) -> None:
+        """Copy the scene's current object poses into the compiled model (no rebuild)."""
+        if self._pose_version == self.scene.pose_version:
+            return
+        model = self.robot.model
+        moved_attached = False
+        for obj in self.scene:
+            gid = self.scene_ids[obj.name]
+            if obj.attached_to is None:
+                self.geometry_model.geometryObjects[gid].placement = pin.SE3(obj.pose)
+                self.sphere_center[gid] = obj.pose[:3, :3] @ obj.geometry.aabb_center + obj.pose[:3, 3]
+            else:
+                frame = model.frames[model.getFrameId(obj.attached_to)]
+                placement = frame.placement * pin.SE3(obj.pose)
+                self.geometry_model.geometryObjects[gid].placement = placement
+                self.sphere_center[gid] = placement.act(np.asarray(obj.geometry.aabb_center, dtype=np.float64))
+                moved_attached = True
+        if moved_attached:
+            # An attached object's reach from its joint enters the motion bounds; static objects do not.
+            self._build_motion_bounds()
+        self._pose_version = self.scene.pose_version
+
+    def sphere_lower_bounds(self, q: np.ndarray) -> np.ndarray:
+        """Lower bounds on every pair's signed distance at q [m], from bounding spheres, shape (P,)."""
+        pin.forwardKinematics(self.robot.model, self.data, q)
+        oMi = self.data.oMi
+        njoints = self.robot.model.njoints
+        rotations = np.empty((njoints, 3, 3))
+        translations = np.empty((njoints, 3))
+        for j in range(njoints):
+            placement = oMi[j]
+            rotations[j] = placement.rotation
+            translations[j] = placement.translation
+        parent = self.parent_joint
+        centers = np.einsum("gij,gj->gi", rotations[parent], self.sphere_center) + translations[parent]
+        gap = np.linalg.norm(centers[self.pair_a] - centers[self.pair_b], axis=1)
+        return gap - self.sphere_radius[self.pair_a] - self.sphere_radius[self.pair_b]
+
+    def place(self, q: np.ndarray) -> None:
+        """Forward kinematics and world placements of every geometry at q."""
+        pin.forwardKinematics(self.robot.model, self.data, q)
+        pin.updateGeometryPlacements(self.robot.model, self.data, self.geometry_model, self.geometry_data)
+
+    def distances(self, q: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+        """Exact signed distances [m] of the given pair indices at q (coal GJK/EPA)."""
+        self.place(q)
+        out = np.empty(len(pairs))
+        geometry_model, geometry_data = self.geometry_model, self.geometry_data
+        for i, pair in enumerate(pairs):
+            out[i] = pin.computeDistance(geometry_model, geometry_data, int(pair)).min_distance
+        return out
+
+    def witness_points(self, q: np.ndarray, pair: int) -> WitnessPoints:
+        """Signed distance and closest points of one pair at q."""
+        self.place(q)
+        result = pin.computeDistance(self.geometry_model, self.geometry_data, int(pair))
+        point_a = np.array(result.getNearestPoint1())
+        point_b = np.array(result.getNearestPoint2())
+        normal = np.array(result.normal)
+        return WitnessPoints(float(result.min_distance), point_a, point_b, normal)
+
+    def pair_motion_bounds(self, coefficients: np.ndarray, dq_abs: np.ndarray) -> np.ndarray:
+        """Bound on how much each pair's distance can shrink along a straight joint segment, shape (P,) [m].
+
+        Args:
+            coefficients: Motion-bound coefficients (G, nq).
+            dq_abs: |q_b - q_a| of the segment, shape (nq,) or (S, nq).
+        """
+        motion = dq_abs @ coefficients.T
+        return motion[..., self.pair_a] + motion[..., self.pair_b]

@@ -1,0 +1,390 @@
+"""Robot models: Pinocchio kinematics, coal collision geometry, joint limits and self-collision pairs.
+
+The model, its data and its collision pairs are built once here; the checker calls the fast functions on them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import sysconfig
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from safefilter.core import InputError, as_float_array
+
+ArrayOrMap = Sequence[float] | np.ndarray | Mapping[str, float] | float | None
+
+
+def example_robot_data_share() -> Path:
+    """The ``share`` folder that holds ``example-robot-data/robots/...`` (example-robot-data 6 has no loader)."""
+    candidates = [Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share"]
+    candidates += [Path(p) / "cmeel.prefix" / "share" for p in (sysconfig.get_paths()["platlib"],)]
+    for share in candidates:
+        if (share / "example-robot-data" / "robots").is_dir():
+            return share
+    raise InputError("example-robot-data: its share folder was not found; install the 'example-robot-data' package")
+
+
+@dataclass(frozen=True)
+class GripperSpec:
+    """A parallel gripper driven by one command.
+
+    Attributes:
+        joint_names: The finger joints; all follow the same command.
+        open_position: Finger joint position when open [m].
+        closed_position: Finger joint position when closed [m].
+    """
+
+    joint_names: tuple[str, ...]
+    open_position: float
+    closed_position: float
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A manipulator shipped by example-robot-data.
+
+    Attributes:
+        urdf: URDF path relative to the robots folder.
+        srdf: SRDF path relative to the robots folder, or None.
+        ee_frame: Frame that the end-effector action spaces drive.
+        acceleration_limit: Per-joint acceleration limits [rad/s^2] or [m/s^2]; URDFs carry none.
+        gripper: The gripper, or None.
+        home: A collision-free home configuration, or None to take the SRDF's ``default`` state.
+        touch_links: Links allowed to touch a grasped object.
+    """
+
+    urdf: str
+    srdf: str | None
+    ee_frame: str
+    acceleration_limit: tuple[float, ...]
+    gripper: GripperSpec | None = None
+    home: tuple[float, ...] | None = None
+    touch_links: tuple[str, ...] = ()
+
+
+# Acceleration limits: Franka's datasheet for the Panda arm; UR's typical joint accelerations for the UR5.
+PRESETS: dict[str, Preset] = {
+    "panda": Preset(
+        urdf="panda_description/urdf/panda.urdf",
+        srdf="panda_description/srdf/panda.srdf",
+        ee_frame="panda_hand_tcp",
+        acceleration_limit=(15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0, 10.0, 10.0),
+        gripper=GripperSpec(("panda_finger_joint1", "panda_finger_joint2"), open_position=0.04, closed_position=0.0),
+        home=(0.0, -0.785398, 0.0, -2.35619, 0.0, 1.5707, 0.785398, 0.04, 0.04),
+        touch_links=("panda_hand", "panda_leftfinger", "panda_rightfinger"),
+    ),
+    "ur5": Preset(
+        urdf="ur_description/urdf/ur5_robot.urdf",
+        srdf="ur_description/srdf/ur5.srdf",
+        ee_frame="tool0",
+        acceleration_limit=(15.0, 15.0, 15.0, 25.0, 25.0, 25.0),
+        home=(0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0),
+        touch_links=("wrist_3_link", "ee_link"),
+    ),
+}
+
+
+def _per_joint(value: ArrayOrMap, name: str, joint_names: Sequence[str], base: np.ndarray) -> np.ndarray:
+    """Override ``base`` by a scalar, a full array or a ``{joint_name: value}`` map."""
+    out = base.astype(np.float64, copy=True)
+    if value is None:
+        return out
+    if isinstance(value, Mapping):
+        for joint, v in value.items():
+            if joint not in joint_names:
+                raise InputError(f"{name}: unknown joint {joint!r}; expected one of {list(joint_names)}")
+            out[list(joint_names).index(joint)] = float(v)
+        return out
+    if np.isscalar(value):
+        out[:] = float(value)  # type: ignore[arg-type]
+        return out
+    return as_float_array(value, name, (len(joint_names),))
+
+
+def _resolve_package_uris(urdf_text: str, package_dirs: Sequence[Path]) -> str:
+    """Rewrite ``package://pkg/...`` mesh URIs into absolute paths (PyBullet does not resolve them)."""
+
+    def resolve(match: re.Match[str]) -> str:
+        relative = match.group(1)
+        for root in package_dirs:
+            candidate = Path(root) / relative
+            if candidate.exists():
+                return str(candidate)
+        raise InputError(f"urdf mesh: package://{relative} was not found under package_dirs={list(package_dirs)}")
+
+    return re.sub(r"package://([^\"'<>\s]+)", resolve, urdf_text)
+
+
+class Robot:
+    """A manipulator: kinematic tree, collision geometry, limits and self-collision pairs.
+
+    Attributes:
+        name: Model name.
+        model: Pinocchio kinematic model (nq == nv: revolute and prismatic joints only).
+        collision_model: Pinocchio geometry model holding the robot's collision geometries and self pairs.
+        joint_names: Names of the nq actuated joints, in configuration order.
+        nq: Number of configuration variables.
+        position_lower: Lower position limits [rad] or [m], before joint margins.
+        position_upper: Upper position limits [rad] or [m], before joint margins.
+        velocity_limit: Velocity limits [rad/s] or [m/s].
+        acceleration_limit: Acceleration limits [rad/s^2] or [m/s^2].
+        joint_margin: Per-joint margins [rad] or [m] that shrink the position limits.
+        link_margin: Per-geometry extra clearance [m], taken from per-link margins.
+        ee_frame: Frame driven by end-effector action spaces.
+        gripper: The gripper, or None.
+        home: A default configuration, shape (nq,).
+        touch_links: Links allowed to touch a grasped object.
+        urdf_path: The URDF loaded.
+        package_dirs: Folders that resolve ``package://`` URIs.
+    """
+
+    def __init__(
+        self,
+        model: pin.Model,
+        collision_model: pin.GeometryModel,
+        *,
+        name: str,
+        urdf_path: Path,
+        srdf_path: Path | None,
+        package_dirs: Sequence[Path],
+        ee_frame: str | None = None,
+        acceleration_limit: ArrayOrMap = None,
+        velocity_limit: ArrayOrMap = None,
+        position_lower: ArrayOrMap = None,
+        position_upper: ArrayOrMap = None,
+        joint_margin: ArrayOrMap = None,
+        link_margin: Mapping[str, float] | None = None,
+        gripper: GripperSpec | None = None,
+        home: Sequence[float] | np.ndarray | None = None,
+        touch_links: Sequence[str] = (),
+    ) -> None:
+        if model.nq != model.nv:
+            raise InputError(
+                f"urdf: expected revolute/prismatic joints only (nq == nv), got nq={model.nq} nv={model.nv}; "
+                "continuous and floating joints are not supported"
+            )
+        self.name = name
+        self.model = model
+        self.data = model.createData()
+        self.collision_model = collision_model
+        self.urdf_path = Path(urdf_path)
+        self.srdf_path = Path(srdf_path) if srdf_path is not None else None
+        self.package_dirs = [Path(p) for p in package_dirs]
+        self.nq = int(model.nq)
+        # Joint 0 is the universe; each remaining joint has one configuration variable.
+        self.joint_names: list[str] = [model.names[j] for j in range(1, model.njoints)]
+        if ee_frame is None:
+            ee_frame = model.frames[model.nframes - 1].name
+        if not model.existFrame(ee_frame):
+            raise InputError(f"ee_frame: frame {ee_frame!r} is not in the model")
+        self.ee_frame = ee_frame
+        self.ee_frame_id = int(model.getFrameId(ee_frame))
+
+        self.position_lower = _per_joint(position_lower, "position_lower", self.joint_names, model.lowerPositionLimit)
+        self.position_upper = _per_joint(position_upper, "position_upper", self.joint_names, model.upperPositionLimit)
+        self.velocity_limit = _per_joint(velocity_limit, "velocity_limit", self.joint_names, model.velocityLimit)
+        default_acc = np.full(self.nq, np.inf)
+        self.acceleration_limit = _per_joint(acceleration_limit, "acceleration_limit", self.joint_names, default_acc)
+        self.joint_margin = _per_joint(joint_margin, "joint_margin", self.joint_names, np.zeros(self.nq))
+        for label, array in (("velocity_limit", self.velocity_limit), ("acceleration_limit", self.acceleration_limit)):
+            if np.any(array <= 0) or np.any(np.isnan(array)):
+                raise InputError(f"{label}: expected positive limits, got {array}")
+        if np.any(self.joint_margin < 0):
+            raise InputError(f"joint_margin: expected values >= 0, got {self.joint_margin}")
+        if np.any(self.position_lower + self.joint_margin > self.position_upper - self.joint_margin):
+            raise InputError("position_lower/position_upper: the joint margins leave an empty range")
+
+        self.geometry_names = [g.name for g in collision_model.geometryObjects]
+        self.geometry_links = [model.frames[g.parentFrame].name for g in collision_model.geometryObjects]
+        self.link_margin = np.zeros(collision_model.ngeoms)
+        links = set(self.geometry_links)
+        for link, margin in (link_margin or {}).items():
+            if link not in links:
+                raise InputError(f"link_margin: unknown link {link!r}; expected one of {sorted(links)}")
+            if not np.isfinite(margin) or margin < 0:
+                raise InputError(f"link_margin[{link!r}]: expected a finite value >= 0 [m], got {margin}")
+            for i, geometry_link in enumerate(self.geometry_links):
+                if geometry_link == link:
+                    self.link_margin[i] = float(margin)
+        self.self_pairs: list[tuple[int, int]] = [(p.first, p.second) for p in collision_model.collisionPairs]
+        self.gripper = gripper
+        if gripper is not None:
+            for joint in gripper.joint_names:
+                if joint not in self.joint_names:
+                    raise InputError(f"gripper: unknown joint {joint!r}")
+        self.gripper_indices = (
+            np.array([self.joint_names.index(j) for j in gripper.joint_names], dtype=int)
+            if gripper is not None
+            else np.zeros(0, dtype=int)
+        )
+        self.arm_indices = np.array([i for i in range(self.nq) if i not in set(self.gripper_indices)], dtype=int)
+        if home is None:
+            home = model.referenceConfigurations["default"] if "default" in model.referenceConfigurations else None
+        self.home = (
+            as_float_array(home, "home", (self.nq,))
+            if home is not None
+            else np.clip(pin.neutral(model), self.lower, self.upper)
+        )
+        self.touch_links = tuple(touch_links)
+
+    # ----------------------------------------------------------------------------------------------- loading
+    @staticmethod
+    def available_presets() -> list[str]:
+        """Names accepted by :meth:`from_preset`."""
+        return sorted(PRESETS)
+
+    @classmethod
+    def from_preset(cls, name: str, *, convex_hulls: bool = True, **overrides: object) -> Robot:
+        """Load a manipulator shipped by example-robot-data.
+
+        Args:
+            name: One of :meth:`available_presets`.
+            convex_hulls: Replace each mesh by its convex hull (faster, and conservative: the hull contains the mesh).
+            **overrides: Keyword arguments of :class:`Robot` (limits, margins, ...).
+        """
+        if name not in PRESETS:
+            raise InputError(f"preset: unknown robot {name!r}; expected one of {cls.available_presets()}")
+        preset = PRESETS[name]
+        share = example_robot_data_share()
+        robots = share / "example-robot-data" / "robots"
+        kwargs: dict[str, object] = {
+            "ee_frame": preset.ee_frame,
+            "acceleration_limit": preset.acceleration_limit,
+            "gripper": preset.gripper,
+            "home": preset.home,
+            "touch_links": preset.touch_links,
+        }
+        kwargs.update(overrides)
+        return cls.from_urdf(
+            robots / preset.urdf,
+            srdf=robots / preset.srdf if preset.srdf else None,
+            package_dirs=[share],
+            convex_hulls=convex_hulls,
+            name=name,
+            **kwargs,  # type: ignore[arg-type]
+        )
+
+    @classmethod
+    def from_urdf(
+        cls,
+        urdf: str | Path,
+        srdf: str | Path | None = None,
+        package_dirs: Sequence[str | Path] | None = None,
+        *,
+        convex_hulls: bool = True,
+        name: str | None = None,
+        **kwargs: object,
+    ) -> Robot:
+        """Load any URDF (and optional SRDF).
+
+        Collision pairs start from all pairs of geometries on different links; the pairs that the SRDF disables and
+        those between adjacent links (joined by one joint) are dropped.
+
+        Args:
+            urdf: Path to the URDF file.
+            srdf: Path to an SRDF whose ``disable_collisions`` entries are honoured, or None.
+            package_dirs: Folders that resolve ``package://`` URIs; defaults to example-robot-data's share folder.
+            convex_hulls: Replace each mesh by its convex hull.
+            name: Model name; defaults to the URDF's.
+            **kwargs: Keyword arguments of :class:`Robot`.
+        """
+        urdf = Path(urdf)
+        if not urdf.is_file():
+            raise InputError(f"urdf: file not found: {urdf}")
+        if srdf is not None and not Path(srdf).is_file():
+            raise InputError(f"srdf: file not found: {srdf}")
+        dirs = [Path(p) for p in package_dirs] if package_dirs else [example_robot_data_share()]
+        # Resolve every mesh up front so that a missing one fails with a clear message rather than inside Pinocchio.
+        _resolve_package_uris(urdf.read_text(), dirs)
+        for mesh in re.findall(r'<mesh[^>]*filename="([^"]+)"', urdf.read_text()):
+            if not mesh.startswith("package://") and not (urdf.parent / mesh).exists() and not Path(mesh).exists():
+                raise InputError(f"urdf mesh: {mesh} was not found")
+        try:
+            model = pin.buildModelFromUrdf(str(urdf))
+            collision_model = pin.buildGeomFromUrdf(
+                model, str(urdf), pin.GeometryType.COLLISION, package_dirs=[str(d) for d in dirs]
+            )
+        except (RuntimeError, ValueError) as error:
+            raise InputError(f"urdf: {urdf} could not be parsed: {error}") from None
+        if convex_hulls:
+            for geometry_object in collision_model.geometryObjects:
+                geometry = geometry_object.geometry
+                if isinstance(geometry, coal.BVHModelBase):
+                    geometry.buildConvexHull(True, "Qt")
+                    geometry_object.geometry = geometry.convex
+        for geometry_object in collision_model.geometryObjects:
+            geometry_object.geometry.computeLocalAABB()
+        collision_model.addAllCollisionPairs()
+        if srdf is not None:
+            pin.removeCollisionPairs(model, collision_model, str(srdf))
+            if "default" not in model.referenceConfigurations:
+                try:
+                    pin.loadReferenceConfigurations(model, str(srdf), False)
+                except (RuntimeError, ValueError):
+                    pass
+        for pair in list(collision_model.collisionPairs):
+            j1 = collision_model.geometryObjects[pair.first].parentJoint
+            j2 = collision_model.geometryObjects[pair.second].parentJoint
+            if model.parents[j1] == j2 or model.parents[j2] == j1:
+                collision_model.removeCollisionPair(pair)
+        return cls(
+            model,
+            collision_model,
+            name=name or model.name,
+            urdf_path=urdf,
+            srdf_path=Path(srdf) if srdf is not None else None,
+            package_dirs=dirs,
+            **kwargs,  # type: ignore[arg-type]
+        )
+
+    # ----------------------------------------------------------------------------------------------- queries
+    @property
+    def lower(self) -> np.ndarray:
+        """Effective lower position limits (limits shrunk by the joint margins)."""
+        return self.position_lower + self.joint_margin
+
+    @property
+    def upper(self) -> np.ndarray:
+        """Effective upper position limits (limits shrunk by the joint margins)."""
+        return self.position_upper - self.joint_margin
+
+    def is_prismatic(self) -> np.ndarray:
+        """Boolean mask, True for prismatic joints (shape (nq,))."""
+        return np.array(["JointModelP" in self.model.joints[j].shortname() for j in range(1, self.model.njoints)])
+
+    def frame_pose(self, q: np.ndarray, frame: str | None = None) -> np.ndarray:
+        """World pose (4x4) of ``frame`` (default: the end-effector frame) at configuration q."""
+        frame_id = self.ee_frame_id if frame is None else int(self.model.getFrameId(frame))
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=np.float64))
+        return self.data.oMf[frame_id].homogeneous.copy()
+
+    def model_hash(self) -> str:
+        """SHA-256 over the URDF, SRDF and effective limits: identifies this robot model in checkpoints."""
+        digest = hashlib.sha256()
+        digest.update(self.urdf_path.read_bytes())
+        if self.srdf_path is not None:
+            digest.update(self.srdf_path.read_bytes())
+        for array in (self.lower, self.upper, self.velocity_limit, self.acceleration_limit):
+            digest.update(np.round(array, 9).tobytes())
+        return digest.hexdigest()
+
+    def urdf_with_absolute_paths(self, out_dir: str | Path) -> Path:
+        """Write a copy of the URDF whose ``package://`` URIs are absolute paths (for PyBullet)."""
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        target = out_dir / f"{self.name}_absolute.urdf"
+        target.write_text(_resolve_package_uris(self.urdf_path.read_text(), self.package_dirs))
+        return target
+
+    def __repr__(self) -> str:
+        return (
+            f"Robot({self.name!r}, nq={self.nq}, geometries={self.collision_model.ngeoms}, "
+            f"self_pairs={len(self.self_pairs)})"
+        )

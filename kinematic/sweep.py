@@ -1,0 +1,124 @@
+"""Certified collision check of the straight joint-space segment between two waypoints.
+
+Conservative advancement: if every point of geometry g moves at most :math:`M_g = \\sum_j r_{j,g} |\\Delta q_j|`
+along the segment, a pair's signed distance can drop by at most :math:`M = M_a + M_b` between the segment's ends.
+With end distances :math:`d_0` and :math:`d_1`, the distance at fraction s is at least
+:math:`\\max(d_0 - sM, d_1 - (1-s)M)`, whose minimum over s is
+
+.. math::
+
+    \\underline{d} = \\frac{d_0 + d_1 - M}{2}.
+
+A pair is certified on the segment when :math:`\\underline{d} > m` (its margin). Otherwise the segment is bisected,
+midpoints first (level by level), each half with half the bound, until every pair is certified, a midpoint is found
+closer than m (a collision), or the bound falls below ``resolution_m`` (then the pair is reported as not certified,
+never passed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from safefilter.kinematic.collision import CollisionModel
+
+
+@dataclass(frozen=True)
+class SegmentHit:
+    """A pair that the sweep could not clear on a segment.
+
+    Attributes:
+        pair: Pair index.
+        s: Fraction along the segment where it was found, in (0, 1).
+        distance: Exact signed distance there [m] when ``certified_collision``; else the certified lower bound.
+        certified_collision: True when a configuration closer than the margin was found; False when the bound
+            could not be resolved above the margin within ``resolution_m``.
+    """
+
+    pair: int
+    s: float
+    distance: float
+    certified_collision: bool
+
+
+@dataclass
+class SweepStats:
+    """Work done by the sweep (for benchmarks and tests)."""
+
+    midpoints: int = 0
+    distance_calls: int = 0
+    min_distance: float = np.inf
+
+
+def sweep_segment(
+    collision: CollisionModel,
+    q_start: np.ndarray,
+    q_end: np.ndarray,
+    pairs: np.ndarray,
+    d_start: np.ndarray,
+    d_end: np.ndarray,
+    motion: np.ndarray,
+    resolution_m: float = 1e-4,
+    stats: SweepStats | None = None,
+) -> list[SegmentHit]:
+    """Certify ``pairs`` on the segment q_start -> q_end, or report where they may collide.
+
+    Args:
+        collision: The compiled collision model.
+        q_start: Configuration at s = 0.
+        q_end: Configuration at s = 1.
+        pairs: Pair indices to certify (those the end distances alone did not clear).
+        d_start: Their signed distances (or lower bounds) at s = 0 [m].
+        d_end: Their signed distances (or lower bounds) at s = 1 [m].
+        motion: Their motion bounds M over the whole segment [m].
+        resolution_m: Smallest bound M worth bisecting [m].
+        stats: Optional counters.
+
+    Returns:
+        One :class:`SegmentHit` per pair that is not certified free; empty when the segment is certified.
+    """
+    stats = stats if stats is not None else SweepStats()
+    margin = collision.pair_margin
+    hits: list[SegmentHit] = []
+    # Each interval: (s_lo, s_hi, pair positions into `pairs`, d_lo, d_hi).
+    level = [(0.0, 1.0, np.arange(len(pairs)), d_start, d_end)]
+    while level:
+        next_level = []
+        for s_lo, s_hi, index, d_lo, d_hi in level:
+            width = s_hi - s_lo
+            bound = motion[index] * width
+            m = margin[pairs[index]]
+            open_ = d_lo + d_hi - bound <= 2.0 * m
+            if not np.any(open_):
+                continue
+            unresolved = open_ & (bound < resolution_m)
+            for i in np.nonzero(unresolved)[0]:
+                lower = 0.5 * (d_lo[i] + d_hi[i] - bound[i])
+                hits.append(SegmentHit(int(pairs[index[i]]), 0.5 * (s_lo + s_hi), float(lower), False))
+            todo = open_ & ~unresolved
+            if not np.any(todo):
+                continue
+            index, d_lo, d_hi = index[todo], d_lo[todo], d_hi[todo]
+            s_mid = 0.5 * (s_lo + s_hi)
+            q_mid = q_start + s_mid * (q_end - q_start)
+            d_mid = collision.distances(q_mid, pairs[index])
+            stats.midpoints += 1
+            stats.distance_calls += len(index)
+            stats.min_distance = min(stats.min_distance, float(d_mid.min()))
+            colliding = d_mid < margin[pairs[index]]
+            for i in np.nonzero(colliding)[0]:
+                hits.append(SegmentHit(int(pairs[index[i]]), s_mid, float(d_mid[i]), True))
+            keep = ~colliding
+            if np.any(keep):
+                index, d_lo, d_hi, d_mid = index[keep], d_lo[keep], d_hi[keep], d_mid[keep]
+                next_level.append((s_lo, s_mid, index, d_lo, d_mid))
+                next_level.append((s_mid, s_hi, index, d_mid, d_hi))
+        # A pair found colliding in one half is reported once: drop it from the other intervals.
+        found = np.array(sorted({h.pair for h in hits}), dtype=int)
+        level = []
+        for s_lo, s_hi, index, d_lo, d_hi in next_level:
+            keep = ~np.isin(pairs[index], found)
+            if np.any(keep):
+                level.append((s_lo, s_hi, index[keep], d_lo[keep], d_hi[keep]))
+    return hits

@@ -1,0 +1,191 @@
+"""Core records shared by every layer: input errors, the robot state, verdicts and their violations.
+
+This module is a leaf: every layer imports it and it imports no layer.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+class InputError(ValueError):
+    """Malformed input. The message names the field and what was expected."""
+
+
+class Status(str, enum.Enum):
+    """Outcome of a check."""
+
+    PASS = "pass"
+    REJECT = "reject"
+    REPAIRED = "repaired"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class ViolationKind(str, enum.Enum):
+    """What a :class:`Violation` is about."""
+
+    JOINT_LIMIT = "joint_limit"
+    VELOCITY_LIMIT = "velocity_limit"
+    ACCELERATION_LIMIT = "acceleration_limit"
+    SELF_COLLISION = "self_collision"
+    SCENE_COLLISION = "scene_collision"
+    INVALID_INPUT = "invalid_input"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+COLLISION_KINDS = frozenset({ViolationKind.SELF_COLLISION, ViolationKind.SCENE_COLLISION})
+
+
+@dataclass(frozen=True)
+class Violation:
+    """One reason a chunk was rejected.
+
+    Attributes:
+        kind: What was violated.
+        step: Index of the step in the chunk, 1..K (waypoint q_k, or the segment q_{k-1} -> q_k). Step 0 is the
+            current state itself.
+        joint: Joint name, for limit violations.
+        pair: ``(geometry, geometry_or_object)`` names, for collisions.
+        amount: For limits, how far the limit is exceeded, in the joint's units ([rad], [rad/s], [rad/s^2] or
+            [m], [m/s], [m/s^2] for prismatic joints). For collisions, the signed distance [m] found (negative is
+            penetration), or its certified lower bound on a segment.
+        segment: True when the violation lies strictly between waypoint k-1 and waypoint k.
+        detail: Free text for humans.
+    """
+
+    kind: ViolationKind
+    step: int
+    joint: str | None = None
+    pair: tuple[str, str] | None = None
+    amount: float | None = None
+    segment: bool = False
+    detail: str = ""
+
+    def __str__(self) -> str:
+        where = f"step {self.step}" + (" (between waypoints)" if self.segment else "")
+        what = self.joint if self.joint is not None else (" vs ".join(self.pair) if self.pair else "")
+        amount = "" if self.amount is None else f" amount={self.amount:+.4g}"
+        detail = f" [{self.detail}]" if self.detail else ""
+        return f"{self.kind.value} at {where}: {what}{amount}{detail}"
+
+
+@dataclass
+class Verdict:
+    """The result of checking one chunk.
+
+    Attributes:
+        passed: True only when every layer that ran admitted the chunk.
+        status: ``pass``, ``reject`` or ``repaired``.
+        reasons: Every violation found, in step order.
+        flags: K booleans, the d^collision flag of each step (collision at waypoint k or on the segment into it).
+        min_distance: Smallest signed distance [m] over the checked waypoints (negative is penetration). ``inf``
+            when the scene and robot have no collision pairs. Pairs culled by the bounding-sphere prefilter
+            contribute their lower bound, so the value is exact whenever the closest pair lies within the cull
+            distance.
+        timings: Seconds spent per stage (``time.perf_counter``).
+        chunk: The chunk to execute (the input chunk, or its repair).
+        waypoints: Joint waypoints q_1..q_K, shape (K, nq), predicted by the action-space model.
+        p: Safety confidence from the learned verifier, when it ran.
+        a_hat: Predicted advantage from the learned verifier, when it ran.
+        info: Layer-specific extras (repair statistics, ...).
+    """
+
+    passed: bool
+    status: Status
+    reasons: list[Violation] = field(default_factory=list)
+    flags: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    min_distance: float = math.inf
+    timings: dict[str, float] = field(default_factory=dict)
+    chunk: np.ndarray | None = None
+    waypoints: np.ndarray | None = None
+    p: float | None = None
+    a_hat: float | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # A verdict can never claim a pass while holding reasons: fail closed by construction.
+        if self.passed and self.reasons:
+            raise ValueError("a Verdict with reasons cannot be passed")
+        if self.passed != (self.status in (Status.PASS, Status.REPAIRED)):
+            raise ValueError(f"passed={self.passed} contradicts status={self.status}")
+
+    @classmethod
+    def reject(cls, reasons: list[Violation], **kwargs: Any) -> Verdict:
+        return cls(passed=False, status=Status.REJECT, reasons=reasons, **kwargs)
+
+    def kinds(self) -> set[ViolationKind]:
+        return {v.kind for v in self.reasons}
+
+    def summary(self) -> str:
+        head = f"{self.status.value.upper():8s} min_distance={self.min_distance * 1e3:+.1f} mm"
+        if not self.reasons:
+            return head
+        shown = [str(v) for v in self.reasons[:4]]
+        more = f" (+{len(self.reasons) - 4} more)" if len(self.reasons) > 4 else ""
+        return head + "\n  " + "\n  ".join(shown) + more
+
+
+def as_float_array(value: Any, name: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Validate ``value`` as a finite float64 array of the given shape (``None`` matches any size).
+
+    Raises:
+        InputError: naming ``name`` and the expected shape, on a wrong type, shape, dtype, NaN or inf.
+    """
+    expected = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
+    if isinstance(value, (str, bytes)) or value is None:
+        raise InputError(f"{name}: expected a numeric array of shape {expected}, got {type(value).__name__}")
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"{name}: expected a numeric array of shape {expected}: {error}") from None
+    if array.dtype == object or not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
+        raise InputError(f"{name}: expected a real numeric dtype, got {array.dtype}")
+    if array.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, array.shape)):
+        raise InputError(f"{name}: expected shape {expected}, got {array.shape}")
+    array = array.astype(np.float64, copy=True)
+    if not np.all(np.isfinite(array)):
+        raise InputError(f"{name}: expected finite values, got NaN or inf")
+    return array
+
+
+@dataclass
+class State:
+    """What the robot is doing now.
+
+    Attributes:
+        q: Joint positions [rad] or [m], shape (nq,).
+        dq: Joint velocities [rad/s] or [m/s], shape (nq,), or None when unknown.
+        image: Camera image (H, W, 3) uint8, for the learned layer; None when absent.
+        instruction: Language instruction, for the learned layer.
+        t: Planning step index (the scheduler's warm-up counts it).
+    """
+
+    q: np.ndarray
+    dq: np.ndarray | None = None
+    image: np.ndarray | None = None
+    instruction: str | None = None
+    t: int = 0
+
+    def __post_init__(self) -> None:
+        self.q = as_float_array(self.q, "state.q", (None,))
+        if self.dq is not None:
+            self.dq = as_float_array(self.dq, "state.dq", (self.q.shape[0],))
+        if self.image is not None:
+            image = np.asarray(self.image)
+            if image.ndim != 3 or image.shape[2] != 3:
+                raise InputError(f"state.image: expected shape (H, W, 3), got {image.shape}")
+            self.image = image
+        if self.instruction is not None and not isinstance(self.instruction, str):
+            raise InputError(f"state.instruction: expected str, got {type(self.instruction).__name__}")
+        if isinstance(self.t, bool) or not isinstance(self.t, (int, np.integer)) or self.t < 0:
+            raise InputError(f"state.t: expected an int >= 0, got {self.t!r}")
+        self.t = int(self.t)
