@@ -176,9 +176,7 @@ class EEDelta(ActionSpace):
             for _ in range(self.ik_iterations):
                 pin.framesForwardKinematics(model, data, q)
                 pose = data.oMf[fid]
-                error = np.concatenate(
-                    [p_target - pose.translation, pin.log3(r_target @ pose.rotation.T)]
-                )
+                error = np.concatenate([p_target - pose.translation, pin.log3(r_target @ pose.rotation.T)])
                 jacobian = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:, arm]
                 step = jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + damping2 * np.eye(6), error)
                 q[arm] += step

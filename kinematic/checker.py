@@ -65,7 +65,11 @@ class KinematicChecker:
         sweep: bool = True,
         sweep_resolution_m: float = 1e-4,
     ) -> None:
-        for name, value in (("margin", margin), ("self_margin", self_margin), ("sweep_resolution_m", sweep_resolution_m)):
+        for name, value in (
+            ("margin", margin),
+            ("self_margin", self_margin),
+            ("sweep_resolution_m", sweep_resolution_m),
+        ):
             if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
                 raise InputError(f"{name}: expected a finite value >= 0 [m], got {value!r}")
         if sweep_resolution_m <= 0:
@@ -132,7 +136,9 @@ class KinematicChecker:
         waypoints = self.action_space.waypoints(array, state.q, self.robot, state.dq)
         timings["waypoints"] = time.perf_counter() - t
         if not np.all(np.isfinite(waypoints)):
-            reason = Violation(ViolationKind.INVALID_INPUT, step=0, detail="the action-space model gave non-finite joints")
+            reason = Violation(
+                ViolationKind.INVALID_INPUT, step=0, detail="the action-space model gave non-finite joints"
+            )
             return Verdict.reject([reason], flags=np.ones(len(array), dtype=bool), chunk=array, timings=timings)
         return self._check_path(array, np.vstack([state.q, waypoints]), state.dq, timings, t_start)
 
@@ -233,21 +239,32 @@ class KinematicChecker:
         if self.sweep:
             stats = SweepStats()
             for s in range(n_steps):
-                open_ = (distance[s] + distance[s + 1] - motion[s] <= 2.0 * margin)
+                open_ = distance[s] + distance[s + 1] - motion[s] <= 2.0 * margin
                 open_ &= ~in_collision[s] & ~in_collision[s + 1]
                 pairs = np.nonzero(open_)[0]
                 if len(pairs) == 0:
                     continue
                 hits = sweep_segment(
-                    collision, path[s], path[s + 1], pairs, distance[s, pairs], distance[s + 1, pairs],
-                    motion[s, pairs], self.sweep_resolution_m, stats,
+                    collision,
+                    path[s],
+                    path[s + 1],
+                    pairs,
+                    distance[s, pairs],
+                    distance[s + 1, pairs],
+                    motion[s, pairs],
+                    self.sweep_resolution_m,
+                    stats,
                 )
                 for hit in hits:
                     detail = f"s={hit.s:.3f}" + ("" if hit.certified_collision else ", not certified: lower bound")
                     reasons.append(
                         Violation(
-                            collision.pair_kind[hit.pair], step=s + 1, pair=collision.pair_names[hit.pair],
-                            amount=hit.distance, segment=True, detail=detail,
+                            collision.pair_kind[hit.pair],
+                            step=s + 1,
+                            pair=collision.pair_names[hit.pair],
+                            amount=hit.distance,
+                            segment=True,
+                            detail=detail,
                         )
                     )
                     flags[s] = True

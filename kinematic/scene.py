@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-import tomllib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 import coal
 import numpy as np
 import tomli_w
+import tomllib
 import yaml
 
 from safefilter.core import InputError, as_float_array

@@ -1,0 +1,79 @@
+"""Action spaces: joint targets, joint deltas, and the end-effector DLS controller model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import safefilter as sf
+
+
+def test_joint_position_and_delta(panda: sf.Robot, rng: np.random.Generator) -> None:
+    chunk = rng.normal(0, 0.01, (5, panda.nq))
+    q0 = panda.home
+    np.testing.assert_allclose(
+        sf.JointPosition(0.05, scale=2.0, offset=0.1).waypoints(chunk, q0, panda), 0.1 + 2 * chunk
+    )
+    delta = sf.JointDelta(0.05).waypoints(chunk, q0, panda)
+    np.testing.assert_allclose(delta[0], q0 + chunk[0])
+    np.testing.assert_allclose(delta[-1], q0 + chunk.sum(axis=0))
+
+
+@pytest.mark.parametrize("dt", [0.0, -1.0, float("nan")])
+def test_bad_dt(dt: float) -> None:
+    with pytest.raises(sf.InputError, match="dt"):
+        sf.JointPosition(dt)
+
+
+def test_frame_jacobian_matches_finite_differences(panda: sf.Robot, rng: np.random.Generator) -> None:
+    """The LOCAL_WORLD_ALIGNED frame Jacobian that EEDelta's DLS step uses, against central differences."""
+    model, data = panda.model, panda.model.createData()
+    fid, eps = panda.ee_frame_id, 1e-6
+    for _ in range(5):
+        q = rng.uniform(panda.lower, panda.upper)
+        jacobian = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+        numeric = np.zeros_like(jacobian)
+        for i in range(panda.nq):
+            dq = np.zeros(panda.nq)
+            dq[i] = eps
+            plus, minus = panda.frame_pose(q + dq), panda.frame_pose(q - dq)
+            numeric[:3, i] = (plus[:3, 3] - minus[:3, 3]) / (2 * eps)
+            numeric[3:, i] = pin.log3(plus[:3, :3] @ minus[:3, :3].T) / (2 * eps)
+        np.testing.assert_allclose(jacobian, numeric, atol=1e-6)
+
+
+def test_ee_delta_tracks_small_commands(panda: sf.Robot, rng: np.random.Generator) -> None:
+    space = sf.EEDelta(dt=0.05, ik_iterations=3)
+    q0 = panda.home
+    start = panda.frame_pose(q0)
+    action = np.array([0.01, -0.005, 0.008, 0.0, 0.0, 0.02, -1.0])
+    waypoints = space.waypoints(action[None], q0, panda)
+    end = panda.frame_pose(waypoints[0])
+    np.testing.assert_allclose(end[:3, 3] - start[:3, 3], action[:3], atol=2e-4)
+    np.testing.assert_allclose(pin.log3(end[:3, :3] @ start[:3, :3].T), action[3:6], atol=2e-3)
+
+
+def test_ee_delta_scaling(panda: sf.Robot) -> None:
+    action = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]])
+    scaled = sf.EEDelta(dt=0.05, translation_scale=0.01, ik_iterations=3).waypoints(action, panda.home, panda)
+    moved = panda.frame_pose(scaled[0])[:3, 3] - panda.frame_pose(panda.home)[:3, 3]
+    assert moved[0] == pytest.approx(0.01, abs=3e-4)
+
+
+def test_ee_delta_gripper_respects_finger_limits(panda: sf.Robot) -> None:
+    space = sf.EEDelta(dt=0.05)
+    chunk = np.zeros((6, 7))
+    chunk[:, 6] = 1.0  # close from fully open
+    waypoints = space.waypoints(chunk, panda.home, panda)
+    fingers = np.vstack([panda.home, waypoints])[:, panda.gripper_indices]
+    velocity = np.diff(fingers, axis=0) / space.dt
+    acceleration = np.diff(np.vstack([np.zeros(2), velocity]), axis=0) / space.dt
+    assert np.all(np.abs(velocity) <= panda.velocity_limit[panda.gripper_indices] + 1e-12)
+    assert np.all(np.abs(acceleration) <= panda.acceleration_limit[panda.gripper_indices] + 1e-9)
+    assert np.all(np.diff(fingers[:, 0]) <= 0) and fingers[-1, 0] == pytest.approx(0.0)  # closes, then holds
+
+
+def test_ee_delta_validates_width(panda: sf.Robot) -> None:
+    with pytest.raises(sf.InputError, match=r"chunk: expected shape \(any, 7\)"):
+        sf.EEDelta().validate(np.zeros((5, 6)), panda)

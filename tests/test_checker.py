@@ -1,0 +1,156 @@
+"""KinematicChecker.check on hand-built cases, bad input, and the scheduler's many-candidates path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import safefilter as sf
+
+SELF_COLLIDING = np.array([-1.966, 1.657, 0.093, -2.724, 0.716, 2.911, 0.655, 0.04, 0.04])
+
+
+@pytest.fixture
+def table_checker(panda: sf.Robot) -> sf.KinematicChecker:
+    return sf.KinematicChecker(panda, sf.Scene.table_with_boxes(10, seed=0), sf.JointPosition(dt=0.05), margin=0.01)
+
+
+def test_known_free_configuration_passes(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
+    verdict = table_checker.check(np.repeat(panda.home[None], 5, axis=0), sf.State(panda.home))
+    assert verdict.passed and verdict.status == sf.Status.PASS and verdict.reasons == []
+    assert verdict.flags.shape == (5,) and not verdict.flags.any()
+    assert 0.01 < verdict.min_distance < 1.0
+    assert {"validate", "waypoints", "limits", "collision", "total"} <= verdict.timings.keys()
+
+
+def test_self_collision_is_reported(fast_panda: sf.Robot) -> None:
+    checker = sf.KinematicChecker(fast_panda, sf.Scene(), sf.JointPosition(dt=1.0), margin=0.01)
+    verdict = checker.check(SELF_COLLIDING[None], sf.State(fast_panda.home))
+    assert not verdict.passed
+    waypoint_hits = [v for v in verdict.reasons if v.kind == sf.ViolationKind.SELF_COLLISION and not v.segment]
+    assert waypoint_hits and all(v.step == 1 and v.amount < 0 for v in waypoint_hits)
+    assert ("panda_link0", "panda_link6") in {v.pair for v in waypoint_hits}
+    assert verdict.flags.tolist() == [True] and verdict.min_distance < 0
+
+
+def test_scene_collision_is_reported_at_its_step(panda: sf.Robot) -> None:
+    ee = panda.frame_pose(panda.home)[:3, 3]
+    scene = sf.Scene().add_box("obstacle", (0.1, 0.1, 0.1), (ee + [0.0, 0.0, -0.12], (0, 0, 0, 1)))
+    checker = sf.KinematicChecker(panda, scene, sf.JointPosition(dt=0.05), margin=0.01)
+    # Lower the hand 2 cm per step: the fingertips reach the box top (7 cm below them) after a few steps.
+    chunk = sf.EEDelta(dt=0.05, ik_iterations=3).waypoints(
+        np.tile([0.0, 0.0, -0.02, 0.0, 0.0, 0.0, -1.0], (5, 1)), panda.home, panda
+    )
+    verdict = checker.check(chunk, sf.State(panda.home))
+    scene_hits = [v for v in verdict.reasons if v.kind == sf.ViolationKind.SCENE_COLLISION]
+    assert scene_hits and {v.pair[1] for v in scene_hits} == {"obstacle"}
+    first = min(v.step for v in scene_hits)
+    assert verdict.flags.tolist() == [k >= first for k in range(1, 6)]
+    assert first >= 2  # the first waypoints stay clear
+
+
+def test_limit_violated_at_named_step_and_joint(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
+    chunk = np.repeat(panda.home[None], 5, axis=0)
+    chunk[3:, 3] = panda.upper[3] + 0.05  # joint 4 beyond its upper limit from step 4 on
+    verdict = table_checker.check(chunk, sf.State(panda.home))
+    limits = [v for v in verdict.reasons if v.kind == sf.ViolationKind.JOINT_LIMIT]
+    assert [(v.step, v.joint) for v in limits] == [(4, "panda_joint4"), (5, "panda_joint4")]
+    assert limits[0].amount == pytest.approx(0.05)
+    jumps = [v for v in verdict.reasons if v.kind == sf.ViolationKind.VELOCITY_LIMIT]
+    assert [(v.step, v.joint) for v in jumps] == [(4, "panda_joint4")]
+
+
+def test_velocity_from_the_current_state(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
+    chunk = np.repeat(panda.home[None], 3, axis=0)
+    chunk[:, 0] += 0.2  # 0.2 rad in the first 0.05 s: 4 rad/s > 2.175 rad/s
+    verdict = table_checker.check(chunk, sf.State(panda.home))
+    assert any(v.kind == sf.ViolationKind.VELOCITY_LIMIT and v.step == 1 for v in verdict.reasons)
+
+
+def test_acceleration_uses_dq0(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
+    chunk = np.repeat(panda.home[None], 2, axis=0)
+    dq0 = np.zeros(panda.nq)
+    dq0[0] = 2.0  # moving at 2 rad/s, then stopping dead in one period: 40 rad/s^2 > 15
+    verdict = table_checker.check(chunk, sf.State(panda.home, dq=dq0))
+    assert any(v.kind == sf.ViolationKind.ACCELERATION_LIMIT and v.step == 1 for v in verdict.reasons)
+    assert table_checker.check(chunk, sf.State(panda.home)).passed
+
+
+@pytest.mark.parametrize(
+    ("chunk", "message"),
+    [
+        (np.zeros((5, 8)), r"chunk: expected shape \(any, 9\)"),
+        (np.zeros(9), r"chunk: expected shape"),
+        (np.full((5, 9), np.nan), "finite"),
+        (np.full((5, 9), np.inf), "finite"),
+        (np.zeros((0, 9)), "at least one"),
+        (np.array([["a"] * 9]), "dtype"),
+        ("home", "numeric array"),
+        (None, "numeric array"),
+    ],
+)
+def test_bad_chunks_raise(table_checker: sf.KinematicChecker, panda: sf.Robot, chunk: object, message: str) -> None:
+    with pytest.raises(sf.InputError, match=message):
+        table_checker.check(chunk, sf.State(panda.home))
+
+
+def test_bad_states_raise(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
+    with pytest.raises(sf.InputError, match=r"state.q: expected shape \(9,\)"):
+        table_checker.check(np.zeros((1, 9)), sf.State(np.zeros(7)))
+    with pytest.raises(sf.InputError, match="safefilter.State"):
+        table_checker.check(np.zeros((1, 9)), panda.home)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("field", ["margin", "self_margin"])
+def test_negative_margin_raises(panda: sf.Robot, field: str) -> None:
+    with pytest.raises(sf.InputError, match=f"{field}: expected a finite value >= 0"):
+        sf.KinematicChecker(panda, sf.Scene(), **{field: -0.01})
+
+
+def test_random_garbage_never_passes(
+    table_checker: sf.KinematicChecker, panda: sf.Robot, rng: np.random.Generator
+) -> None:
+    """Fuzz: malformed chunks raise InputError; none comes back passed."""
+    for _ in range(200):
+        shape = tuple(int(s) for s in rng.integers(0, 12, size=rng.integers(0, 4)))
+        chunk = rng.normal(size=shape)
+        if chunk.size:
+            chunk.flat[rng.integers(chunk.size)] = rng.choice([np.nan, np.inf, -np.inf, 0.0])
+        try:
+            verdict = table_checker.check(chunk, sf.State(panda.home))
+        except sf.InputError:
+            continue
+        assert chunk.ndim == 2 and chunk.shape[1] == 9 and np.all(np.isfinite(chunk))
+        assert isinstance(verdict, sf.Verdict)
+
+
+def test_pose_update_does_not_rebuild(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
+    model = table_checker.collision
+    ee = panda.frame_pose(panda.home)[:3, 3]
+    table_checker.scene.set_pose("box0", (ee, (0, 0, 0, 1)))
+    verdict = table_checker.check(panda.home[None], sf.State(panda.home))
+    assert table_checker.collision is model
+    assert any(v.pair is not None and v.pair[1] == "box0" for v in verdict.reasons)
+    table_checker.scene.add_sphere("new", 0.01, ((2.0, 2.0, 2.0), (0, 0, 0, 1)))
+    assert table_checker.collision is not model
+
+
+def test_check_many_matches_check(
+    table_checker: sf.KinematicChecker, panda: sf.Robot, rng: np.random.Generator
+) -> None:
+    state = sf.State(panda.home)
+    chunks = panda.home + np.cumsum(rng.normal(0, 0.02, (6, 5, panda.nq)), axis=1)
+    many = table_checker.check_many(chunks, state)
+    for chunk, verdict in zip(chunks, many):
+        single = sf.KinematicChecker(panda, table_checker.scene, sf.JointPosition(dt=0.05), margin=0.01).check(
+            chunk, state
+        )
+        assert verdict.passed == single.passed
+        assert [str(v) for v in verdict.reasons] == [str(v) for v in single.reasons]
+        assert verdict.min_distance == pytest.approx(single.min_distance)
+
+
+def test_ur5_checks(ur5: sf.Robot) -> None:
+    checker = sf.KinematicChecker(ur5, sf.Scene.table_with_boxes(5, seed=2), sf.JointDelta(dt=0.05))
+    verdict = checker.check(np.full((5, 6), 0.01), sf.State(ur5.home))
+    assert verdict.passed, verdict.summary()

@@ -1,0 +1,97 @@
+"""Collision model: pair sets, sphere lower bounds, motion bounds, pose updates and attachments."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import safefilter as sf
+from safefilter.kinematic.collision import CollisionModel
+
+
+def _model(robot: sf.Robot, scene: sf.Scene, margin: float = 0.01) -> CollisionModel:
+    return CollisionModel(robot, scene, margin=margin, self_margin=0.0)
+
+
+def test_pairs_exclude_fixed_fixed(panda: sf.Robot) -> None:
+    model = _model(panda, sf.Scene.table_with_boxes(3, seed=0))
+    moving_robot = sum(1 for j in model.parent_joint[: model.n_robot] if j != 0)
+    assert model.n_pairs == len(panda.self_pairs) + moving_robot * 4
+    names = set(model.pair_names)
+    assert ("panda_link0", "table") not in names  # the base is mounted on the table
+    assert ("panda_hand", "table") in names
+
+
+def test_sphere_bounds_never_exceed_exact_distances(panda: sf.Robot, rng: np.random.Generator) -> None:
+    model = _model(panda, sf.Scene.table_with_boxes(10, seed=1))
+    every_pair = np.arange(model.n_pairs)
+    for _ in range(20):
+        q = rng.uniform(panda.lower, panda.upper)
+        assert np.all(model.sphere_lower_bounds(q) <= model.distances(q, every_pair) + 1e-9)
+
+
+def test_motion_bound_dominates_every_point_displacement(panda: sf.Robot, rng: np.random.Generator) -> None:
+    """Sample points of each geometry's bounding box; their travel along a segment never exceeds the bound."""
+    model = _model(panda, sf.Scene())
+    objects = model.geometry_model.geometryObjects
+    corners = []
+    for g in objects:
+        box = g.geometry.aabb_local
+        lo, hi = np.array(box.min_), np.array(box.max_)
+        local = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        corners.append(local)
+    data = panda.model.createData()
+
+    def points(q: np.ndarray) -> list[np.ndarray]:
+        pin.forwardKinematics(panda.model, data, q)
+        out = []
+        for g, local in zip(objects, corners):
+            placement = data.oMi[g.parentJoint] * g.placement
+            out.append(local @ placement.rotation.T + placement.translation)
+        return out
+
+    for _ in range(30):
+        q_a = rng.uniform(panda.lower, panda.upper)
+        q_b = np.clip(q_a + rng.normal(0, 0.4, panda.nq), panda.lower, panda.upper)
+        bound = model.motion_coefficients @ np.abs(q_b - q_a)
+        start = points(q_a)
+        for s in np.linspace(0, 1, 11)[1:]:
+            moved = points(q_a + s * (q_b - q_a))
+            for g in range(len(objects)):
+                travel = np.linalg.norm(moved[g] - start[g], axis=1).max()
+                assert travel <= s * bound[g] + 1e-9
+
+
+def test_signed_distance_is_negative_in_penetration(panda: sf.Robot) -> None:
+    ee = panda.frame_pose(panda.home)[:3, 3]
+    model = _model(panda, sf.Scene().add_sphere("ball", 0.05, (ee, (0, 0, 0, 1))))
+    d = model.distances(panda.home, np.arange(model.n_pairs))
+    assert d.min() < -0.01
+
+
+def test_witness_points_span_the_distance(panda: sf.Robot) -> None:
+    ee = panda.frame_pose(panda.home)[:3, 3]
+    model = _model(panda, sf.Scene().add_sphere("ball", 0.03, (ee + [0.2, 0, 0], (0, 0, 0, 1))))
+    pairs = [i for i, (_, b) in enumerate(model.pair_names) if b == "ball"]
+    d = model.distances(panda.home, np.array(pairs))
+    closest = pairs[int(np.argmin(d))]
+    witness = model.witness_points(panda.home, closest)
+    assert witness.distance == pytest.approx(d.min())
+    assert np.linalg.norm(witness.point_b - witness.point_a) == pytest.approx(witness.distance, abs=1e-6)
+    ball = np.array(ee) + [0.2, 0, 0]
+    assert np.linalg.norm(witness.point_b - ball) == pytest.approx(0.03, abs=1e-6)
+
+
+def test_attached_object_moves_with_the_hand(panda: sf.Robot) -> None:
+    scene = sf.Scene().add_box("grasped", (0.04, 0.04, 0.04), np.eye(4))
+    scene.add_box("wall", (0.02, 1.0, 1.0), ((0.6, 0.0, 0.4), (0, 0, 0, 1)))
+    scene.attach("grasped", "panda_hand_tcp", ((0.0, 0.0, 0.0), (0, 0, 0, 1)), touch_links=panda.touch_links)
+    model = _model(panda, scene)
+    names = set(model.pair_names)
+    assert ("grasped", "wall") in names
+    assert ("panda_leftfinger", "grasped") not in names and ("panda_link5", "grasped") in names
+    gid = model.scene_ids["grasped"]
+    pin.forwardKinematics(panda.model, model.data, panda.home)
+    model.place(panda.home)
+    np.testing.assert_allclose(model.geometry_data.oMg[gid].translation, panda.frame_pose(panda.home)[:3, 3], atol=1e-9)

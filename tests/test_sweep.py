@@ -1,0 +1,74 @@
+"""The certified between-waypoint check: tunnelling is caught, and a certified segment is free everywhere."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import safefilter as sf
+
+
+def _tunnel(fast_panda: sf.Robot) -> tuple[sf.KinematicChecker, np.ndarray, np.ndarray]:
+    """A thin wall in front of the arm; the two waypoints sit on either side of it."""
+    scene = sf.Scene().add_box("wall", (0.3, 0.004, 0.4), ((0.45, 0.0, 0.35), (0, 0, 0, 1)))
+    checker = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(dt=0.05), margin=0.0)
+    q_left, q_right = fast_panda.home.copy(), fast_panda.home.copy()
+    q_left[0], q_right[0] = -0.5, 0.5
+    return checker, q_left, q_right
+
+
+def test_tunnelling_segment_is_caught(fast_panda: sf.Robot) -> None:
+    checker, q_left, q_right = _tunnel(fast_panda)
+    state = sf.State(q_left)
+    # Both endpoints are free ...
+    assert checker.check(q_left[None], state).passed
+    assert checker.check(q_right[None], sf.State(q_right)).passed
+    # ... so a waypoint-only check passes the chunk, while the sweep catches the wall in between.
+    unswept = sf.KinematicChecker(fast_panda, checker.scene, sf.JointPosition(dt=0.05), margin=0.0, sweep=False)
+    assert unswept.check(q_right[None], state).passed
+    verdict = checker.check(q_right[None], state)
+    assert not verdict.passed and verdict.flags.tolist() == [True]
+    hits = [v for v in verdict.reasons if v.segment]
+    assert hits and all(v.kind == sf.ViolationKind.SCENE_COLLISION and v.pair[1] == "wall" for v in hits)
+    assert all(v.step == 1 and v.amount < 0 for v in hits)
+
+
+def test_tunnelling_is_caught_inside_a_longer_chunk(fast_panda: sf.Robot) -> None:
+    checker, q_left, q_right = _tunnel(fast_panda)
+    approach = np.repeat(q_left[None], 3, axis=0)  # waypoints that stay on one side of the wall
+    approach[:, 0] = [-0.8, -0.7, -0.5]
+    chunk = np.vstack([approach, q_right, q_right])
+    verdict = checker.check(chunk, sf.State(approach[0]))
+    assert verdict.flags.tolist() == [False, False, False, True, False]
+
+
+def test_certified_segments_are_free_under_dense_sampling(fast_panda: sf.Robot, rng: np.random.Generator) -> None:
+    """Soundness: whenever the sweep passes a segment, no densely sampled configuration is closer than the margin."""
+    margin = 0.01
+    passed = 0
+    for trial in range(8):
+        scene = sf.Scene.table_with_boxes(10, seed=trial)
+        checker = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(dt=0.05), margin=margin)
+        model = checker.collision
+        every_pair = np.arange(model.n_pairs)
+        for _ in range(10):
+            q_a = np.clip(fast_panda.home + rng.normal(0, 0.5, fast_panda.nq), fast_panda.lower, fast_panda.upper)
+            q_b = np.clip(q_a + rng.normal(0, 0.4, fast_panda.nq), fast_panda.lower, fast_panda.upper)
+            verdict = checker.check(q_b[None], sf.State(q_a))
+            if not verdict.passed:
+                continue
+            passed += 1
+            for s in np.linspace(0.0, 1.0, 201):
+                d = model.distances(q_a + s * (q_b - q_a), every_pair)
+                assert np.all(d >= model.pair_margin - 1e-9)
+    assert passed >= 10
+
+
+def test_unresolvable_grazing_is_rejected_not_passed(fast_panda: sf.Robot) -> None:
+    """A coarse resolution leaves a grazing pair unresolved: the verdict must reject, saying it is not certified."""
+    checker, q_left, q_right = _tunnel(fast_panda)
+    coarse = sf.KinematicChecker(
+        fast_panda, checker.scene, sf.JointPosition(dt=0.05), margin=0.0, sweep_resolution_m=10.0
+    )
+    verdict = coarse.check(q_right[None], sf.State(q_left))
+    assert not verdict.passed
+    assert any("not certified" in v.detail for v in verdict.reasons)
