@@ -108,11 +108,8 @@ class KinematicChecker:
             raise InputError(f"state.q: expected shape ({self.robot.nq},) for {self.robot.name}, got {state.q.shape}")
         return state
 
-    def _start_state(self, collision: CollisionModel, q0: np.ndarray) -> _StartState:
-        key = (q0.tobytes(), self.scene.structure_version, self.scene.pose_version)
-        if self._start is None or self._start.key != key:
-            self._start = _StartState(key, collision.sphere_lower_bounds(q0))
-        return self._start
+    def _start_key(self, q0: np.ndarray) -> tuple[bytes, int, int]:
+        return (q0.tobytes(), self.scene.structure_version, self.scene.pose_version)
 
     # ------------------------------------------------------------------------------------------- checking
     def waypoints(self, chunk: object, state: State) -> np.ndarray:
@@ -200,13 +197,16 @@ class KinematicChecker:
     ) -> tuple[list[Violation], float, float]:
         n_steps = path.shape[0] - 1
         margin = collision.pair_margin
-        start = self._start_state(collision, path[0])
-        distance = np.empty((n_steps + 1, collision.n_pairs))
-        exact = np.zeros_like(distance, dtype=bool)
-        distance[0], exact[0] = start.distance, start.exact
-        for k in range(1, n_steps + 1):
-            distance[k] = collision.sphere_lower_bounds(path[k])
-        coefficients = collision.coefficients_for_path(path)
+        key = self._start_key(path[0])
+        exact = np.zeros((n_steps + 1, collision.n_pairs), dtype=bool)
+        if self._start is not None and self._start.key == key:
+            start = self._start
+            distance = np.vstack([start.distance, collision.sphere_lower_bounds(path[1:])])
+            exact[0] = start.exact
+        else:
+            distance = collision.sphere_lower_bounds(path)
+            start = self._start = _StartState(key, distance[0])
+        coefficients = collision.pair_coefficients_for_path(path)
         motion = collision.pair_motion_bounds(coefficients, np.abs(np.diff(path, axis=0)))  # (K, P)
 
         # Exact distances only where the sphere bounds cannot decide: the waypoint itself, or a segment into or
@@ -269,10 +269,21 @@ class KinematicChecker:
                     )
                     flags[s] = True
             min_distance = min(min_distance, stats.min_distance)
-        return reasons, min_distance, time.perf_counter() - t_sweep
+        return _closest_per_link_pair(reasons), min_distance, time.perf_counter() - t_sweep
 
     def __repr__(self) -> str:
         return (
             f"KinematicChecker({self.robot.name}, objects={len(self.scene)}, action_space={self.action_space}, "
             f"margin={self.margin}, sweep={self.sweep})"
         )
+
+
+def _closest_per_link_pair(reasons: list[Violation]) -> list[Violation]:
+    """One violation per (kind, step, link pair, segment): a link with several geometries reports its closest."""
+    closest: dict[tuple[object, ...], Violation] = {}
+    for violation in reasons:
+        key = (violation.kind, violation.step, violation.pair, violation.segment)
+        kept = closest.get(key)
+        if kept is None or (violation.amount or 0.0) < (kept.amount or 0.0):
+            closest[key] = violation
+    return list(closest.values())

@@ -124,6 +124,8 @@ class CollisionModel:
             radii.append(float(g.geometry.aabb_radius))
         self.sphere_center = np.array(centers).reshape(-1, 3)
         self.sphere_radius = np.array(radii)
+        self._pair_radius = self.sphere_radius[self.pair_a] + self.sphere_radius[self.pair_b]
+        self._placements = np.tile(np.eye(4), (1, model.njoints, 1, 1))
         self._build_motion_bounds()
         self._pose_version = -1
         self.sync_poses()
@@ -142,6 +144,7 @@ class CollisionModel:
         self._prismatic = np.nonzero(prismatic)[0]
         base = np.zeros((n_geometries, nq))
         travel_index = np.zeros((len(self._prismatic), n_geometries, nq))
+        chain = np.zeros((n_geometries, nq), dtype=bool)
         offset = np.array([np.linalg.norm(model.jointPlacements[j].translation) for j in range(model.njoints)])
         for g in range(n_geometries):
             joint = int(self.parent_joint[g])
@@ -149,6 +152,7 @@ class CollisionModel:
             below: list[int] = []
             while joint > 0:
                 iq = model.joints[joint].idx_q
+                chain[g, iq] = True
                 if prismatic[iq]:
                     base[g, iq] = 1.0
                 else:
@@ -163,7 +167,12 @@ class CollisionModel:
         self._travel_index = travel_index
         limits = np.maximum(np.abs(self.robot.position_lower), np.abs(self.robot.position_upper))
         self._limit_travel = limits[self._prismatic]
+        # Joints above both geometries of a pair move them together and leave their distance unchanged, so a
+        # pair's bound only sums the joints on one chain and not on the other.
+        self._pair_mask_a = chain[self.pair_a] & ~chain[self.pair_b]
+        self._pair_mask_b = chain[self.pair_b] & ~chain[self.pair_a]
         self.motion_coefficients = self.motion_coefficients_for(self._limit_travel)
+        self.pair_coefficients = self.pair_coefficients_for(self.motion_coefficients)
 
     def motion_coefficients_for(self, travel: np.ndarray) -> np.ndarray:
         """Motion-bound coefficients (G, nq) given the largest |q| of each prismatic joint [m]."""
@@ -171,14 +180,18 @@ class CollisionModel:
             return self._motion_base.copy()
         return self._motion_base + np.tensordot(travel, self._travel_index, axes=1)
 
-    def coefficients_for_path(self, path: np.ndarray) -> np.ndarray:
-        """Motion-bound coefficients valid along ``path`` (its prismatic joints may leave their limits)."""
+    def pair_coefficients_for(self, coefficients: np.ndarray) -> np.ndarray:
+        """Per-pair bound coefficients (P, nq): a pair's distance shrinks by at most ``coefficients @ |dq|``."""
+        return coefficients[self.pair_a] * self._pair_mask_a + coefficients[self.pair_b] * self._pair_mask_b
+
+    def pair_coefficients_for_path(self, path: np.ndarray) -> np.ndarray:
+        """Per-pair bound coefficients valid along ``path`` (its prismatic joints may leave their limits)."""
         if len(self._prismatic) == 0:
-            return self.motion_coefficients
+            return self.pair_coefficients
         travel = np.abs(path[:, self._prismatic]).max(axis=0)
         if np.all(travel <= self._limit_travel):
-            return self.motion_coefficients
-        return self.motion_coefficients_for(np.maximum(travel, self._limit_travel))
+            return self.pair_coefficients
+        return self.pair_coefficients_for(self.motion_coefficients_for(np.maximum(travel, self._limit_travel)))
 
     # ------------------------------------------------------------------------------------------ evaluation
     @property
@@ -207,21 +220,38 @@ class CollisionModel:
             self._build_motion_bounds()
         self._pose_version = self.scene.pose_version
 
-    def sphere_lower_bounds(self, q: np.ndarray) -> np.ndarray:
-        """Lower bounds on every pair's signed distance at q [m], from bounding spheres, shape (P,)."""
-        pin.forwardKinematics(self.robot.model, self.data, q)
-        oMi = self.data.oMi
-        njoints = self.robot.model.njoints
-        rotations = np.empty((njoints, 3, 3))
-        translations = np.empty((njoints, 3))
-        for j in range(njoints):
-            placement = oMi[j]
-            rotations[j] = placement.rotation
-            translations[j] = placement.translation
+    def joint_placements(self, configurations: np.ndarray) -> np.ndarray:
+        """World placements (S, J, 4, 4) of every joint for configurations (S, nq), joint 0 (the world) included."""
+        n, njoints = configurations.shape[0], self.robot.model.njoints
+        if self._placements.shape[0] < n:
+            self._placements = np.tile(np.eye(4), (n, njoints, 1, 1))
+        model, data = self.robot.model, self.data
+        # One `homogeneous` read per joint is the cheapest way out of Pinocchio (cheaper than FK in NumPy).
+        for s in range(n):
+            pin.forwardKinematics(model, data, configurations[s])
+            placements, oMi = self._placements[s], data.oMi
+            for j in range(1, njoints):
+                placements[j] = oMi[j].homogeneous
+        return self._placements[:n]
+
+    def sphere_lower_bounds(self, configurations: np.ndarray) -> np.ndarray:
+        """Lower bounds on every pair's signed distance [m], from bounding spheres.
+
+        Args:
+            configurations: One configuration (nq,) or a batch (S, nq).
+
+        Returns:
+            Shape (P,) or (S, P).
+        """
+        batch = np.atleast_2d(configurations)
+        placements = self.joint_placements(batch)
         parent = self.parent_joint
-        centers = np.einsum("gij,gj->gi", rotations[parent], self.sphere_center) + translations[parent]
-        gap = np.linalg.norm(centers[self.pair_a] - centers[self.pair_b], axis=1)
-        return gap - self.sphere_radius[self.pair_a] - self.sphere_radius[self.pair_b]
+        per_geometry = placements[:, parent]
+        rotations, translations = per_geometry[..., :3, :3], per_geometry[..., :3, 3]
+        centers = np.einsum("sgij,gj->sgi", rotations, self.sphere_center) + translations
+        gap = np.linalg.norm(centers[:, self.pair_a] - centers[:, self.pair_b], axis=-1)
+        bounds = gap - self._pair_radius
+        return bounds[0] if configurations.ndim == 1 else bounds
 
     def place(self, q: np.ndarray) -> None:
         """Forward kinematics and world placements of every geometry at q."""
@@ -231,11 +261,11 @@ class CollisionModel:
     def distances(self, q: np.ndarray, pairs: np.ndarray) -> np.ndarray:
         """Exact signed distances [m] of the given pair indices at q (coal GJK/EPA)."""
         self.place(q)
-        out = np.empty(len(pairs))
         geometry_model, geometry_data = self.geometry_model, self.geometry_data
-        for i, pair in enumerate(pairs):
-            out[i] = pin.computeDistance(geometry_model, geometry_data, int(pair)).min_distance
-        return out
+        return np.array(
+            [pin.computeDistance(geometry_model, geometry_data, pair).min_distance for pair in pairs.tolist()],
+            dtype=np.float64,
+        )
 
     def witness_points(self, q: np.ndarray, pair: int) -> WitnessPoints:
         """Signed distance and closest points of one pair at q."""
@@ -246,12 +276,15 @@ class CollisionModel:
         normal = np.array(result.normal)
         return WitnessPoints(float(result.min_distance), point_a, point_b, normal)
 
-    def pair_motion_bounds(self, coefficients: np.ndarray, dq_abs: np.ndarray) -> np.ndarray:
-        """Bound on how much each pair's distance can shrink along a straight joint segment, shape (P,) [m].
+    @staticmethod
+    def pair_motion_bounds(pair_coefficients: np.ndarray, dq_abs: np.ndarray) -> np.ndarray:
+        """Bound on how much each pair's distance can shrink along straight joint segments [m].
 
         Args:
-            coefficients: Motion-bound coefficients (G, nq).
-            dq_abs: |q_b - q_a| of the segment, shape (nq,) or (S, nq).
+            pair_coefficients: Per-pair coefficients (P, nq).
+            dq_abs: |q_b - q_a| of each segment, shape (nq,) or (S, nq).
+
+        Returns:
+            Shape (P,) or (S, P).
         """
-        motion = dq_abs @ coefficients.T
-        return motion[..., self.pair_a] + motion[..., self.pair_b]
+        return dq_abs @ pair_coefficients.T

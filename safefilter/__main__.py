@@ -1,0 +1,3 @@
+from safefilter.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,150 @@
+"""Benchmarks: ``safefilter bench kinematic``. Speed targets are checked here, not in timed tests."""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+import safefilter as sf
+
+
+@dataclass
+class Case:
+    """One benchmark chunk: a start state and K joint waypoints."""
+
+    state: sf.State
+    chunk: np.ndarray
+
+
+def machine_description() -> str:
+    """CPU model and core count, for the performance log."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as stream:
+            for line in stream:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import os
+
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def policy_like_cases(
+    checker: sf.KinematicChecker, n: int, K: int, seed: int, speed_fraction: float = 0.5
+) -> list[Case]:
+    """Smooth chunks like a policy's: constant acceleration from a start velocity, from collision-free starts.
+
+    Start configurations scatter around the robot's home (so that the arm works above the table, among the boxes);
+    start velocities reach ``speed_fraction`` of the limits and accelerations a third of theirs, so most chunks
+    respect the limits and the verdicts are decided by the collision checks.
+    """
+    robot = checker.robot
+    rng = np.random.default_rng(seed)
+    dt = checker.action_space.dt
+    v_max = np.where(np.isfinite(robot.velocity_limit), robot.velocity_limit, 1.0)
+    a_max = np.where(np.isfinite(robot.acceleration_limit), robot.acceleration_limit, 10.0)
+    cases: list[Case] = []
+    while len(cases) < n:
+        q0 = np.clip(robot.home + rng.normal(0.0, 0.35, robot.nq), robot.lower, robot.upper)
+        q0[robot.gripper_indices] = robot.home[robot.gripper_indices]
+        if not checker.check(q0[None], sf.State(q0)).passed:
+            continue
+        v0 = rng.uniform(-speed_fraction, speed_fraction, robot.nq) * v_max
+        acceleration = rng.normal(0.0, a_max / 3.0)
+        v0[robot.gripper_indices] = 0.0
+        acceleration[robot.gripper_indices] = 0.0
+        times = dt * np.arange(1, K + 1)[:, None]
+        chunk = q0 + v0 * times + 0.5 * acceleration * times**2
+        cases.append(Case(sf.State(q0, dq=v0), np.clip(chunk, robot.lower, robot.upper)))
+    return cases
+
+
+def latency(checker: sf.KinematicChecker, cases: list[Case], repeats: int = 1) -> tuple[np.ndarray, list[sf.Verdict]]:
+    """Seconds per ``check`` call, and the verdicts."""
+    times, verdicts = [], []
+    for _ in range(repeats):
+        for case in cases:
+            start = time.perf_counter()
+            verdict = checker.check(case.chunk, case.state)
+            times.append(time.perf_counter() - start)
+            verdicts.append(verdict)
+    return np.array(times), verdicts[: len(cases)]
+
+
+def _ms(times: np.ndarray) -> str:
+    return f"p50 {np.median(times) * 1e3:7.3f} ms   p99 {np.percentile(times, 99) * 1e3:7.3f} ms"
+
+
+def _checker(robot_name: str, n_objects: int, seed: int = 0) -> sf.KinematicChecker:
+    robot = sf.Robot.from_preset(robot_name)
+    scene = sf.Scene.table_with_boxes(n_objects, seed=seed)
+    return sf.KinematicChecker(robot, scene, sf.JointPosition(dt=0.05), margin=0.01)
+
+
+def bench_kinematic(n_chunks: int = 1000, n_reference: int = 200, seed: int = 0, quick: bool = False) -> str:
+    """Latency of ``check()`` against the PyBullet route, and how the cost grows with K, objects and robot.
+
+    Returns:
+        A Markdown report (also printed by the CLI).
+    """
+    from safefilter.pybullet_reference import PyBulletReference
+
+    if quick:
+        n_chunks, n_reference = 100, 20
+    lines = [f"# safefilter bench kinematic ({time.strftime('%Y-%m-%d')}, {machine_description()})", ""]
+    checker = _checker("panda", 10, seed)
+    cases = policy_like_cases(checker, n_chunks, K=5, seed=seed)
+    checker.check(cases[0].chunk, cases[0].state)  # warm caches outside the timing
+    times, verdicts = latency(checker, tqdm(cases, desc="safefilter check", leave=False))  # type: ignore[arg-type]
+    passed = sum(v.passed for v in verdicts)
+    lines += [
+        "## Headline: Panda, table + 10 boxes, K=5, JointPosition at 20 Hz, margin 10 mm, certified sweep on",
+        f"- chunks: {len(cases)} ({passed} pass, {len(cases) - passed} reject)",
+        f"- safefilter check():            {_ms(times)}",
+    ]
+    reference = PyBulletReference(checker.robot, checker.scene, margin=checker.margin)
+    ref_times, agree = [], 0
+    for case, verdict in tqdm(list(zip(cases[:n_reference], verdicts)), desc="pybullet route", leave=False):
+        start = time.perf_counter()
+        path = np.vstack([case.state.q, case.chunk])
+        limits_ok = not (
+            checker.position_limit.violations(path)
+            or checker.velocity_limit.violations(path)
+            or checker.acceleration_limit.violations(path, case.state.dq)
+        )
+        result = reference.check_path(path, resolution_m=0.01)
+        ref_times.append(time.perf_counter() - start)
+        agree += (limits_ok and not result.collides) == verdict.passed
+    reference.close()
+    ref = np.array(ref_times)
+    ratio = np.median(ref) / np.median(times[: len(ref)])
+    lines += [
+        f"- PyBullet route (limits + getClosestPoints sampled every 1 cm of EE travel), {len(ref)} chunks: {_ms(ref)}",
+        f"- ratio (PyBullet p50 / safefilter p50): {ratio:.1f}x; verdicts agree on {agree}/{len(ref)}",
+        "",
+        "## Latency against chunk length K (Panda, 10 boxes)",
+    ]
+    for K in (1, 5, 10, 20):
+        k_cases = policy_like_cases(checker, max(50, n_chunks // 5), K=K, seed=seed + K)
+        k_times, _ = latency(checker, k_cases)
+        lines.append(f"- K={K:3d}: {_ms(k_times)}   per step {np.median(k_times) / K * 1e3:.3f} ms")
+    lines += ["", "## Latency against scene objects (Panda, K=5)"]
+    for n_objects in (0, 10, 50, 200):
+        o_checker = _checker("panda", n_objects, seed)
+        o_cases = policy_like_cases(o_checker, max(50, n_chunks // 5), K=5, seed=seed + 1)
+        o_times, _ = latency(o_checker, o_cases)
+        lines.append(f"- {n_objects:3d} boxes (+ table): {_ms(o_times)}   pairs {o_checker.collision.n_pairs}")
+    lines += ["", "## Latency against robot (10 boxes, K=5)"]
+    for robot_name in ("panda", "ur5"):
+        r_checker = _checker(robot_name, 10, seed)
+        r_cases = policy_like_cases(r_checker, max(50, n_chunks // 5), K=5, seed=seed + 2)
+        r_times, _ = latency(r_checker, r_cases)
+        lines.append(f"- {robot_name:6s}: {_ms(r_times)}   pairs {r_checker.collision.n_pairs}")
+    return "\n".join(lines)
