@@ -125,6 +125,17 @@ class CollisionModel:
         self.sphere_center = np.array(centers).reshape(-1, 3)
         self.sphere_radius = np.array(radii)
         self._pair_radius = self.sphere_radius[self.pair_a] + self.sphere_radius[self.pair_b]
+        # Pairs against a static object also get a sphere-to-box bound in the object's frame: far tighter than
+        # two spheres for large flat objects such as a table top.
+        self._box_pairs = np.nonzero(self.parent_joint[self.pair_b] == 0)[0]
+        self._box_rotation = np.zeros((len(objects), 3, 3))
+        self._box_translation = np.zeros((len(objects), 3))
+        self._box_center = np.zeros((len(objects), 3))
+        self._box_half = np.zeros((len(objects), 3))
+        for gid, g in enumerate(objects):
+            box = g.geometry.aabb_local
+            self._box_center[gid] = 0.5 * (np.array(box.min_) + np.array(box.max_))
+            self._box_half[gid] = 0.5 * (np.array(box.max_) - np.array(box.min_))
         self._placements = np.tile(np.eye(4), (1, model.njoints, 1, 1))
         self._build_motion_bounds()
         self._pose_version = -1
@@ -209,6 +220,8 @@ class CollisionModel:
             if obj.attached_to is None:
                 self.geometry_model.geometryObjects[gid].placement = pin.SE3(obj.pose)
                 self.sphere_center[gid] = obj.pose[:3, :3] @ obj.geometry.aabb_center + obj.pose[:3, 3]
+                self._box_rotation[gid] = obj.pose[:3, :3]
+                self._box_translation[gid] = obj.pose[:3, 3] + obj.pose[:3, :3] @ self._box_center[gid]
             else:
                 frame = model.frames[model.getFrameId(obj.attached_to)]
                 placement = frame.placement * pin.SE3(obj.pose)
@@ -235,7 +248,11 @@ class CollisionModel:
         return self._placements[:n]
 
     def sphere_lower_bounds(self, configurations: np.ndarray) -> np.ndarray:
-        """Lower bounds on every pair's signed distance [m], from bounding spheres.
+        """Lower bounds on every pair's signed distance [m], from bounding spheres and object boxes.
+
+        A bound at or above a pair's margin proves the pair clear by that much. A bound below it proves nothing for
+        a penetrating pair (the sphere-to-box bound may then exceed the signed distance) and must be resolved with
+        :meth:`distances`, as the checker does.
 
         Args:
             configurations: One configuration (nq,) or a batch (S, nq).
@@ -251,6 +268,15 @@ class CollisionModel:
         centers = np.einsum("sgij,gj->sgi", rotations, self.sphere_center) + translations
         gap = np.linalg.norm(centers[:, self.pair_a] - centers[:, self.pair_b], axis=-1)
         bounds = gap - self._pair_radius
+        if len(self._box_pairs):
+            pairs = self._box_pairs
+            a, b = self.pair_a[pairs], self.pair_b[pairs]
+            offset = np.einsum("pji,spj->spi", self._box_rotation[b], centers[:, a] - self._box_translation[b])
+            outside = np.maximum(np.abs(offset) - self._box_half[b], 0.0)
+            # Valid whenever positive (it then proves separation); a non-positive value only sends the pair to
+            # the exact distance, since every caller treats bounds below the margin that way.
+            box_bound = np.linalg.norm(outside, axis=-1) - self.sphere_radius[a]
+            bounds[:, pairs] = np.maximum(bounds[:, pairs], box_bound)
         return bounds[0] if configurations.ndim == 1 else bounds
 
     def place(self, q: np.ndarray) -> None:

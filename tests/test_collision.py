@@ -23,12 +23,18 @@ def test_pairs_exclude_fixed_fixed(panda: sf.Robot) -> None:
     assert ("panda_hand", "table") in names
 
 
-def test_sphere_bounds_never_exceed_exact_distances(panda: sf.Robot, rng: np.random.Generator) -> None:
+def test_broadphase_bounds_never_exceed_exact_distances(panda: sf.Robot, rng: np.random.Generator) -> None:
+    """A positive bound proves separation and never exceeds the exact distance; self pairs (two spheres) always."""
     model = _model(panda, sf.Scene.table_with_boxes(10, seed=1))
     every_pair = np.arange(model.n_pairs)
-    for _ in range(20):
+    tight = 0
+    for _ in range(40):
         q = rng.uniform(panda.lower, panda.upper)
-        assert np.all(model.sphere_lower_bounds(q) <= model.distances(q, every_pair) + 1e-9)
+        bounds, exact = model.sphere_lower_bounds(q), model.distances(q, every_pair)
+        assert np.all((bounds <= exact + 1e-9) | (bounds <= 0.0))
+        assert np.all(bounds[model.pair_is_self] <= exact[model.pair_is_self] + 1e-9)
+        tight += np.sum((bounds > 0) & (exact - bounds < 0.02))
+    assert tight > 0  # the box bound is tight for some pairs (robot links over the table top)
 
 
 def test_motion_bound_dominates_every_point_displacement(panda: sf.Robot, rng: np.random.Generator) -> None:

@@ -1,0 +1,22 @@
+"""The command line: the demo runs and shows both verdicts; the bench runs in its quick mode."""
+
+from __future__ import annotations
+
+import pytest
+
+from safefilter.cli import main
+
+
+def test_demo_prints_verdicts(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["demo"]) == 0
+    out = capsys.readouterr().out
+    assert "PASS" in out and "REJECT" in out
+    assert "joint_limit at step 3: panda_joint4" in out
+    assert "between waypoints" in out  # the tunnelling case is caught by the sweep
+    assert "p50" in out
+
+
+def test_unknown_command_exits_with_usage() -> None:
+    with pytest.raises(SystemExit) as error:
+        main(["nonsense"])
+    assert error.value.code == 2
