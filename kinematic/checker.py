@@ -235,6 +235,22 @@ class KinematicChecker:
                 flags[k - 1] = True
         min_distance = float(distance[1:].min())
 
+        # A pair closer than its margin at a waypoint stays closer just past it, by continuity: the segment out of
+        # that waypoint is in collision too, whatever its far end.
+        for s in range(n_steps):
+            for p in np.nonzero(in_collision[s] & ~in_collision[s + 1])[0]:
+                reasons.append(
+                    Violation(
+                        collision.pair_kind[p],
+                        step=s + 1,
+                        pair=collision.pair_names[p],
+                        amount=float(distance[s, p]),
+                        segment=True,
+                        detail="s=0.000, continues from the previous waypoint",
+                    )
+                )
+                flags[s] = True
+
         t_sweep = time.perf_counter()
         if self.sweep:
             stats = SweepStats()

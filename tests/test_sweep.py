@@ -72,3 +72,16 @@ def test_unresolvable_grazing_is_rejected_not_passed(fast_panda: sf.Robot) -> No
     verdict = coarse.check(q_right[None], sf.State(q_left))
     assert not verdict.passed
     assert any("not certified" in v.detail for v in verdict.reasons)
+
+
+def test_collision_continues_into_the_next_segment(fast_panda: sf.Robot) -> None:
+    """A waypoint in collision flags the step after it too: the segment out of it starts in collision."""
+    hand = fast_panda.frame_pose(fast_panda.home, "panda_hand")[:3, 3]
+    scene = sf.Scene().add_box("cube", (0.04, 0.04, 0.04), (hand, (0, 0, 0, 1)))
+    q0, q1, q2 = fast_panda.home.copy(), fast_panda.home.copy(), fast_panda.home.copy()
+    q0[0], q2[0] = -0.5, 0.5
+    checker = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(), margin=0.0)
+    verdict = checker.check(np.vstack([q1, q2]), sf.State(q0))
+    assert verdict.flags.tolist() == [True, True]
+    carried = [v for v in verdict.reasons if v.step == 2 and v.segment]
+    assert carried and all(v.amount < 0 for v in carried)
