@@ -125,6 +125,7 @@ class CollisionModel:
         self.sphere_center = np.array(centers).reshape(-1, 3)
         self.sphere_radius = np.array(radii)
         self._pair_radius = self.sphere_radius[self.pair_a] + self.sphere_radius[self.pair_b]
+        self._sphere_center_h = np.hstack([self.sphere_center, np.ones((len(radii), 1))])
         # Pairs against a static object also get a sphere-to-box bound in the object's frame: far tighter than
         # two spheres for large flat objects such as a table top.
         self._box_pairs = np.nonzero(self.parent_joint[self.pair_b] == 0)[0]
@@ -220,6 +221,7 @@ class CollisionModel:
             if obj.attached_to is None:
                 self.geometry_model.geometryObjects[gid].placement = pin.SE3(obj.pose)
                 self.sphere_center[gid] = obj.pose[:3, :3] @ obj.geometry.aabb_center + obj.pose[:3, 3]
+                self._sphere_center_h[gid, :3] = self.sphere_center[gid]
                 self._box_rotation[gid] = obj.pose[:3, :3]
                 self._box_translation[gid] = obj.pose[:3, 3] + obj.pose[:3, :3] @ self._box_center[gid]
             else:
@@ -227,10 +229,20 @@ class CollisionModel:
                 placement = frame.placement * pin.SE3(obj.pose)
                 self.geometry_model.geometryObjects[gid].placement = placement
                 self.sphere_center[gid] = placement.act(np.asarray(obj.geometry.aabb_center, dtype=np.float64))
+                self._sphere_center_h[gid, :3] = self.sphere_center[gid]
                 moved_attached = True
         if moved_attached:
             # An attached object's reach from its joint enters the motion bounds; static objects do not.
             self._build_motion_bounds()
+        # Gathered per pair once per pose change, not once per check.
+        a, b = self.pair_a[self._box_pairs], self.pair_b[self._box_pairs]
+        self._pair_box = (
+            a,
+            self._box_rotation[b].transpose(1, 0, 2).copy(),
+            self._box_translation[b],
+            self._box_half[b],
+            self.sphere_radius[a],
+        )
         self._pose_version = self.scene.pose_version
 
     def joint_placements(self, configurations: np.ndarray) -> np.ndarray:
@@ -263,20 +275,20 @@ class CollisionModel:
         batch = np.atleast_2d(configurations)
         placements = self.joint_placements(batch)
         parent = self.parent_joint
-        per_geometry = placements[:, parent]
-        rotations, translations = per_geometry[..., :3, :3], per_geometry[..., :3, 3]
-        centers = np.einsum("sgij,gj->sgi", rotations, self.sphere_center) + translations
-        gap = np.linalg.norm(centers[:, self.pair_a] - centers[:, self.pair_b], axis=-1)
-        bounds = gap - self._pair_radius
+        # Coordinates lead (3, S, G) so that every later operation runs on contiguous (S, P) planes.
+        centers = np.einsum("sgij,gj->isg", placements[:, parent, :3, :], self._sphere_center_h)
+        difference = centers[:, :, self.pair_a] - centers[:, :, self.pair_b]
+        bounds = np.sqrt(np.einsum("isp,isp->sp", difference, difference)) - self._pair_radius
         if len(self._box_pairs):
-            pairs = self._box_pairs
-            a, b = self.pair_a[pairs], self.pair_b[pairs]
-            offset = np.einsum("pji,spj->spi", self._box_rotation[b], centers[:, a] - self._box_translation[b])
-            outside = np.maximum(np.abs(offset) - self._box_half[b], 0.0)
+            a, (r0, r1, r2), translation, half, radius = self._pair_box
+            delta = centers[:, :, a] - translation.T[:, None, :]
+            # delta in the object's frame, R^T delta, written out: einsum is slow on these small shapes.
+            offset = delta[0:1] * r0.T[:, None, :] + delta[1:2] * r1.T[:, None, :] + delta[2:3] * r2.T[:, None, :]
+            outside = np.maximum(np.abs(offset) - half.T[:, None, :], 0.0)
             # Valid whenever positive (it then proves separation); a non-positive value only sends the pair to
             # the exact distance, since every caller treats bounds below the margin that way.
-            box_bound = np.linalg.norm(outside, axis=-1) - self.sphere_radius[a]
-            bounds[:, pairs] = np.maximum(bounds[:, pairs], box_bound)
+            box_bound = np.sqrt(np.einsum("isp,isp->sp", outside, outside)) - radius
+            bounds[:, self._box_pairs] = np.maximum(bounds[:, self._box_pairs], box_bound)
         return bounds[0] if configurations.ndim == 1 else bounds
 
     def place(self, q: np.ndarray) -> None:

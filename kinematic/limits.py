@@ -23,7 +23,10 @@ _TOLERANCE = 1e-9
 
 
 def _collect(excess: np.ndarray, kind: ViolationKind, joint_names: list[str], first_step: int) -> list[Violation]:
-    steps, joints = np.nonzero(excess > _TOLERANCE)
+    over = excess > _TOLERANCE
+    if not over.any():
+        return []
+    steps, joints = np.nonzero(over)
     return [
         Violation(kind, step=int(s) + first_step, joint=joint_names[j], amount=float(excess[s, j]))
         for s, j in zip(steps, joints)

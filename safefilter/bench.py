@@ -42,8 +42,8 @@ def policy_like_cases(
     """Smooth chunks like a policy's: constant acceleration from a start velocity, from collision-free starts.
 
     Start configurations scatter around the robot's home (so that the arm works above the table, among the boxes);
-    start velocities reach ``speed_fraction`` of the limits and accelerations a third of theirs, so most chunks
-    respect the limits and the verdicts are decided by the collision checks.
+    velocities stay within ``speed_fraction`` of the limits and accelerations are drawn at a third of theirs, so most
+    chunks respect the limits and the verdicts are decided by the collision checks.
     """
     robot = checker.robot
     rng = np.random.default_rng(seed)
@@ -61,7 +61,9 @@ def policy_like_cases(
         v0[robot.gripper_indices] = 0.0
         acceleration[robot.gripper_indices] = 0.0
         times = dt * np.arange(1, K + 1)[:, None]
-        chunk = q0 + v0 * times + 0.5 * acceleration * times**2
+        # Velocities saturate at speed_fraction of the limits, so per-step motion stays alike for every K.
+        velocity = np.clip(v0 + acceleration * times, -speed_fraction * v_max, speed_fraction * v_max)
+        chunk = q0 + dt * np.cumsum(velocity, axis=0)
         cases.append(Case(sf.State(q0, dq=v0), np.clip(chunk, robot.lower, robot.upper)))
     return cases
 
