@@ -216,50 +216,46 @@ class KinematicChecker:
             segment_open = distance[:-1] + distance[1:] - motion <= 2.0 * margin
             need[:-1] |= segment_open
             need[1:] |= segment_open
-        need &= ~exact
+        need[0] &= ~exact[0]
         for k in np.nonzero(need.any(axis=1))[0]:
             pairs = np.nonzero(need[k])[0]
             distance[k, pairs] = collision.distances(path[k], pairs)
             exact[k, pairs] = True
-        start.distance, start.exact = distance[0].copy(), exact[0].copy()
+        start.distance, start.exact = distance[0], exact[0]
 
         reasons: list[Violation] = []
         in_collision = distance < margin
-        for k, p in zip(*np.nonzero(in_collision)):
-            reasons.append(
-                Violation(
-                    collision.pair_kind[p], step=int(k), pair=collision.pair_names[p], amount=float(distance[k, p])
-                )
-            )
-            if k > 0:
-                flags[k - 1] = True
         min_distance = float(distance[1:].min())
-
-        # A pair closer than its margin at a waypoint stays closer just past it, by continuity: the segment out of
-        # that waypoint is in collision too, whatever its far end.
-        for s in range(n_steps):
-            for p in np.nonzero(in_collision[s] & ~in_collision[s + 1])[0]:
+        if in_collision.any():
+            for k, p in zip(*np.nonzero(in_collision)):
+                reasons.append(
+                    Violation(
+                        collision.pair_kind[p], step=int(k), pair=collision.pair_names[p], amount=float(distance[k, p])
+                    )
+                )
+            flags |= in_collision[1:].any(axis=1)
+            # A pair closer than its margin at a waypoint stays closer just past it, by continuity: the segment
+            # out of that waypoint is in collision too, whatever its far end.
+            carried = in_collision[:-1] & ~in_collision[1:]
+            for s, p in zip(*np.nonzero(carried)):
                 reasons.append(
                     Violation(
                         collision.pair_kind[p],
-                        step=s + 1,
+                        step=int(s) + 1,
                         pair=collision.pair_names[p],
                         amount=float(distance[s, p]),
                         segment=True,
                         detail="s=0.000, continues from the previous waypoint",
                     )
                 )
-                flags[s] = True
+            flags |= carried.any(axis=1)
 
         t_sweep = time.perf_counter()
         if self.sweep:
             stats = SweepStats()
-            for s in range(n_steps):
-                open_ = distance[s] + distance[s + 1] - motion[s] <= 2.0 * margin
-                open_ &= ~in_collision[s] & ~in_collision[s + 1]
-                pairs = np.nonzero(open_)[0]
-                if len(pairs) == 0:
-                    continue
+            open_ = (distance[:-1] + distance[1:] - motion <= 2.0 * margin) & ~in_collision[:-1] & ~in_collision[1:]
+            for s in np.nonzero(open_.any(axis=1))[0]:
+                pairs = np.nonzero(open_[s])[0]
                 hits = sweep_segment(
                     collision,
                     path[s],
@@ -276,7 +272,7 @@ class KinematicChecker:
                     reasons.append(
                         Violation(
                             collision.pair_kind[hit.pair],
-                            step=s + 1,
+                            step=int(s) + 1,
                             pair=collision.pair_names[hit.pair],
                             amount=hit.distance,
                             segment=True,
