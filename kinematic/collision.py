@@ -314,6 +314,55 @@ class CollisionModel:
         normal = np.array(result.normal)
         return WitnessPoints(float(result.min_distance), point_a, point_b, normal)
 
+    def distance_gradients(self, q: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[WitnessPoints]]:
+        """Signed distances, their gradients in q, and witness points of the given pairs at q.
+
+        With witness points :math:`p_a, p_b` and unit normal :math:`n` (from a to b, :math:`p_b - p_a = d\,n`), each
+        point moving with its geometry's parent joint,
+
+        .. math::
+
+            \nabla_q d = n^\top (J_b(p_b) - J_a(p_a)), \qquad J_x(p) = J^v_x - [p - o_x]_\times J^\omega_x,
+
+        where :math:`(J^v_x, J^\omega_x)` is the parent joint's Jacobian in LOCAL_WORLD_ALIGNED and :math:`o_x` its
+        origin. Objects fixed in the world have :math:`J_x = 0`.
+
+        Returns:
+            (distances (n,), gradients (n, nq), witness points).
+        """
+        model, data = self.robot.model, self.data
+        self.place(q)
+        pin.computeJointJacobians(model, data, q)
+        jacobians: dict[int, np.ndarray] = {}
+
+        def point_jacobian(joint: int, point: np.ndarray) -> np.ndarray:
+            if joint == 0:
+                return np.zeros((3, model.nv))
+            if joint not in jacobians:
+                jacobians[joint] = pin.getJointJacobian(model, data, joint, pin.LOCAL_WORLD_ALIGNED)
+            jacobian = jacobians[joint]
+            lever = point - data.oMi[joint].translation
+            return jacobian[:3] - np.cross(lever, jacobian[3:].T).T
+
+        distances = np.empty(len(pairs))
+        gradients = np.empty((len(pairs), model.nv))
+        witnesses = []
+        for i, pair in enumerate(pairs.tolist()):
+            result = pin.computeDistance(self.geometry_model, self.geometry_data, pair)
+            witness = WitnessPoints(
+                float(result.min_distance),
+                np.array(result.getNearestPoint1()),
+                np.array(result.getNearestPoint2()),
+                np.array(result.normal),
+            )
+            a, b = self.pair_a[pair], self.pair_b[pair]
+            j_a = point_jacobian(int(self.parent_joint[a]), witness.point_a)
+            j_b = point_jacobian(int(self.parent_joint[b]), witness.point_b)
+            distances[i] = witness.distance
+            gradients[i] = witness.normal @ (j_b - j_a)
+            witnesses.append(witness)
+        return distances, gradients, witnesses
+
     @staticmethod
     def pair_motion_bounds(pair_coefficients: np.ndarray, dq_abs: np.ndarray) -> np.ndarray:
         """Bound on how much each pair's distance can shrink along straight joint segments [m].

@@ -55,6 +55,13 @@ class PositionLimit:
         """Violations over q_0..q_K; step 0 is the current state."""
         return _collect(self.excess(path), ViolationKind.JOINT_LIMIT, self.joint_names, first_step=0)
 
+    def qp_rows(
+        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:math:`q_{min} \\le q_k \\le q_{max}` as rows (A, l, u) on x."""
+        nq = len(self.lower)
+        return np.eye(n_steps * nq), np.tile(self.lower, n_steps), np.tile(self.upper, n_steps)
+
 
 @dataclass
 class VelocityLimit:
@@ -77,6 +84,16 @@ class VelocityLimit:
     def violations(self, path: np.ndarray) -> list[Violation]:
         excess = np.abs(self.velocities(path)) - self.velocity_limit
         return _collect(excess, ViolationKind.VELOCITY_LIMIT, self.joint_names, first_step=1)
+
+    def qp_rows(
+        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:math:`|q_k - q_{k-1}| \\le \\dot q_{max} dt` for k = 1..K, as rows (A, l, u) on x."""
+        nq = len(q0)
+        bound = np.tile(self.velocity_limit * self.dt, n_steps)
+        shift = np.zeros(n_steps * nq)
+        shift[:nq] = q0
+        return _difference_rows(n_steps, nq), shift - bound, shift + bound
 
 
 @dataclass
@@ -105,3 +122,116 @@ class AccelerationLimit:
         accelerations, first = self.accelerations(path, dq0)
         excess = np.abs(accelerations) - self.acceleration_limit
         return _collect(excess, ViolationKind.ACCELERATION_LIMIT, self.joint_names, first_step=first)
+
+    def qp_rows(
+        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:math:`|q_k - 2 q_{k-1} + q_{k-2}| \\le \\ddot q_{max} dt^2`, with :math:`q_{-1} = q_0 - \\dot q_0 dt`.
+
+        Rows for k = 1..K when dq0 is known, k = 2..K otherwise (as in :meth:`violations`).
+        """
+        nq = len(q0)
+        bound = self.acceleration_limit * self.dt**2
+        eye = np.eye(nq)
+        rows, lower, upper = [], [], []
+        for k in range(1, n_steps + 1):  # the second difference ending at q_k
+            if k == 1 and dq0 is None:
+                continue
+            row = np.zeros((nq, n_steps * nq))
+            constant = np.zeros(nq)
+            for offset, weight in ((0, 1.0), (1, -2.0), (2, 1.0)):
+                index = k - offset
+                if index >= 1:
+                    row[:, (index - 1) * nq : index * nq] += weight * eye
+                elif index == 0:
+                    constant += weight * q0
+                else:  # q_{-1}: one period before, from the current velocity
+                    constant += weight * (q0 - dq0 * self.dt)  # type: ignore[operator]
+            rows.append(row)
+            lower.append(-bound - constant)
+            upper.append(bound - constant)
+        if not rows:
+            return np.zeros((0, n_steps * nq)), np.zeros(0), np.zeros(0)
+        return np.vstack(rows), np.concatenate(lower), np.concatenate(upper)
+
+
+# ------------------------------------------------------------------------------------------------ QP rows
+# The repair QP's variable is x = [q_1; ...; q_K] (K nq entries, q_0 fixed). Each limit gives rows A x in [l, u].
+
+
+def _blocks(n_steps: int, nq: int) -> np.ndarray:
+    return np.zeros((n_steps * nq, n_steps * nq))
+
+
+def _difference_rows(n_steps: int, nq: int) -> np.ndarray:
+    """Rows of q_k - q_{k-1} for k = 1..K (the q_0 term goes to the bounds)."""
+    rows = _blocks(n_steps, nq)
+    eye = np.eye(nq)
+    for k in range(n_steps):
+        rows[k * nq : (k + 1) * nq, k * nq : (k + 1) * nq] = eye
+        if k > 0:
+            rows[k * nq : (k + 1) * nq, (k - 1) * nq : k * nq] = -eye
+    return rows
+
+
+@dataclass
+class BrakingLimit:
+    """From the last waypoint the robot can still stop inside its position limits, within its acceleration limits.
+
+    Braking from :math:`v_K = (q_K - q_{K-1})/dt` with the velocity ramped down to zero over
+    :math:`n = \\lceil \\dot q_{max} / (\\ddot q_{max} dt) \\rceil` periods keeps every deceleration below
+    :math:`\\ddot q_{max}` (since :math:`|v_K| \\le \\dot q_{max}`) and travels :math:`v_K dt (n - 1) / 2`, so the
+    stop is feasible when
+
+    .. math::
+
+        q_{min} \\le q_K + \\frac{n - 1}{2} (q_K - q_{K-1}) \\le q_{max},
+
+    which is linear in the waypoints. (The stop is assumed to follow the last segment's direction; its collisions
+    are not checked.)
+
+    Attributes:
+        lower: Lower position bounds [rad] or [m].
+        upper: Upper position bounds [rad] or [m].
+        velocity_limit: [rad/s] or [m/s].
+        acceleration_limit: [rad/s^2] or [m/s^2].
+        dt: Control period [s].
+        joint_names: Names for the reports.
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity_limit: np.ndarray
+    acceleration_limit: np.ndarray
+    dt: float
+    joint_names: list[str]
+
+    @property
+    def coefficient(self) -> np.ndarray:
+        """:math:`(n - 1) / 2` per joint."""
+        periods = np.ceil(self.velocity_limit / (self.acceleration_limit * self.dt))
+        return np.where(np.isfinite(periods), (np.maximum(periods, 1.0) - 1.0) / 2.0, 0.0)
+
+    def stop_positions(self, path: np.ndarray) -> np.ndarray:
+        """Where each joint comes to rest after the path, shape (nq,)."""
+        return path[-1] + self.coefficient * (path[-1] - path[-2])
+
+    def violations(self, path: np.ndarray) -> list[Violation]:
+        stop = self.stop_positions(path)
+        excess = np.maximum(self.lower - stop, stop - self.upper)[None]
+        return _collect(excess, ViolationKind.JOINT_LIMIT, self.joint_names, first_step=path.shape[0] - 1)
+
+    def qp_rows(
+        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The stop condition above as rows (A, l, u) on x."""
+        nq = len(q0)
+        c = self.coefficient
+        row = np.zeros((nq, n_steps * nq))
+        row[:, (n_steps - 1) * nq :] = np.diag(1.0 + c)
+        constant = np.zeros(nq)
+        if n_steps >= 2:
+            row[:, (n_steps - 2) * nq : (n_steps - 1) * nq] = -np.diag(c)
+        else:
+            constant = -c * q0
+        return row, self.lower - constant, self.upper - constant

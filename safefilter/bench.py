@@ -150,3 +150,113 @@ def bench_kinematic(n_chunks: int = 1000, n_reference: int = 200, seed: int = 0,
         r_times, _ = latency(r_checker, r_cases)
         lines.append(f"- {robot_name:6s}: {_ms(r_times)}   pairs {r_checker.collision.n_pairs}")
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------ repair
+OBSTACLE = "near_miss_obstacle"
+_PARKED = ((0.0, 0.0, -10.0), (0.0, 0.0, 0.0, 1.0))
+
+
+@dataclass
+class NearMiss:
+    """A near-miss chunk: its kind, start state, chunk, and the obstacle pose it needs (or None)."""
+
+    kind: str
+    state: sf.State
+    chunk: np.ndarray
+    obstacle_pose: np.ndarray | None
+
+
+def near_miss_scene(n_boxes: int = 10, seed: int = 0) -> sf.Scene:
+    """The repair bench's scene: a table, boxes, and one 5 cm obstacle that the collision near-misses move."""
+    scene = sf.Scene.table_with_boxes(n_boxes, seed=seed)
+    scene.add_box(OBSTACLE, (0.05, 0.05, 0.05), _PARKED)
+    return scene
+
+
+def place_obstacle(scene: sf.Scene, pose: np.ndarray | None) -> None:
+    scene.set_pose(OBSTACLE, pose if pose is not None else _PARKED)
+
+
+def near_miss_cases(repair: object, n: int, K: int = 5, seed: int = 0) -> list[NearMiss]:
+    """Chunks that fail the check by a little, every violation within the repair's radii.
+
+    Four kinds, in turn: a joint creeping past a position limit, a chunk sped up past a velocity limit, a sharper
+    turn past an acceleration limit, and an obstacle placed so that the arm comes within the margin (or touches).
+    Each candidate is kept only if the checker rejects it and the repair calls it a near-miss.
+    """
+    from safefilter.kinematic.repair import Repair
+
+    assert isinstance(repair, Repair)
+    checker, robot = repair.checker, repair.robot
+    rng = np.random.default_rng(seed)
+    bases = policy_like_cases(checker, 4 * n, K=K, seed=seed, speed_fraction=0.3)
+    bases = [b for b in bases if checker.check(b.chunk, b.state).passed]
+    arm = robot.arm_indices
+    kinds = ("joint", "velocity", "acceleration", "collision")
+    cases: list[NearMiss] = []
+    attempts = 0
+    while len(cases) < n and attempts < 40 * n:
+        base = bases[attempts % len(bases)]
+        kind = kinds[attempts % 4]
+        attempts += 1
+        q0, chunk, pose = base.state.q, base.chunk.copy(), None
+        if kind == "joint":
+            i = int(rng.choice(arm))
+            overshoot = rng.uniform(0.2, 0.9) * repair.joint_radius
+            ramp = np.linspace(0.0, 1.0, K + 1)[1:]
+            upper = rng.random() < 0.5
+            limit = robot.upper[i] if upper else robot.lower[i]
+            start = limit - (0.5 * repair.joint_radius if upper else -0.5 * repair.joint_radius)
+            q0 = q0.copy()
+            q0[i] = start
+            chunk[:, i] = start + ramp * (limit + (overshoot if upper else -overshoot) - start)
+        elif kind == "velocity":
+            speed = np.abs(np.diff(np.vstack([q0, chunk]), axis=0)).max(axis=0) / checker.action_space.dt
+            ratio = (speed / robot.velocity_limit)[arm].max()
+            factor = (1.0 + rng.uniform(0.03, 0.8) * repair.velocity_fraction) / max(ratio, 1e-6)
+            chunk = q0 + factor * (chunk - q0)
+        elif kind == "acceleration":
+            i = int(rng.choice(arm))
+            bump = np.zeros(K)
+            bump[K // 2] = 1.0
+            excess = (1.0 + rng.uniform(0.05, 0.8) * repair.acceleration_fraction) * robot.acceleration_limit[i]
+            chunk[:, i] += 0.5 * bump * excess * checker.action_space.dt**2
+        else:
+            pose = _obstacle_pose_near(checker, rng, q0, chunk, repair.distance_radius)
+            if pose is None:
+                continue
+        place_obstacle(checker.scene, pose)
+        state = sf.State(q0, dq=base.state.dq)
+        verdict = checker.check(chunk, state)
+        if not verdict.passed and not repair.beyond_radii(verdict):
+            cases.append(NearMiss(kind, state, chunk, pose))
+    place_obstacle(checker.scene, None)
+    return cases
+
+
+def _obstacle_pose_near(
+    checker: sf.KinematicChecker, rng: np.random.Generator, q0: np.ndarray, chunk: np.ndarray, radius: float
+) -> np.ndarray | None:
+    """A pose for the obstacle that leaves the chunk's closest approach a little inside the margin."""
+    robot = checker.robot
+    k = int(rng.integers(len(chunk)))
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    anchor = robot.frame_pose(chunk[k], rng.choice(["panda_hand", "panda_link6", "panda_link5"]))[:3, 3]
+    if robot.name != "panda":
+        anchor = robot.frame_pose(chunk[k])[:3, 3]
+    target = checker.margin - rng.uniform(0.1, 0.9) * radius
+    offset = 0.2
+    pose = np.eye(4)
+    collision = checker.collision
+    for _ in range(6):
+        pose[:3, 3] = anchor + offset * direction
+        place_obstacle(checker.scene, pose)
+        collision = checker.collision
+        pairs = np.array([i for i, (_, b) in enumerate(collision.pair_names) if b == OBSTACLE])
+        closest = min(collision.distances(q, pairs).min() for q in np.vstack([q0, chunk]))
+        offset += target - closest
+        if abs(target - closest) < 2e-4:
+            return pose.copy()
+    return None
