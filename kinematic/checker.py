@@ -27,10 +27,14 @@ from safefilter.kinematic.sweep import SweepStats, sweep_segment
 class _StartState:
     """Distances at the current state, shared by every candidate chunk checked from it."""
 
-    def __init__(self, key: tuple[bytes, int, int], lower_bounds: np.ndarray) -> None:
+    def __init__(
+        self, key: tuple[bytes, int, int], lower_bounds: np.ndarray, centers: np.ndarray, origins: np.ndarray
+    ) -> None:
         self.key = key
         self.distance = lower_bounds.copy()
         self.exact = np.zeros(len(lower_bounds), dtype=bool)
+        self.centers = centers.copy()
+        self.origins = origins.copy()
 
 
 class KinematicChecker:
@@ -201,13 +205,15 @@ class KinematicChecker:
         exact = np.zeros((n_steps + 1, collision.n_pairs), dtype=bool)
         if self._start is not None and self._start.key == key:
             start = self._start
-            distance = np.vstack([start.distance, collision.sphere_lower_bounds(path[1:])])
+            bounds, centers, origins = collision.broadphase(path[1:])
+            distance = np.vstack([start.distance, bounds])
+            centers = np.concatenate([start.centers, centers], axis=1)
+            origins = np.concatenate([start.origins, origins], axis=0)
             exact[0] = start.exact
         else:
-            distance = collision.sphere_lower_bounds(path)
-            start = self._start = _StartState(key, distance[0])
-        coefficients = collision.pair_coefficients_for_path(path)
-        motion = collision.pair_motion_bounds(coefficients, np.abs(np.diff(path, axis=0)))  # (K, P)
+            distance, centers, origins = collision.broadphase(path)
+            start = self._start = _StartState(key, distance[0], centers[:, :1], origins[:1])
+        motion = collision.segment_motion_bounds(path, centers, origins)  # (K, P)
 
         # Exact distances only where the sphere bounds cannot decide: the waypoint itself, or a segment into or
         # out of it.

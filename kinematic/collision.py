@@ -157,6 +157,7 @@ class CollisionModel:
         base = np.zeros((n_geometries, nq))
         travel_index = np.zeros((len(self._prismatic), n_geometries, nq))
         chain = np.zeros((n_geometries, nq), dtype=bool)
+        below_index = np.zeros((n_geometries, nq, nq), dtype=bool)
         offset = np.array([np.linalg.norm(model.jointPlacements[j].translation) for j in range(model.njoints)])
         for g in range(n_geometries):
             joint = int(self.parent_joint[g])
@@ -173,16 +174,21 @@ class CollisionModel:
                         kq = model.joints[k].idx_q
                         if prismatic[kq]:
                             travel_index[list(self._prismatic).index(kq), g, iq] = 1.0
+                for k in below:
+                    below_index[g, iq, model.joints[k].idx_q] = True
                 below.append(joint)
                 joint = int(model.parents[joint])
         self._motion_base = base
+        self._below = below_index.astype(np.float64)
+        self._revolute_q = ~prismatic
+        self._joint_of_q = np.array([j for j in range(1, model.njoints)], dtype=int)
         self._travel_index = travel_index
         limits = np.maximum(np.abs(self.robot.position_lower), np.abs(self.robot.position_upper))
         self._limit_travel = limits[self._prismatic]
         # Joints above both geometries of a pair move them together and leave their distance unchanged, so a
         # pair's bound only sums the joints on one chain and not on the other.
-        self._pair_mask_a = chain[self.pair_a] & ~chain[self.pair_b]
-        self._pair_mask_b = chain[self.pair_b] & ~chain[self.pair_a]
+        self._pair_mask_a = (chain[self.pair_a] & ~chain[self.pair_b]).astype(np.float64)
+        self._pair_mask_b = (chain[self.pair_b] & ~chain[self.pair_a]).astype(np.float64)
         self.motion_coefficients = self.motion_coefficients_for(self._limit_travel)
         self.pair_coefficients = self.pair_coefficients_for(self.motion_coefficients)
 
@@ -196,14 +202,18 @@ class CollisionModel:
         """Per-pair bound coefficients (P, nq): a pair's distance shrinks by at most ``coefficients @ |dq|``."""
         return coefficients[self.pair_a] * self._pair_mask_a + coefficients[self.pair_b] * self._pair_mask_b
 
-    def pair_coefficients_for_path(self, path: np.ndarray) -> np.ndarray:
-        """Per-pair bound coefficients valid along ``path`` (its prismatic joints may leave their limits)."""
+    def coefficients_for_path(self, path: np.ndarray) -> np.ndarray:
+        """Per-geometry coefficients (G, nq) valid along ``path`` (its prismatic joints may leave their limits)."""
         if len(self._prismatic) == 0:
-            return self.pair_coefficients
+            return self.motion_coefficients
         travel = np.abs(path[:, self._prismatic]).max(axis=0)
         if np.all(travel <= self._limit_travel):
-            return self.pair_coefficients
-        return self.pair_coefficients_for(self.motion_coefficients_for(np.maximum(travel, self._limit_travel)))
+            return self.motion_coefficients
+        return self.motion_coefficients_for(np.maximum(travel, self._limit_travel))
+
+    def pair_coefficients_for_path(self, path: np.ndarray) -> np.ndarray:
+        """Per-pair coefficients (P, nq) valid along ``path``."""
+        return self.pair_coefficients_for(self.coefficients_for_path(path))
 
     # ------------------------------------------------------------------------------------------ evaluation
     @property
@@ -259,21 +269,12 @@ class CollisionModel:
                 placements[j] = oMi[j].homogeneous
         return self._placements[:n]
 
-    def sphere_lower_bounds(self, configurations: np.ndarray) -> np.ndarray:
-        """Lower bounds on every pair's signed distance [m], from bounding spheres and object boxes.
+    def broadphase(self, configurations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pair lower bounds (S, P) [m], bounding-sphere centres (3, S, G) and joint origins (S, J, 3).
 
-        A bound at or above a pair's margin proves the pair clear by that much. A bound below it proves nothing for
-        a penetrating pair (the sphere-to-box bound may then exceed the signed distance) and must be resolved with
-        :meth:`distances`, as the checker does.
-
-        Args:
-            configurations: One configuration (nq,) or a batch (S, nq).
-
-        Returns:
-            Shape (P,) or (S, P).
+        See :meth:`sphere_lower_bounds` for what the bounds prove.
         """
-        batch = np.atleast_2d(configurations)
-        placements = self.joint_placements(batch)
+        placements = self.joint_placements(configurations)
         parent = self.parent_joint
         # Coordinates lead (3, S, G) so that every later operation runs on contiguous (S, P) planes.
         centers = np.einsum("sgij,gj->isg", placements[:, parent, :3, :], self._sphere_center_h)
@@ -289,6 +290,22 @@ class CollisionModel:
             # the exact distance, since every caller treats bounds below the margin that way.
             box_bound = np.sqrt(np.einsum("isp,isp->sp", outside, outside)) - radius
             bounds[:, self._box_pairs] = np.maximum(bounds[:, self._box_pairs], box_bound)
+        return bounds, centers, placements[:, :, :3, 3].copy()
+
+    def sphere_lower_bounds(self, configurations: np.ndarray) -> np.ndarray:
+        """Lower bounds on every pair's signed distance [m], from bounding spheres and object boxes.
+
+        A bound at or above a pair's margin proves the pair clear by that much. A bound below it proves nothing for
+        a penetrating pair (the sphere-to-box bound may then exceed the signed distance) and must be resolved with
+        :meth:`distances`, as the checker does.
+
+        Args:
+            configurations: One configuration (nq,) or a batch (S, nq).
+
+        Returns:
+            Shape (P,) or (S, P).
+        """
+        bounds = self.broadphase(np.atleast_2d(configurations))[0]
         return bounds[0] if configurations.ndim == 1 else bounds
 
     def place(self, q: np.ndarray) -> None:
@@ -314,17 +331,19 @@ class CollisionModel:
         normal = np.array(result.normal)
         return WitnessPoints(float(result.min_distance), point_a, point_b, normal)
 
-    def distance_gradients(self, q: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[WitnessPoints]]:
+    def distance_gradients(
+        self, q: np.ndarray, pairs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, list[WitnessPoints]]:
         """Signed distances, their gradients in q, and witness points of the given pairs at q.
 
-        With witness points :math:`p_a, p_b` and unit normal :math:`n` (from a to b, :math:`p_b - p_a = d\,n`), each
+        With witness points :math:`p_a, p_b` and unit normal :math:`n` (from a to b, :math:`p_b - p_a = d\\,n`), each
         point moving with its geometry's parent joint,
 
         .. math::
 
-            \nabla_q d = n^\top (J_b(p_b) - J_a(p_a)), \qquad J_x(p) = J^v_x - [p - o_x]_\times J^\omega_x,
+            \nabla_q d = n^\top (J_b(p_b) - J_a(p_a)), \\qquad J_x(p) = J^v_x - [p - o_x]_\times J^\\omega_x,
 
-        where :math:`(J^v_x, J^\omega_x)` is the parent joint's Jacobian in LOCAL_WORLD_ALIGNED and :math:`o_x` its
+        where :math:`(J^v_x, J^\\omega_x)` is the parent joint's Jacobian in LOCAL_WORLD_ALIGNED and :math:`o_x` its
         origin. Objects fixed in the world have :math:`J_x = 0`.
 
         Returns:
@@ -362,6 +381,36 @@ class CollisionModel:
             gradients[i] = witness.normal @ (j_b - j_a)
             witnesses.append(witness)
         return distances, gradients, witnesses
+
+    def segment_motion_bounds(self, path: np.ndarray, centers: np.ndarray, origins: np.ndarray) -> np.ndarray:
+        """Per-pair motion bounds M (K, P) [m] of each segment, tightened by the configuration at its start.
+
+        A revolute joint j's coefficient r_{j,g} bounds |p - o_j| over the segment. Besides the chain bound of
+        :meth:`motion_coefficients_for`, it is bounded by the distance at the segment's start plus how far p can
+        move relative to o_j, which only the joints below j can do:
+
+        .. math::
+
+            |p(s) - o_j(s)| \\le |c_g(0) - o_j(0)| + \\rho_g + \\sum_{i \\text{ below } j} r_{i,g} |\\Delta q_i|.
+
+        Args:
+            path: q_0..q_K, shape (K+1, nq).
+            centers: Bounding-sphere centres at q_0..q_K, shape (3, K+1, G) (from :meth:`broadphase`).
+            origins: Joint origins at q_0..q_K, shape (K+1, J, 3).
+        """
+        n_steps = path.shape[0] - 1
+        dq = np.abs(np.diff(path, axis=0))  # (K, nq)
+        coefficients = self.coefficients_for_path(path)  # (G, nq)
+        start_centers = centers[:, :n_steps].transpose(1, 2, 0)  # (K, G, 3)
+        joint_origins = origins[:n_steps][:, self._joint_of_q]  # (K, nq, 3)
+        gap = start_centers[:, :, None, :] - joint_origins[:, None, :, :]
+        reach = np.sqrt(np.einsum("kgjx,kgjx->kgj", gap, gap)) + self.sphere_radius[None, :, None]
+        inner = np.einsum("gji,gi,ki->kgj", self._below, coefficients, dq)
+        tight = np.where(self._revolute_q, np.minimum(coefficients, reach + inner), coefficients)
+        tight *= coefficients > 0  # joints off the geometry's chain stay at zero
+        motion_a = np.einsum("kpj,pj,kj->kp", tight[:, self.pair_a], self._pair_mask_a, dq)
+        motion_b = np.einsum("kpj,pj,kj->kp", tight[:, self.pair_b], self._pair_mask_b, dq)
+        return motion_a + motion_b
 
     @staticmethod
     def pair_motion_bounds(pair_coefficients: np.ndarray, dq_abs: np.ndarray) -> np.ndarray:

@@ -256,11 +256,12 @@ class Repair:
             # A link pair names up to several geometry pairs (the Panda's fingers carry four boxes): all of them
             # get a row at the sweep's hit.
             pair_names = checker.collision.pair_names
+            path = np.vstack([q0, verdict.waypoints])
             for v in verdict.reasons:
-                s_hit = _fraction(v.detail)
-                if not v.segment or v.pair is None or s_hit <= 0.0:
+                if not v.segment or v.pair is None or _fraction(v.detail) <= 0.0:
                     continue
                 for pair in (i for i, name in enumerate(pair_names) if name == v.pair):
+                    s_hit = self._closest_fraction(path, v.step, pair)
                     if (v.step, s_hit, pair) not in segment_rows:
                         segment_rows.append((v.step, s_hit, pair))
             if self.beyond_radii(verdict):
@@ -427,6 +428,14 @@ class Repair:
             local(joint_b, witness.point_b),
             witness.normal.copy(),  # type: ignore[attr-defined]
         )
+
+    def _closest_fraction(self, path: np.ndarray, step: int, pair: int, samples: int = 9) -> float:
+        """Where along segment ``step`` the pair comes closest (sampled): the sweep reports the first hit, not it."""
+        collision = self.checker.collision
+        fractions = np.linspace(0.0, 1.0, samples + 2)[1:-1]
+        q_a, q_b = path[step - 1], path[step]
+        distances = [collision.distances(q_a + s * (q_b - q_a), np.array([pair]))[0] for s in fractions]
+        return float(np.round(fractions[int(np.argmin(distances))], 6))
 
     def _candidate_chunk(self, x: np.ndarray, state: State, original_chunk: np.ndarray) -> np.ndarray:
         """The repaired waypoints expressed in the checker's action space."""

@@ -212,10 +212,14 @@ def near_miss_cases(repair: object, n: int, K: int = 5, seed: int = 0) -> list[N
             q0[i] = start
             chunk[:, i] = start + ramp * (limit + (overshoot if upper else -overshoot) - start)
         elif kind == "velocity":
-            speed = np.abs(np.diff(np.vstack([q0, chunk]), axis=0)).max(axis=0) / checker.action_space.dt
-            ratio = (speed / robot.velocity_limit)[arm].max()
-            factor = (1.0 + rng.uniform(0.03, 0.8) * repair.velocity_fraction) / max(ratio, 1e-6)
-            chunk = q0 + factor * (chunk - q0)
+            # Cruise at constant velocity (so no acceleration), one joint a little faster than its limit.
+            i = int(rng.choice(arm))
+            velocity = np.zeros(robot.nq)
+            velocity[arm] = rng.uniform(-0.2, 0.2, len(arm)) * robot.velocity_limit[arm]
+            velocity[i] = rng.choice([-1.0, 1.0]) * (1.0 + rng.uniform(0.05, 0.8) * repair.velocity_fraction)
+            velocity[i] *= robot.velocity_limit[i]
+            chunk = q0 + checker.action_space.dt * np.arange(1, K + 1)[:, None] * velocity
+            base = Case(sf.State(q0, dq=velocity), chunk)
         elif kind == "acceleration":
             i = int(rng.choice(arm))
             bump = np.zeros(K)

@@ -101,3 +101,34 @@ def test_attached_object_moves_with_the_hand(panda: sf.Robot) -> None:
     pin.forwardKinematics(panda.model, model.data, panda.home)
     model.place(panda.home)
     np.testing.assert_allclose(model.geometry_data.oMg[gid].translation, panda.frame_pose(panda.home)[:3, 3], atol=1e-9)
+
+
+def test_tight_segment_bound_dominates_point_travel(panda: sf.Robot, rng: np.random.Generator) -> None:
+    """The start-tightened bound still dominates the travel of every sampled point (robot geometry vs the world)."""
+    scene = sf.Scene().add_sphere("far", 0.01, ((5.0, 5.0, 5.0), (0, 0, 0, 1)))
+    model = _model(panda, scene)
+    objects = model.geometry_model.geometryObjects
+    data = panda.model.createData()
+    pair_of = {int(a): p for p, (a, b) in enumerate(zip(model.pair_a, model.pair_b)) if b == model.scene_ids["far"]}
+    tighter = 0
+    for _ in range(30):
+        q_a = rng.uniform(panda.lower, panda.upper)
+        q_b = np.clip(q_a + rng.normal(0, 0.3, panda.nq), panda.lower, panda.upper)
+        path = np.vstack([q_a, q_b])
+        _, centers, origins = model.broadphase(path)
+        motion = model.segment_motion_bounds(path, centers, origins)[0]
+        static = model.pair_motion_bounds(model.pair_coefficients, np.abs(q_b - q_a))
+        tighter += int(np.sum(motion < static - 1e-9))
+        assert np.all(motion <= static + 1e-12)
+        for g, pair in pair_of.items():
+            box = objects[g].geometry.aabb_local
+            lo, hi = np.array(box.min_), np.array(box.max_)
+            local = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            points = []
+            for s in np.linspace(0, 1, 21):
+                pin.forwardKinematics(panda.model, data, q_a + s * (q_b - q_a))
+                placement = data.oMi[objects[g].parentJoint] * objects[g].placement
+                points.append(local @ placement.rotation.T + placement.translation)
+            path_length = sum(np.linalg.norm(points[i + 1] - points[i], axis=1) for i in range(20))
+            assert path_length.max() <= motion[pair] + 1e-9
+    assert tighter > 0
