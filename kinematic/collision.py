@@ -140,6 +140,7 @@ class CollisionModel:
         self._placements = np.tile(np.eye(4), (1, model.njoints, 1, 1))
         self._build_motion_bounds()
         self._pose_version = -1
+        self._object_versions: dict[int, int] = {}
         self.sync_poses()
 
     # ----------------------------------------------------------------------------------------- motion bounds
@@ -228,6 +229,9 @@ class CollisionModel:
         moved_attached = False
         for obj in self.scene:
             gid = self.scene_ids[obj.name]
+            if self._object_versions.get(gid) == obj.version:
+                continue
+            self._object_versions[gid] = obj.version
             if obj.attached_to is None:
                 self.geometry_model.geometryObjects[gid].placement = pin.SE3(obj.pose)
                 self.sphere_center[gid] = obj.pose[:3, :3] @ obj.geometry.aabb_center + obj.pose[:3, 3]

@@ -12,6 +12,7 @@ so :math:`a_1` is only checked when the current velocity :math:`\\dot q_0` is kn
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,7 +61,7 @@ class PositionLimit:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:math:`q_{min} \\le q_k \\le q_{max}` as rows (A, l, u) on x."""
         nq = len(self.lower)
-        return np.eye(n_steps * nq), np.tile(self.lower, n_steps), np.tile(self.upper, n_steps)
+        return _identity(n_steps * nq), np.tile(self.lower, n_steps), np.tile(self.upper, n_steps)
 
 
 @dataclass
@@ -93,7 +94,7 @@ class VelocityLimit:
         bound = np.tile(self.velocity_limit * self.dt, n_steps)
         shift = np.zeros(n_steps * nq)
         shift[:nq] = q0
-        return _difference_rows(n_steps, nq), shift - bound, shift + bound
+        return _difference_rows(n_steps, nq, 1), shift - bound, shift + bound
 
 
 @dataclass
@@ -131,46 +132,41 @@ class AccelerationLimit:
         Rows for k = 1..K when dq0 is known, k = 2..K otherwise (as in :meth:`violations`).
         """
         nq = len(q0)
-        bound = self.acceleration_limit * self.dt**2
-        eye = np.eye(nq)
-        rows, lower, upper = [], [], []
-        for k in range(1, n_steps + 1):  # the second difference ending at q_k
-            if k == 1 and dq0 is None:
-                continue
-            row = np.zeros((nq, n_steps * nq))
-            constant = np.zeros(nq)
-            for offset, weight in ((0, 1.0), (1, -2.0), (2, 1.0)):
-                index = k - offset
-                if index >= 1:
-                    row[:, (index - 1) * nq : index * nq] += weight * eye
-                elif index == 0:
-                    constant += weight * q0
-                else:  # q_{-1}: one period before, from the current velocity
-                    constant += weight * (q0 - dq0 * self.dt)  # type: ignore[operator]
-            rows.append(row)
-            lower.append(-bound - constant)
-            upper.append(bound - constant)
-        if not rows:
-            return np.zeros((0, n_steps * nq)), np.zeros(0), np.zeros(0)
-        return np.vstack(rows), np.concatenate(lower), np.concatenate(upper)
+        bound = np.tile(self.acceleration_limit * self.dt**2, n_steps)
+        # Second differences ending at q_1 and q_2 involve the fixed q_0 and q_{-1} = q_0 - dq0 dt.
+        constant = np.zeros(n_steps * nq)
+        if dq0 is not None:
+            constant[:nq] = -2.0 * q0 + (q0 - dq0 * self.dt)
+        if n_steps >= 2:
+            constant[nq : 2 * nq] = q0
+        rows = _difference_rows(n_steps, nq, 2)
+        first = 0 if dq0 is not None else nq  # without dq0 the acceleration at step 1 is unknown
+        return rows[first:], (-bound - constant)[first:], (bound - constant)[first:]
 
 
 # ------------------------------------------------------------------------------------------------ QP rows
 # The repair QP's variable is x = [q_1; ...; q_K] (K nq entries, q_0 fixed). Each limit gives rows A x in [l, u].
 
 
-def _blocks(n_steps: int, nq: int) -> np.ndarray:
-    return np.zeros((n_steps * nq, n_steps * nq))
+@functools.lru_cache(maxsize=64)
+def _identity(n: int) -> np.ndarray:
+    eye = np.eye(n)
+    eye.flags.writeable = False
+    return eye
 
 
-def _difference_rows(n_steps: int, nq: int) -> np.ndarray:
-    """Rows of q_k - q_{k-1} for k = 1..K (the q_0 term goes to the bounds)."""
-    rows = _blocks(n_steps, nq)
+@functools.lru_cache(maxsize=64)
+def _difference_rows(n_steps: int, nq: int, order: int) -> np.ndarray:
+    """Rows of the first (order 1) or second (order 2) differences ending at q_1..q_K, with q_0 (and q_{-1}) left
+    out: their terms go to the bounds. Cached and read-only: the repair calls these on every chunk."""
+    weights = (1.0, -1.0) if order == 1 else (1.0, -2.0, 1.0)
+    rows = np.zeros((n_steps * nq, n_steps * nq))
     eye = np.eye(nq)
     for k in range(n_steps):
-        rows[k * nq : (k + 1) * nq, k * nq : (k + 1) * nq] = eye
-        if k > 0:
-            rows[k * nq : (k + 1) * nq, (k - 1) * nq : k * nq] = -eye
+        for offset, weight in enumerate(weights):
+            if k - offset >= 0:
+                rows[k * nq : (k + 1) * nq, (k - offset) * nq : (k - offset + 1) * nq] = weight * eye
+    rows.flags.writeable = False
     return rows
 
 

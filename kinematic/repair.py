@@ -104,7 +104,7 @@ class Repair:
         weights: np.ndarray | None = None,
         smoothness: float = 1e-3,
         activation_m: float = 0.02,
-        linearization_buffer_m: float = 1e-3,
+        linearization_buffer_m: float = 4e-3,
         max_rows_per_step: int = 8,
         max_segment_rows: int = 4,
         osqp_settings: dict[str, object] | None = None,
@@ -140,8 +140,9 @@ class Repair:
         self.max_segment_rows = int(max_segment_rows)
         self.osqp_settings = {
             "verbose": False,
-            "eps_abs": 1e-7,
-            "eps_rel": 1e-7,
+            # Polishing recovers the active set's exact solution; the certificate check decides in any case.
+            "eps_abs": 1e-6,
+            "eps_rel": 1e-6,
             "polishing": True,
             "max_iter": 4000,
             "warm_starting": True,
@@ -157,6 +158,7 @@ class Repair:
             robot.joint_names,
         )
         self._workspaces: dict[tuple[int, bool], _Workspace] = {}
+        self._limit_matrices: dict[tuple[int, bool], np.ndarray] = {}
 
     # ------------------------------------------------------------------------------------------- near-miss
     def beyond_radii(self, verdict: Verdict) -> list[Violation]:
@@ -184,8 +186,14 @@ class Repair:
         return far
 
     # ---------------------------------------------------------------------------------------------- repair
-    def repair(self, chunk: object, state: State) -> Verdict:
+    def repair(self, chunk: object, state: State, verdict: Verdict | None = None) -> Verdict:
         """Repair ``chunk`` from ``state``.
+
+        Args:
+            chunk: The chunk, in the checker's action space.
+            state: The current state.
+            verdict: The checker's verdict on this very chunk and state, when the caller has it (the layered
+                filter does); it is recomputed otherwise.
 
         Returns:
             ``status="pass"`` with the chunk unchanged when it is already admissible; ``status="repaired"`` with
@@ -194,7 +202,9 @@ class Repair:
             ``not converged``, ``failed re-check`` or ``solver error``) and whose reasons are the original ones.
         """
         t_start = time.perf_counter()
-        original = self.checker.check(chunk, state)
+        original = verdict if verdict is not None and verdict.waypoints is not None else None
+        if original is None or original.passed or original.chunk is None:
+            original = self.checker.check(chunk, state)
         if original.passed:
             return original
         far = self.beyond_radii(original)
@@ -228,7 +238,7 @@ class Repair:
         n_steps, nq = target.shape
         workspace = self._workspace(n_steps, dq0 is not None)
         fixed = robot.gripper_indices if isinstance(checker.action_space, EEDelta) else np.zeros(0, dtype=int)
-        linear_a, linear_l, linear_u = self._linear_rows(q0, dq0, n_steps, target, fixed)
+        linear_a, linear_l, linear_u = self.linear_rows(q0, dq0, n_steps, target, fixed)
         segment_rows: list[tuple[int, float, int]] = []  # (segment end k, s, pair), kept across iterations
         x = np.clip(target, robot.lower, robot.upper)
         report = RepairReport()
@@ -328,9 +338,25 @@ class Repair:
         smooth = (second**2).sum() + (first**2).sum()
         return float((self.weights * correction**2).sum() + self.smoothness * smooth)
 
-    def _linear_rows(
-        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int, target: np.ndarray, fixed: np.ndarray
+    def hessian(self, n_steps: int) -> np.ndarray:
+        """P of the QP objective :math:`\\tfrac12 c^\\top P c` in the correction c = x - x̂: P = 2 (W + λ_s DᵀD).
+
+        D takes the second differences of the correction, with q_0 (and q_{-1}) fixed at zero correction.
+        """
+        nq = self.robot.nq
+        n = n_steps * nq
+        difference = np.zeros((n, n))
+        for k in range(n_steps):
+            for offset, weight in ((0, 1.0), (1, -2.0), (2, 1.0)):
+                index = k - offset
+                if index >= 0:
+                    difference[k * nq : (k + 1) * nq, index * nq : (index + 1) * nq] = weight * np.eye(nq)
+        return 2.0 * (np.diag(np.tile(self.weights, n_steps)) + self.smoothness * difference.T @ difference)
+
+    def _limit_rows(
+        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The limit classes' rows, bounds tightened by the slack. A depends on the shape only, so it is cached."""
         checker = self.checker
         blocks = [
             checker.position_limit.qp_rows(q0, dq0, n_steps),
@@ -338,16 +364,30 @@ class Repair:
             checker.acceleration_limit.qp_rows(q0, dq0, n_steps),
             self.braking.qp_rows(q0, dq0, n_steps),
         ]
-        a_matrix = np.vstack([b[0] for b in blocks])
+        key = (n_steps, dq0 is not None)
+        if key not in self._limit_matrices:
+            self._limit_matrices[key] = np.vstack([b[0] for b in blocks])
         lower = np.concatenate([b[1] for b in blocks]) + _BOUND_SLACK
         upper = np.concatenate([b[2] for b in blocks]) - _BOUND_SLACK
+        return self._limit_matrices[key].copy(), lower, upper
+
+    def linear_rows(
+        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int, target: np.ndarray, fixed: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        a_matrix, lower, upper = self._limit_rows(q0, dq0, n_steps)
         lower, upper = np.minimum(lower, upper), np.maximum(lower, upper)
         if len(fixed):
-            # EEDelta drives the fingers from the gripper command, not from the joints: keep them as commanded.
+            # EEDelta drives the fingers from the gripper command, not from the joints: keep them as commanded, and
+            # let their own rows admit that command (the action space already keeps it within the finger limits).
             nq = len(q0)
+            columns = np.zeros(n_steps * nq, dtype=bool)
             for k in range(n_steps):
-                for i in fixed:
-                    lower[k * nq + i] = upper[k * nq + i] = target[k, i]
+                columns[k * nq + fixed] = True
+                lower[k * nq + fixed] = upper[k * nq + fixed] = target[k, fixed]
+            only_fixed = ~np.any(a_matrix[:, ~columns] != 0, axis=1) & np.any(a_matrix[:, columns] != 0, axis=1)
+            value = a_matrix[only_fixed] @ target.ravel()
+            lower[only_fixed] = np.minimum(lower[only_fixed], value)
+            upper[only_fixed] = np.maximum(upper[only_fixed], value)
         return a_matrix, lower, upper
 
     def _distance_rows(
@@ -510,18 +550,10 @@ class _Workspace:
     def __init__(self, repair: Repair, n_steps: int, has_dq0: bool) -> None:
         nq = repair.robot.nq
         n = n_steps * nq
-        weights = np.tile(repair.weights, n_steps)
-        # Second differences of the correction, with q_0 (and q_{-1}) fixed at zero correction.
-        difference = np.zeros((n, n))
-        for k in range(n_steps):
-            for offset, weight in ((0, 1.0), (1, -2.0), (2, 1.0)):
-                index = k - offset
-                if index >= 0:
-                    difference[k * nq : (k + 1) * nq, index * nq : (index + 1) * nq] = weight * np.eye(nq)
-        self.hessian = 2.0 * (np.diag(weights) + repair.smoothness * difference.T @ difference)
+        self.hessian = repair.hessian(n_steps)
         probe_q0 = repair.robot.home
         probe_dq0 = np.zeros(nq) if has_dq0 else None
-        linear_a, _, _ = repair._linear_rows(probe_q0, probe_dq0, n_steps, np.zeros((n_steps, nq)), np.zeros(0, int))
+        linear_a, _, _ = repair.linear_rows(probe_q0, probe_dq0, n_steps, np.zeros((n_steps, nq)), np.zeros(0, int))
         n_distance = n_steps * (repair.max_rows_per_step + repair.max_segment_rows)
         pattern = np.vstack([linear_a != 0, np.zeros((n_distance, n), dtype=bool)])
         # Distance rows may touch the whole block of their waypoint and the one before it.

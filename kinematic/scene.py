@@ -99,6 +99,7 @@ class SceneObject:
         geometry: The coal collision geometry, built once.
         attached_to: Robot link that carries the object (a grasped object), or None for a static object.
         touch_links: Robot links allowed to touch the object while it is attached.
+        version: Increases on every pose change of this object.
     """
 
     name: str
@@ -108,6 +109,7 @@ class SceneObject:
     geometry: coal.CollisionGeometry
     attached_to: str | None = None
     touch_links: tuple[str, ...] = ()
+    version: int = 0
 
 
 @dataclass
@@ -176,7 +178,9 @@ class Scene:
 
     def set_pose(self, name: str, pose: Pose) -> None:
         """Move an object (world pose, or link-frame pose if attached). Never rebuilds a collision model."""
-        self[name].pose = as_pose(pose, f"{name}.pose")
+        obj = self[name]
+        obj.pose = as_pose(pose, f"{name}.pose")
+        obj.version += 1
         self.pose_version += 1
 
     def remove(self, name: str) -> None:

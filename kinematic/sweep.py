@@ -79,46 +79,39 @@ def sweep_segment(
         One :class:`SegmentHit` per pair that is not certified free; empty when the segment is certified.
     """
     stats = stats if stats is not None else SweepStats()
-    margin = collision.pair_margin
+    margin = collision.pair_margin[pairs]
+    found = np.zeros(len(pairs), dtype=bool)  # pairs already reported on this segment
     hits: list[SegmentHit] = []
-    # Each interval: (s_lo, s_hi, pair positions into `pairs`, d_lo, d_hi).
+    # Each interval: (s_lo, s_hi, positions into `pairs`, d_lo, d_hi).
     level = [(0.0, 1.0, np.arange(len(pairs)), d_start, d_end)]
     while level:
         next_level = []
         for s_lo, s_hi, index, d_lo, d_hi in level:
-            width = s_hi - s_lo
-            bound = motion[index] * width
-            m = margin[pairs[index]]
-            open_ = d_lo + d_hi - bound <= 2.0 * m
-            if not np.any(open_):
+            keep = ~found[index]
+            index, d_lo, d_hi = index[keep], d_lo[keep], d_hi[keep]
+            bound = motion[index] * (s_hi - s_lo)
+            open_ = d_lo + d_hi - bound <= 2.0 * margin[index]
+            if not open_.any():
                 continue
             unresolved = open_ & (bound < resolution_m)
             for i in np.nonzero(unresolved)[0]:
                 lower = 0.5 * (d_lo[i] + d_hi[i] - bound[i])
                 hits.append(SegmentHit(int(pairs[index[i]]), 0.5 * (s_lo + s_hi), float(lower), False))
+                found[index[i]] = True
             todo = open_ & ~unresolved
-            if not np.any(todo):
+            if not todo.any():
                 continue
             index, d_lo, d_hi = index[todo], d_lo[todo], d_hi[todo]
             s_mid = 0.5 * (s_lo + s_hi)
-            q_mid = q_start + s_mid * (q_end - q_start)
-            d_mid = collision.distances(q_mid, pairs[index])
+            d_mid = collision.distances(q_start + s_mid * (q_end - q_start), pairs[index])
             stats.midpoints += 1
             stats.distance_calls += len(index)
             stats.min_distance = min(stats.min_distance, float(d_mid.min()))
-            colliding = d_mid < margin[pairs[index]]
+            colliding = d_mid < margin[index]
             for i in np.nonzero(colliding)[0]:
                 hits.append(SegmentHit(int(pairs[index[i]]), s_mid, float(d_mid[i]), True))
-            keep = ~colliding
-            if np.any(keep):
-                index, d_lo, d_hi, d_mid = index[keep], d_lo[keep], d_hi[keep], d_mid[keep]
-                next_level.append((s_lo, s_mid, index, d_lo, d_mid))
-                next_level.append((s_mid, s_hi, index, d_mid, d_hi))
-        # A pair found colliding in one half is reported once: drop it from the other intervals.
-        found = np.array(sorted({h.pair for h in hits}), dtype=int)
-        level = []
-        for s_lo, s_hi, index, d_lo, d_hi in next_level:
-            keep = ~np.isin(pairs[index], found)
-            if np.any(keep):
-                level.append((s_lo, s_hi, index[keep], d_lo[keep], d_hi[keep]))
+                found[index[i]] = True
+            next_level.append((s_lo, s_mid, index, d_lo, d_mid))
+            next_level.append((s_mid, s_hi, index, d_mid, d_hi))
+        level = next_level
     return hits

@@ -219,7 +219,10 @@ def near_miss_cases(repair: object, n: int, K: int = 5, seed: int = 0) -> list[N
             velocity[i] = rng.choice([-1.0, 1.0]) * (1.0 + rng.uniform(0.05, 0.8) * repair.velocity_fraction)
             velocity[i] *= robot.velocity_limit[i]
             chunk = q0 + checker.action_space.dt * np.arange(1, K + 1)[:, None] * velocity
-            base = Case(sf.State(q0, dq=velocity), chunk)
+            # The robot already cruises just inside its limits, so the first step need not brake harder than
+            # the acceleration limits allow.
+            current = np.clip(velocity, -0.95 * robot.velocity_limit, 0.95 * robot.velocity_limit)
+            base = Case(sf.State(q0, dq=current), chunk)
         elif kind == "acceleration":
             i = int(rng.choice(arm))
             bump = np.zeros(K)
@@ -264,3 +267,87 @@ def _obstacle_pose_near(
         if abs(target - closest) < 2e-4:
             return pose.copy()
     return None
+
+
+def bench_repair(n_cases: int = 1000, n_reference: int | None = None, seed: int = 0, quick: bool = False) -> str:
+    """Repair success, deviation and latency on generated near-misses, against the IPOPT reference, in one run."""
+    from collections import Counter
+
+    from safefilter.kinematic.repair import Repair
+    from safefilter.kinematic.repair_reference import IpoptReference
+
+    if quick:
+        n_cases = 40
+    robot = sf.Robot.from_preset("panda")
+    scene = near_miss_scene(10, seed)
+    checker = sf.KinematicChecker(robot, scene, sf.JointPosition(dt=0.05), margin=0.01)
+    repair = Repair(checker)
+    reference = IpoptReference(repair)
+    cases = near_miss_cases(repair, n_cases, K=5, seed=seed)
+    n_reference = len(cases) if n_reference is None else min(n_reference, len(cases))
+    # Warm the OSQP workspaces once, outside the timing, as a long-running filter would have them.
+    for case in cases[:8]:
+        place_obstacle(scene, case.obstacle_pose)
+        repair.repair(case.chunk, case.state)
+    latency, with_check, deviation_max, deviation_rms, gaps, ipopt_solve, ipopt_total = [], [], [], [], [], [], []
+    outcome: Counter[str] = Counter()
+    by_kind: Counter[tuple[str, bool]] = Counter()
+    repaired_cases = []
+    # Pass 1: the OSQP repair on every case. Pass 2: IPOPT on the same problems. Same run, not interleaved, so
+    # that neither solver runs on caches the other has just evicted.
+    for case in tqdm(cases, desc="OSQP repair", leave=False):
+        place_obstacle(scene, case.obstacle_pose)
+        start = time.perf_counter()
+        original = checker.check(case.chunk, case.state)
+        middle = time.perf_counter()
+        verdict = repair.repair(case.chunk, case.state, verdict=original)
+        end = time.perf_counter()
+        latency.append(end - middle)
+        with_check.append(end - start)
+        repaired = verdict.status == sf.Status.REPAIRED
+        by_kind[(case.kind, repaired)] += 1
+        outcome["repaired" if repaired else str(verdict.info.get("repair_failure"))] += 1
+        if repaired:
+            deviation = np.abs(verdict.waypoints - original.waypoints)
+            deviation_max.append(deviation.max())
+            deviation_rms.append(np.sqrt((deviation**2).mean()))
+            repaired_cases.append((case, original, verdict))
+    for case, original, verdict in tqdm(repaired_cases[:n_reference], desc="IPOPT reference", leave=False):
+        place_obstacle(scene, case.obstacle_pose)
+        solution = reference.solve(case.state, original.waypoints, verdict.info["repair"].rows)
+        ipopt_solve.append(solution.solve_s)
+        ipopt_total.append(solution.total_s)
+        if solution.solved:
+            objective = repair.objective(verdict.waypoints, original.waypoints)
+            gaps.append((objective - solution.objective) / max(solution.objective, 1e-12))
+    place_obstacle(scene, None)
+    lat, full = np.array(latency), np.array(with_check)
+    solve, total = np.array(ipopt_solve), np.array(ipopt_total)
+    gap = np.array(gaps)
+    kinds = sorted({kind for kind, _ in by_kind})
+    per_kind = ", ".join(f"{k} {by_kind[(k, True)]}/{by_kind[(k, True)] + by_kind[(k, False)]}" for k in kinds)
+    lines = [
+        f"# safefilter bench repair ({time.strftime('%Y-%m-%d')}, {machine_description()})",
+        "",
+        "Panda, table + 10 boxes + one 5 cm obstacle, K=5 JointPosition at 20 Hz, margin 10 mm; radii:"
+        f" joint {repair.joint_radius} rad, velocity {repair.velocity_fraction:.0%}, acceleration"
+        f" {repair.acceleration_fraction:.0%}, clearance {repair.distance_radius * 1e3:.0f} mm.",
+        "",
+        f"- near-miss chunks: {len(cases)} ({per_kind})",
+        f"- repaired (passed the full check, sweep included): {outcome['repaired']}/{len(cases)}"
+        f" = {outcome['repaired'] / len(cases):.1%}; failures: "
+        + (", ".join(f"{k} {v}" for k, v in outcome.items() if k != "repaired") or "none"),
+        f"- deviation from the original, max |dq| per chunk: mean {np.mean(deviation_max):.4f} rad,"
+        f" p95 {np.percentile(deviation_max, 95):.4f} rad; RMS per chunk: mean {np.mean(deviation_rms):.4f} rad,"
+        f" p95 {np.percentile(deviation_rms, 95):.4f} rad",
+        f"- OSQP repair latency (given the rejecting verdict): p50 {np.median(lat) * 1e3:.3f} ms,"
+        f" p99 {np.percentile(lat, 99) * 1e3:.3f} ms",
+        f"- check + repair: p50 {np.median(full) * 1e3:.3f} ms, p99 {np.percentile(full, 99) * 1e3:.3f} ms",
+        f"- IPOPT reference ({len(solve)} cases): solve p50 {np.median(solve) * 1e3:.2f} ms,"
+        f" p99 {np.percentile(solve, 99) * 1e3:.2f} ms; build + solve p50 {np.median(total) * 1e3:.2f} ms",
+        f"- speed-up, IPOPT solve p50 / OSQP repair p50: {np.median(solve) / np.median(lat):.1f}x;"
+        f" IPOPT build + solve p50 / OSQP repair p50: {np.median(total) / np.median(lat):.1f}x",
+        f"- objective gap (OSQP - IPOPT) / IPOPT on the {len(gap)} cases both solve: median {np.median(gap):+.2%},"
+        f" p95 |gap| {np.percentile(np.abs(gap), 95):.2%}, share within 5%: {np.mean(np.abs(gap) <= 0.05):.1%}",
+    ]
+    return "\n".join(lines)

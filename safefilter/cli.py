@@ -11,8 +11,8 @@ def main(argv: list[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("demo", help="check hand-made and random chunks on a Panda at a table with boxes")
     bench = commands.add_parser("bench", help="benchmarks (speed targets are checked here)")
-    bench.add_argument("target", choices=["kinematic"])
-    bench.add_argument("--chunks", type=int, default=1000, help="chunks in the headline measurement")
+    bench.add_argument("target", choices=["kinematic", "repair"])
+    bench.add_argument("--chunks", type=int, default=1000, help="chunks (kinematic) or near-miss cases (repair)")
     bench.add_argument("--reference-chunks", type=int, default=200, help="chunks run through the PyBullet route")
     bench.add_argument("--seed", type=int, default=0)
     bench.add_argument("--quick", action="store_true", help="a small run, for smoke tests")
@@ -25,9 +25,12 @@ def main(argv: list[str] | None = None) -> int:
         run_demo()
         return 0
     if args.command == "bench":
-        from safefilter.bench import bench_kinematic
+        from safefilter.bench import bench_kinematic, bench_repair
 
-        report = bench_kinematic(args.chunks, args.reference_chunks, args.seed, quick=args.quick)
+        if args.target == "kinematic":
+            report = bench_kinematic(args.chunks, args.reference_chunks, args.seed, quick=args.quick)
+        else:
+            report = bench_repair(args.chunks, None, args.seed, quick=args.quick)
         print(report)
         if args.out:
             with open(args.out, "w") as stream:
