@@ -6,6 +6,7 @@ Layers: a kinematic precheck (Pinocchio + coal), a learned verifier, an OSQP rep
 from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind
 from safefilter.kinematic.action_space import ActionSpace, EEDelta, JointDelta, JointPosition
 from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 
@@ -16,6 +17,7 @@ __all__ = [
     "JointDelta",
     "JointPosition",
     "KinematicChecker",
+    "Repair",
     "Robot",
     "Scene",
     "State",
