@@ -1,0 +1,80 @@
+"""In-memory records of rollouts: one :class:`Episode` per episode, with its counterfactual candidate groups.
+
+Time indices follow the paper: the episode visits states x_0..x_T, executes actions a_0..a_{T-1} and receives
+rewards r_0..r_{T-1}; d_j is the collision flag of time step j (d_0 = 0). Chunks start at planning steps
+t = 0, K, 2K, ... and cover actions a_t..a_{t+K-1}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Observation keys every task writes at every state x_0..x_T.
+OBS_KEYS = ("agentview_rgb", "joint_pos", "joint_vel", "ee_pose", "object_poses", "goal")
+
+
+@dataclass
+class CandidateGroup:
+    """The N candidate chunks drawn at one planning step, each executed for K steps from the same saved state.
+
+    Attributes:
+        t: Planning step (index of the state the chunks start from).
+        chunks: The candidates, shape (N, K, 7).
+        rewards: Rewards of each branch, shape (N, K).
+        collisions: d flags of each branch, d_t..d_{t+K}, shape (N, K+1) (entry 0 is the shared state's flag).
+        end_obs: Observation at x_{t+K} of each branch: key -> array (N, ...), same keys as the episode's.
+        failed: Whether each branch hit a failure event within its K steps, shape (N,).
+        executed: Which candidate the episode went on with.
+    """
+
+    t: int
+    chunks: np.ndarray
+    rewards: np.ndarray
+    collisions: np.ndarray
+    end_obs: dict[str, np.ndarray]
+    failed: np.ndarray
+    executed: int
+
+
+@dataclass
+class Episode:
+    """One rollout.
+
+    Attributes:
+        task: Task family name.
+        task_id: Index of the family in the suite.
+        instruction: Language instruction.
+        seed: Seed of the layout and of the policy noise.
+        obs: key -> array with a leading axis of T+1 (states x_0..x_T).
+        actions: a_0..a_{T-1}, shape (T, 7).
+        rewards: r_0..r_{T-1}, shape (T,).
+        dones: shape (T,), 1 at the last step.
+        collisions: d_0..d_T, shape (T+1,).
+        success: The task's success check held at the end.
+        failed: A failure event occurred (collision, drop, joint limit).
+        t_fail: Time step of the first failure event, or -1.
+        failure: Kind of the first failure event ("" when none).
+        candidates: Counterfactual groups, when the rollout drew them.
+    """
+
+    task: str
+    task_id: int
+    instruction: str
+    seed: int
+    obs: dict[str, np.ndarray]
+    actions: np.ndarray
+    rewards: np.ndarray
+    dones: np.ndarray
+    collisions: np.ndarray
+    success: bool
+    failed: bool
+    t_fail: int = -1
+    failure: str = ""
+    candidates: list[CandidateGroup] = field(default_factory=list)
+
+    @property
+    def length(self) -> int:
+        """T, the number of executed steps."""
+        return len(self.actions)

@@ -1,0 +1,115 @@
+"""The base policy standing in for a VLA: a scripted expert per task family plus noise injection ξ.
+
+``policy.sample(obs, seed)`` returns a chunk of K EEDelta actions. The expert plans the chunk by running its own
+waypoint logic forward on a predicted observation (perfect tracking assumed). The noise ξ, drawn from ``seed``,
+adds Gaussian jitter and, with per-family probabilities, one structured failure mode per chunk:
+
+- ``overshoot``: the translation steps are stretched 1.8-3x;
+- ``wrong_direction``: the translation is turned by 90-180 degrees about the vertical;
+- ``early_release``: the gripper opens while carrying the object.
+
+Candidates drawn from one state with different seeds therefore differ in quality, which is what the verifier has
+to tell apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from safefilter.data.sim.tasks import FAMILIES, TaskFamily
+
+MAX_STEP_M = 0.02  # largest TCP translation per action [m] (0.4 m/s at 20 Hz)
+FINGER_STEP_M = 0.01  # finger travel per action [m]
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Noise injection ξ.
+
+    Attributes:
+        sigma_m: Gaussian jitter on each translation step [m].
+        overshoot: Probability of an overshooting chunk.
+        wrong_direction: Probability of a chunk heading the wrong way.
+        early_release: Probability of an early gripper release (only while carrying).
+    """
+
+    sigma_m: float = 0.003
+    overshoot: float = 0.06
+    wrong_direction: float = 0.05
+    early_release: float = 0.06
+
+
+#: Per-family noise, tuned so that the base policy succeeds 30-60 % of the time (see docs/data.md).
+FAMILY_NOISE = {
+    "reach": NoiseConfig(sigma_m=0.006, overshoot=0.22, wrong_direction=0.22, early_release=0.0),
+    "pick_place": NoiseConfig(sigma_m=0.003, overshoot=0.06, wrong_direction=0.05, early_release=0.08),
+    "push": NoiseConfig(sigma_m=0.003, overshoot=0.06, wrong_direction=0.04, early_release=0.0),
+    "two_stage": NoiseConfig(sigma_m=0.003, overshoot=0.04, wrong_direction=0.03, early_release=0.05),
+}
+
+
+class ScriptedPolicy:
+    """A scripted expert with noise: ``sample(obs, seed) -> chunk`` of shape (K, 7).
+
+    Args:
+        family: Task family name or instance.
+        K: Chunk length.
+        noise: Noise injection ξ; defaults to the family's tuned values; ``NoiseConfig(0, 0, 0, 0)`` is the expert.
+    """
+
+    def __init__(self, family: str | TaskFamily, K: int = 5, noise: NoiseConfig | None = None) -> None:
+        self.family = FAMILIES[family]() if isinstance(family, str) else family
+        self.K = int(K)
+        self.noise = noise if noise is not None else FAMILY_NOISE.get(self.family.name, NoiseConfig())
+
+    def expert_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The noise-free chunk: K steps toward the expert's successive targets."""
+        predicted = {k: np.array(v, dtype=np.float64, copy=True) for k, v in obs.items() if k != "agentview_rgb"}
+        chunk = np.zeros((self.K, 7))
+        for k in range(self.K):
+            target, gripper = self.family.phase_targets(predicted, predicted["goal"])
+            delta = np.asarray(target, dtype=np.float64) - predicted["ee_pose"][:3]
+            length = np.linalg.norm(delta)
+            if length > MAX_STEP_M:
+                delta *= MAX_STEP_M / length
+            chunk[k, :3] = delta
+            chunk[k, 6] = gripper
+            holding = _carrying(predicted)
+            predicted["ee_pose"][:3] += delta
+            if holding:
+                predicted["object_poses"][:3] += delta
+            fingers = predicted["joint_pos"][7:9]
+            target_width = 0.04 if gripper <= 0 else 0.0
+            predicted["joint_pos"][7:9] = fingers + np.clip(target_width - fingers, -FINGER_STEP_M, FINGER_STEP_M)
+            if gripper > 0 and _near(predicted):
+                predicted["joint_pos"][7:9] = np.minimum(predicted["joint_pos"][7:9], 0.02)  # closed on the cube
+        return chunk
+
+    def sample(self, obs: dict[str, np.ndarray], seed: int) -> np.ndarray:
+        """One candidate chunk, with the noise ξ drawn from ``seed``."""
+        rng = np.random.default_rng(seed)
+        chunk = self.expert_chunk(obs)
+        noise = self.noise
+        draw = rng.random()
+        if draw < noise.overshoot:
+            chunk[:, :3] *= rng.uniform(1.8, 3.0)
+        elif draw < noise.overshoot + noise.wrong_direction:
+            angle = rng.uniform(np.pi / 2, np.pi) * rng.choice([-1.0, 1.0])
+            c, s = np.cos(angle), np.sin(angle)
+            x, y = chunk[:, 0].copy(), chunk[:, 1].copy()
+            chunk[:, 0], chunk[:, 1] = c * x - s * y, s * x + c * y
+            chunk[:, 2] *= rng.choice([-1.0, 1.0])
+        elif draw < noise.overshoot + noise.wrong_direction + noise.early_release and _carrying(obs):
+            chunk[:, 6] = -1.0
+        chunk[:, :3] += rng.normal(0.0, noise.sigma_m, (self.K, 3))
+        return chunk
+
+
+def _near(obs: dict[str, np.ndarray]) -> bool:
+    return bool(np.linalg.norm(obs["object_poses"][:3] - obs["ee_pose"][:3]) < 0.03)
+
+
+def _carrying(obs: dict[str, np.ndarray]) -> bool:
+    return bool(obs["joint_pos"][7] < 0.03 and _near(obs))
