@@ -155,22 +155,19 @@ class CollisionModel:
         n_geometries, nq = len(self.parent_joint), self.robot.nq
         prismatic = self.robot.is_prismatic()
         self._prismatic = np.nonzero(prismatic)[0]
-        base = np.zeros((n_geometries, nq))
+        chain_length = np.zeros((n_geometries, nq))
         travel_index = np.zeros((len(self._prismatic), n_geometries, nq))
         chain = np.zeros((n_geometries, nq), dtype=bool)
         below_index = np.zeros((n_geometries, nq, nq), dtype=bool)
         offset = np.array([np.linalg.norm(model.jointPlacements[j].translation) for j in range(model.njoints)])
         for g in range(n_geometries):
             joint = int(self.parent_joint[g])
-            reach = float(np.linalg.norm(self.sphere_center[g]) + self.sphere_radius[g])
             below: list[int] = []
             while joint > 0:
                 iq = model.joints[joint].idx_q
                 chain[g, iq] = True
-                if prismatic[iq]:
-                    base[g, iq] = 1.0
-                else:
-                    base[g, iq] = reach + sum(offset[k] for k in below)
+                if not prismatic[iq]:
+                    chain_length[g, iq] = sum(offset[k] for k in below)
                     for k in below:
                         kq = model.joints[k].idx_q
                         if prismatic[kq]:
@@ -179,7 +176,9 @@ class CollisionModel:
                     below_index[g, iq, model.joints[k].idx_q] = True
                 below.append(joint)
                 joint = int(model.parents[joint])
-        self._motion_base = base
+        self._chain_length = chain_length
+        self._revolute_chain = chain & ~prismatic
+        self._prismatic_chain = (chain & prismatic).astype(np.float64)
         self._below = below_index.astype(np.float64)
         self._revolute_q = ~prismatic
         self._joint_of_q = np.array([j for j in range(1, model.njoints)], dtype=int)
@@ -190,6 +189,12 @@ class CollisionModel:
         # pair's bound only sums the joints on one chain and not on the other.
         self._pair_mask_a = (chain[self.pair_a] & ~chain[self.pair_b]).astype(np.float64)
         self._pair_mask_b = (chain[self.pair_b] & ~chain[self.pair_a]).astype(np.float64)
+        self._refresh_motion_base()
+
+    def _refresh_motion_base(self) -> None:
+        """The part of the coefficients that depends on each geometry's reach from its joint (cheap, vectorised)."""
+        reach = np.linalg.norm(self.sphere_center, axis=1) + self.sphere_radius
+        self._motion_base = self._revolute_chain * (reach[:, None] + self._chain_length) + self._prismatic_chain
         self.motion_coefficients = self.motion_coefficients_for(self._limit_travel)
         self.pair_coefficients = self.pair_coefficients_for(self.motion_coefficients)
 
@@ -247,7 +252,7 @@ class CollisionModel:
                 moved_attached = True
         if moved_attached:
             # An attached object's reach from its joint enters the motion bounds; static objects do not.
-            self._build_motion_bounds()
+            self._refresh_motion_base()
         # Gathered per pair once per pose change, not once per check.
         a, b = self.pair_a[self._box_pairs], self.pair_b[self._box_pairs]
         self._pair_box = (

@@ -11,7 +11,7 @@ synced into the checker's scene (a grasped object attached to the hand). Failure
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium
 import numpy as np
@@ -35,7 +35,7 @@ class TaskEnv(gymnasium.Env):
         image_every: Render at most every this many steps and hold the image in between (planning steps need it).
     """
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict[str, list[str]]] = {"render_modes": ["rgb_array"]}
 
     def __init__(
         self, family: str | TaskFamily, image_size: int = 64, render_images: bool = True, image_every: int = 5
@@ -123,6 +123,19 @@ class TaskEnv(gymnasium.Env):
             "reasons": verdict.reasons,
         }
         return self._observation(), float(success), terminated, truncated, info
+
+    def snapshot(self) -> tuple[object, ...]:
+        """Save the episode's state (simulator, grasp, step counter, held image) for a counterfactual branch."""
+        return self.world.snapshot(), self.steps, self.world.q.copy(), self._image_step, self._image.copy()
+
+    def restore(self, saved: tuple[object, ...], drop: bool = False) -> None:
+        """Return to a :meth:`snapshot`; ``drop`` frees it afterwards."""
+        snapshot, steps, q, image_step, image = saved
+        self.world.restore(snapshot, q)  # type: ignore[arg-type]
+        self.steps, self._image_step, self._image = steps, image_step, image.copy()  # type: ignore[assignment]
+        self._sync_scene()
+        if drop:
+            self.world.drop_snapshot(snapshot)  # type: ignore[arg-type]
 
     def render(self) -> np.ndarray:
         return self.world.image()

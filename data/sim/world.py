@@ -196,11 +196,16 @@ class World:
         return pose
 
     def tcp_pose(self) -> np.ndarray:
+        """The TCP's world pose at the commanded joints (the frame the grasp and the checker share)."""
         return self.robot.frame_pose(self.q)
 
     # ------------------------------------------------------------------------------------------- control
     def command(self, action: np.ndarray) -> np.ndarray:
-        """Joint target q_{t+1} of one EEDelta action from the commanded joints q_t (the controller model)."""
+        """Joint target q_{t+1} of one EEDelta action from the commanded joints q_t (the controller model).
+
+        The chain of targets is the model's own (as the checker predicts it); PyBullet's position controller tracks
+        it at 240 Hz, so the measured joints follow within a fraction of a millimetre at the hand.
+        """
         return self.action_space.waypoints(action[None], self.q, self.robot, self._dq_commanded())[0]
 
     def _dq_commanded(self) -> np.ndarray:
