@@ -1,0 +1,207 @@
+"""Dataset generation at scale: shards of episodes, in parallel processes or on a Ray cluster, resumable.
+
+A run is a list of episode specs (family, seed) cut into fixed shards. Each shard is rolled out by one worker and
+written atomically (temp file, fsync, rename) as ``shards/shard_XXXXX.h5``. A restarted run — even after SIGKILL —
+skips the shards that exist, removes stray temp files, and redoes the rest with the same seeds, so it produces the
+same dataset as an uninterrupted run: no corrupt and no duplicated episodes. The shards are finally merged.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from safefilter.core import InputError
+from safefilter.data import dataset
+from safefilter.data.rollout import FlagAgreement, RolloutConfig, rollout_episode
+from safefilter.data.sim.tasks import FAMILIES
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What to generate.
+
+    Attributes:
+        families: Task families, in order.
+        episodes_per_family: Episodes of each family.
+        seed: Base seed; episode j of family f uses seed ``seed * 1_000_003 + f * 100_003 + j``.
+        shard_size: Episodes per shard (the unit of work and of resumption).
+        rollout: How each episode is rolled out.
+    """
+
+    families: tuple[str, ...] = tuple(sorted(FAMILIES))
+    episodes_per_family: int = 10
+    seed: int = 0
+    shard_size: int = 10
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.families if f not in FAMILIES]
+        if unknown:
+            raise InputError(f"families: unknown {unknown}; expected some of {sorted(FAMILIES)}")
+        if self.episodes_per_family < 1 or self.shard_size < 1:
+            raise InputError("episodes_per_family and shard_size: expected >= 1")
+
+    def episodes(self) -> list[tuple[str, int]]:
+        """Every (family, seed), family by family."""
+        return [
+            (family, self.seed * 1_000_003 + f * 100_003 + j)
+            for f, family in enumerate(self.families)
+            for j in range(self.episodes_per_family)
+        ]
+
+    def shards(self) -> list[list[tuple[str, int]]]:
+        episodes = self.episodes()
+        return [episodes[i : i + self.shard_size] for i in range(0, len(episodes), self.shard_size)]
+
+    def to_json(self) -> str:
+        content = asdict(self)
+        content["families"] = list(self.families)
+        return json.dumps(content, sort_keys=True)
+
+
+@dataclass
+class ShardResult:
+    """What a worker reports for one shard."""
+
+    index: int
+    episodes: int
+    steps: int
+    successes: dict[str, int]
+    counts: dict[str, int]
+    agreement: FlagAgreement
+
+
+def shard_path(out_dir: Path, index: int) -> Path:
+    return out_dir / "shards" / f"shard_{index:05d}.h5"
+
+
+def run_shard(index: int, episodes: list[tuple[str, int]], rollout: RolloutConfig, out_dir: str) -> ShardResult:
+    """Roll out one shard and write it atomically. Runs in a worker process (or a Ray task)."""
+    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.sim.env import TaskEnv
+
+    envs: dict[str, TaskEnv] = {}
+    agreement = FlagAgreement()
+    records = []
+    successes: dict[str, int] = {}
+    counts: dict[str, int] = {}
+    for family, seed in episodes:
+        if family not in envs:
+            envs[family] = TaskEnv(
+                family, image_size=rollout.image_size, render_images=rollout.render_images, image_every=rollout.K
+            )
+        episode = rollout_episode(envs[family], ScriptedPolicy(family, K=rollout.K), seed, rollout, agreement)
+        records.append(episode)
+        counts[family] = counts.get(family, 0) + 1
+        successes[family] = successes.get(family, 0) + int(episode.success)
+    for env in envs.values():
+        env.close()
+    dataset.write_episodes(shard_path(Path(out_dir), index), records, env_args={"rollout": asdict(rollout)})
+    steps = int(sum(e.length for e in records))
+    return ShardResult(index, len(records), steps, successes, counts, agreement)
+
+
+def _clean(out_dir: Path) -> None:
+    """Remove temp files a killed run left behind (completed shards are always renamed into place)."""
+    for stray in (out_dir / "shards").glob("*.tmp*"):
+        stray.unlink()
+
+
+def pending_shards(spec: RunSpec, out_dir: Path) -> list[int]:
+    return [i for i in range(len(spec.shards())) if not shard_path(out_dir, i).exists()]
+
+
+def generate(
+    spec: RunSpec,
+    out_dir: str | Path,
+    workers: int = 1,
+    ray_address: str | None = None,
+    progress: bool = True,
+    on_shard: Callable[[ShardResult], None] | None = None,
+) -> Path:
+    """Generate (or resume) the dataset of ``spec`` under ``out_dir``; returns the merged ``rollouts.h5``.
+
+    Args:
+        spec: What to generate.
+        out_dir: Output folder (created); holds ``run.json``, ``shards/`` and ``rollouts.h5``.
+        workers: Worker processes on this machine (1: in this process).
+        ray_address: ``auto`` or a Ray cluster address: run the shards as Ray tasks instead.
+        progress: Show a progress bar over shards.
+        on_shard: Called with each finished shard's result.
+    """
+    out_dir = Path(out_dir)
+    (out_dir / "shards").mkdir(parents=True, exist_ok=True)
+    manifest = out_dir / "run.json"
+    if manifest.exists() and manifest.read_text() != spec.to_json():
+        raise InputError(f"out_dir: {out_dir} holds a different run ({manifest}); use another folder")
+    manifest.write_text(spec.to_json())
+    _clean(out_dir)
+    shards = spec.shards()
+    todo = pending_shards(spec, out_dir)
+    bar = tqdm(total=len(shards), initial=len(shards) - len(todo), desc="shards", disable=not progress)
+    for result in _execute(todo, shards, spec.rollout, out_dir, workers, ray_address):
+        bar.update(1)
+        if on_shard is not None:
+            on_shard(result)
+    bar.close()
+    merged = out_dir / "rollouts.h5"
+    dataset.merge_shards([shard_path(out_dir, i) for i in range(len(shards))], merged)
+    return merged
+
+
+def _execute(
+    todo: list[int],
+    shards: list[list[tuple[str, int]]],
+    rollout: RolloutConfig,
+    out_dir: Path,
+    workers: int,
+    ray_address: str | None,
+) -> Iterator[ShardResult]:
+    if ray_address is not None:
+        import ray
+
+        ray.init(
+            address=None if ray_address == "local" else ray_address,
+            ignore_reinit_error=True,
+            include_dashboard=False,
+            log_to_driver=False,
+        )
+        remote = ray.remote(run_shard)
+        pending = [remote.remote(i, shards[i], rollout, str(out_dir)) for i in todo]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+        return
+    if workers <= 1:
+        for i in todo:
+            yield run_shard(i, shards[i], rollout, str(out_dir))
+        return
+    # Spawned workers: PyBullet clients and Pinocchio models are per process, never forked mid-state.
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(workers, maxtasksperchild=20) as pool:
+        jobs = [pool.apply_async(run_shard, (i, shards[i], rollout, str(out_dir))) for i in todo]
+        for job in jobs:
+            yield job.get()
+
+
+def summarize_rollouts(path: str | Path) -> dict[str, object]:
+    """Per-family episodes, base success rate and failure kinds of a rollouts file."""
+    per_family: dict[str, dict[str, float]] = {}
+    for episode in dataset.iter_episodes(path):
+        entry = per_family.setdefault(episode.task, {"episodes": 0, "successes": 0, "steps": 0})
+        entry["episodes"] += 1
+        entry["successes"] += int(episode.success)
+        entry["steps"] += episode.length
+        if episode.failure:
+            entry[f"failure_{episode.failure}"] = entry.get(f"failure_{episode.failure}", 0) + 1
+    for entry in per_family.values():
+        entry["success_rate"] = entry["successes"] / max(entry["episodes"], 1)
+    return {"families": per_family, "cpu_count": os.cpu_count(), "numpy": np.__version__}
