@@ -104,9 +104,31 @@ def run_shard(index: int, episodes: list[tuple[str, int]], rollout: RolloutConfi
         successes[family] = successes.get(family, 0) + int(episode.success)
     for env in envs.values():
         env.close()
-    dataset.write_episodes(shard_path(Path(out_dir), index), records, env_args={"rollout": asdict(rollout)})
+    path = shard_path(Path(out_dir), index)
+    # The sidecar first: a shard counts as done only once its HDF5 file exists, and that is renamed in last.
+    _write_json_atomically(path.with_suffix(".json"), {"flag_agreement": asdict(agreement), "counts": counts})
+    dataset.write_episodes(path, records, env_args={"rollout": asdict(rollout)})
     steps = int(sum(e.length for e in records))
     return ShardResult(index, len(records), steps, successes, counts, agreement)
+
+
+def _write_json_atomically(path: Path, content: dict[str, object]) -> None:
+    temporary = path.with_name(path.name + ".tmp")
+    with open(temporary, "w") as stream:
+        json.dump(content, stream)
+        stream.flush()
+        os.fsync(stream.fileno())
+    os.replace(temporary, path)
+
+
+def flag_agreement(out_dir: str | Path) -> FlagAgreement:
+    """The d^collision flags against PyBullet's contact reports, summed over a run's shards."""
+    total = FlagAgreement()
+    for sidecar in sorted((Path(out_dir) / "shards").glob("shard_*.json")):
+        counts = json.loads(sidecar.read_text())["flag_agreement"]
+        for key in ("both", "neither", "checker_only", "pybullet_only"):
+            setattr(total, key, getattr(total, key) + int(counts[key]))
+    return total
 
 
 def _clean(out_dir: Path) -> None:

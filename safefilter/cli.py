@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     if args.command == "rollout":
-        from safefilter.data.parallel import RunSpec, generate, summarize_rollouts
+        from safefilter.data.parallel import RunSpec, flag_agreement, generate, summarize_rollouts
         from safefilter.data.rollout import RolloutConfig
 
         spec = RunSpec(
@@ -57,7 +57,13 @@ def main(argv: list[str] | None = None) -> int:
             ),
         )
         merged = generate(spec, args.out_dir, workers=args.workers, ray_address=args.ray)
-        print(json.dumps({"rollouts": str(merged), **summarize_rollouts(merged)}, indent=2))
+        agreement = flag_agreement(args.out_dir)
+        summary = {
+            "rollouts": str(merged),
+            "flag_agreement": {"rate": agreement.rate, **vars(agreement)},
+            **summarize_rollouts(merged),
+        }
+        print(json.dumps(summary, indent=2))
         return 0
     if args.command == "label":
         from pathlib import Path

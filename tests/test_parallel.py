@@ -1,0 +1,95 @@
+"""Dataset generation: parallel workers, Ray, and resumption after SIGKILL giving the very same dataset."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safefilter.data import dataset
+from safefilter.data.parallel import RunSpec, generate, shard_path
+from safefilter.data.rollout import RolloutConfig
+
+SPEC = RunSpec(
+    families=("push", "reach"),
+    episodes_per_family=2,
+    seed=4,
+    shard_size=1,
+    rollout=RolloutConfig(n_candidates=2, render_images=False),
+)
+ARGS = [
+    "--families",
+    "push,reach",
+    "--episodes-per-family",
+    "2",
+    "--seed",
+    "4",
+    "--shard-size",
+    "1",
+    "--candidates",
+    "2",
+    "--no-images",
+]
+
+
+def _assert_same(a: Path, b: Path) -> None:
+    assert dataset.episode_count(a) == dataset.episode_count(b) == 4
+    for left, right in zip(dataset.iter_episodes(a), dataset.iter_episodes(b)):
+        assert (left.task, left.seed, left.success, left.failure) == (
+            right.task,
+            right.seed,
+            right.success,
+            right.failure,
+        )
+        np.testing.assert_array_equal(left.actions, right.actions)
+        np.testing.assert_array_equal(left.collisions, right.collisions)
+        for key in left.obs:
+            np.testing.assert_array_equal(left.obs[key], right.obs[key])
+        assert len(left.candidates) == len(right.candidates)
+        for g, h in zip(left.candidates, right.candidates):
+            np.testing.assert_array_equal(g.chunks, h.chunks)
+            np.testing.assert_array_equal(g.rewards, h.rewards)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return generate(SPEC, tmp_path_factory.mktemp("reference"), workers=1, progress=False)
+
+
+def test_sigkill_then_resume_gives_the_same_dataset(tmp_path: Path, reference: Path) -> None:
+    command = [sys.executable, "-m", "safefilter", "rollout", str(tmp_path), *ARGS]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not shard_path(tmp_path, 0).exists() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.02)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    done = sorted(p.name for p in (tmp_path / "shards").glob("shard_*.h5"))
+    assert 1 <= len(done) < 4, done  # killed mid-run
+    resumed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert not list((tmp_path / "shards").glob(".*tmp"))
+    _assert_same(tmp_path / "rollouts.h5", reference)
+
+
+def test_two_workers_match_one(tmp_path: Path, reference: Path) -> None:
+    _assert_same(generate(SPEC, tmp_path, workers=2, progress=False), reference)
+
+
+def test_a_different_run_in_the_same_folder_is_refused(tmp_path: Path) -> None:
+    generate(RunSpec(families=("reach",), episodes_per_family=1, rollout=SPEC.rollout), tmp_path, progress=False)
+    from safefilter.core import InputError
+
+    with pytest.raises(InputError, match="different run"):
+        generate(RunSpec(families=("push",), episodes_per_family=1, rollout=SPEC.rollout), tmp_path, progress=False)
+
+
+def test_local_ray_instance(tmp_path: Path, reference: Path) -> None:
+    pytest.importorskip("ray")
+    _assert_same(generate(SPEC, tmp_path, ray_address="local", progress=False), reference)
