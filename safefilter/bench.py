@@ -10,6 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 import safefilter as sf
+from safefilter.data.rollout import RolloutConfig
 
 
 @dataclass
@@ -350,4 +351,50 @@ def bench_repair(n_cases: int = 1000, n_reference: int | None = None, seed: int 
         f"- objective gap (OSQP - IPOPT) / IPOPT on the {len(gap)} cases both solve: median {np.median(gap):+.2%},"
         f" p95 |gap| {np.percentile(np.abs(gap), 95):.2%}, share within 5%: {np.mean(np.abs(gap) <= 0.05):.1%}",
     ]
+    return "\n".join(lines)
+
+
+def bench_data(episodes_per_family: int = 3, seed: int = 0, quick: bool = False) -> str:
+    """Labelled chunks per second on one core: rollouts plus labelling, with and without images.
+
+    A labelled chunk is one row of the label datasets: every executed window of K actions (stride 1) plus, with
+    counterfactual branches, every candidate of every planning step.
+    """
+    import tempfile
+    from pathlib import Path
+
+    import torch
+
+    from safefilter.data import dataset
+    from safefilter.data.critic import Critic, ValueNetwork, feature_dim
+    from safefilter.data.parallel import RunSpec, generate
+
+    torch.set_num_threads(1)
+    if quick:
+        episodes_per_family = 1
+    lines = [f"# safefilter bench data ({time.strftime('%Y-%m-%d')}, {machine_description()})", ""]
+    lines.append("One process (one core), all four families, K=5, N=5 candidates, 64x64 camera at planning steps.")
+    lines.append("")
+    for images in (False, True):
+        for counterfactual in (False, True):
+            spec = RunSpec(
+                episodes_per_family=episodes_per_family,
+                seed=seed,
+                shard_size=episodes_per_family,
+                rollout=RolloutConfig(counterfactual=counterfactual, render_images=images),
+            )
+            with tempfile.TemporaryDirectory(prefix="safefilter_bench_data_") as folder:
+                start = time.perf_counter()
+                merged = generate(spec, folder, workers=1, progress=False)
+                rolled = time.perf_counter() - start
+                network = ValueNetwork(feature_dim(9, 4))
+                critic = Critic(network, n_tasks=4, n_joints=9)
+                summary = dataset.label_file(Path(merged), critic, task_count=4, stride=1)
+                total = time.perf_counter() - start
+            rows = int(summary["rows"])
+            lines.append(
+                f"- images {'on ' if images else 'off'}, counterfactual {'on ' if counterfactual else 'off'}:"
+                f" {rows} labelled chunks in {total:.1f} s (rollouts {rolled:.1f} s) ="
+                f" **{rows / total:.0f} chunks/s/core**"
+            )
     return "\n".join(lines)

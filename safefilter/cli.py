@@ -15,7 +15,7 @@ def main(argv: list[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("demo", help="check hand-made and random chunks on a Panda at a table with boxes")
     bench = commands.add_parser("bench", help="benchmarks (speed targets are checked here)")
-    bench.add_argument("target", choices=["kinematic", "repair"])
+    bench.add_argument("target", choices=["kinematic", "repair", "data"])
     bench.add_argument("--chunks", type=int, default=1000, help="chunks (kinematic) or near-miss cases (repair)")
     bench.add_argument("--reference-chunks", type=int, default=200, help="chunks run through the PyBullet route")
     bench.add_argument("--seed", type=int, default=0)
@@ -88,10 +88,12 @@ def main(argv: list[str] | None = None) -> int:
         run_demo()
         return 0
     if args.command == "bench":
-        from safefilter.bench import bench_kinematic, bench_repair
+        from safefilter.bench import bench_data, bench_kinematic, bench_repair
 
         if args.target == "kinematic":
             report = bench_kinematic(args.chunks, args.reference_chunks, args.seed, quick=args.quick)
+        elif args.target == "data":
+            report = bench_data(seed=args.seed, quick=args.quick)
         else:
             report = bench_repair(args.chunks, None, args.seed, quick=args.quick)
         print(report)

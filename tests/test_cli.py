@@ -31,3 +31,37 @@ def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixt
         assert "ratio (PyBullet p50 / safefilter p50)" in out
     else:
         assert "repaired (passed the full check" in out and "objective gap" in out
+
+
+def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from safefilter.data import dataset
+
+    args = [
+        "rollout",
+        str(tmp_path),
+        "--families",
+        "reach",
+        "--episodes-per-family",
+        "2",
+        "--shard-size",
+        "2",
+        "--candidates",
+        "3",
+        "--no-images",
+    ]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    summary = json.loads(out[out.find("{") :])
+    assert summary["families"]["reach"]["episodes"] == 2 and 0.0 <= summary["flag_agreement"]["rate"] <= 1.0
+    rollouts = tmp_path / "rollouts.h5"
+    assert dataset.episode_count(rollouts) == 2
+    assert main(["label", str(rollouts)]) == 0
+    labels, config = dataset.read_labels(rollouts, 0)
+    assert config.tau_A == -0.21
+    assert set(labels) >= {"advantage", "advantage_tilde", "binary", "soft", "collision", "candidate_index"}
+    assert (tmp_path / "critic" / "critic.safetensors").exists()
+    assert len(dataset.ChunkSampleReader([rollouts], with_images=False)) == sum(
+        len(dataset.read_labels(rollouts, i)[0]["binary"]) for i in range(2)
+    )
