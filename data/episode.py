@@ -24,7 +24,8 @@ class CandidateGroup:
         chunks: The candidates, shape (N, K, 7).
         rewards: Rewards of each branch, shape (N, K).
         collisions: d flags of each branch, d_t..d_{t+K}, shape (N, K+1) (entry 0 is the shared state's flag).
-        end_obs: Observation at x_{t+K} of each branch: key -> array (N, ...), same keys as the episode's.
+        end_obs: Observation at x_{t+K} of each branch: key -> array (N, ...), same keys as the episode's (the
+            image is the one held from the planning step: branches are not rendered).
         failed: Whether each branch hit a failure event within its K steps, shape (N,).
         executed: Which candidate the episode went on with.
     """

@@ -137,6 +137,8 @@ def _branches(env: TaskEnv, chunks: np.ndarray, t: int, shared_flag: float, K: i
     end_obs: dict[str, list[np.ndarray]] = {key: [] for key in OBS_KEYS}
     saved = env.snapshot()
     placeholder: dict[str, np.ndarray] = {}
+    # A branch's end image would only feed the critic, which does not look at images: skip the 40 ms renders.
+    env.hold_image = True
     for i in range(1, n):
         obs = None
         for k, action in enumerate(chunks[i]):
@@ -151,6 +153,7 @@ def _branches(env: TaskEnv, chunks: np.ndarray, t: int, shared_flag: float, K: i
         for key in OBS_KEYS:
             end_obs[key].append(obs[key])
         env.restore(saved, drop=(i == n - 1))
+    env.hold_image = False
     # Candidate 0's branch is the executed one; its entries are filled in when it has run.
     for key in OBS_KEYS:
         end_obs[key].insert(0, np.zeros_like(placeholder[key]))

@@ -66,6 +66,8 @@ class TaskEnv(gymnasium.Env):
         self.steps = 0
         self._image = np.zeros((image_size, image_size, 3), dtype=np.uint8)
         self._image_step = -(10**9)
+        #: Keep the held image instead of rendering (counterfactual branches: only their end states' values matter).
+        self.hold_image = False
 
     @property
     def instruction(self) -> str:
@@ -185,7 +187,7 @@ class TaskEnv(gymnasium.Env):
             pose = world.pose(name)
             poses[7 * i : 7 * i + 3] = pose[:3, 3]
             poses[7 * i + 3 : 7 * i + 7] = matrix_to_quat_xyzw(pose[:3, :3])
-        if self.steps - self._image_step >= self.image_every:
+        if not self.hold_image and self.steps - self._image_step >= self.image_every:
             self._image = world.image()
             self._image_step = self.steps
         return {
