@@ -43,7 +43,7 @@ class NoiseConfig:
 
 #: Per-family noise, tuned so that the base policy succeeds 30-60 % of the time (see docs/data.md).
 FAMILY_NOISE = {
-    "reach": NoiseConfig(sigma_m=0.01, overshoot=0.4, wrong_direction=0.4, early_release=0.0),
+    "reach": NoiseConfig(sigma_m=0.012, overshoot=0.45, wrong_direction=0.45, early_release=0.0),
     "pick_place": NoiseConfig(sigma_m=0.003, overshoot=0.06, wrong_direction=0.05, early_release=0.08),
     "push": NoiseConfig(sigma_m=0.005, overshoot=0.15, wrong_direction=0.10, early_release=0.0),
     "two_stage": NoiseConfig(sigma_m=0.003, overshoot=0.04, wrong_direction=0.03, early_release=0.05),
