@@ -354,7 +354,7 @@ def bench_repair(n_cases: int = 1000, n_reference: int | None = None, seed: int 
     return "\n".join(lines)
 
 
-def bench_data(episodes_per_family: int = 3, seed: int = 0, quick: bool = False) -> str:
+def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False) -> str:
     """Labelled chunks per second on one core: rollouts plus labelling, with and without images.
 
     A labelled chunk is one row of the label datasets: every executed window of K actions (stride 1) plus, with
@@ -373,7 +373,10 @@ def bench_data(episodes_per_family: int = 3, seed: int = 0, quick: bool = False)
     if quick:
         episodes_per_family = 1
     lines = [f"# safefilter bench data ({time.strftime('%Y-%m-%d')}, {machine_description()})", ""]
-    lines.append("One process (one core), all four families, K=5, N=5 candidates, 64x64 camera at planning steps.")
+    lines.append(
+        f"One process (one core), all four families x {episodes_per_family} episodes (one shard each, as in a run),"
+        " K=5, N=5 candidates, 64x64 camera at planning steps."
+    )
     lines.append("")
     for images in (False, True):
         for counterfactual in (False, True):
