@@ -28,6 +28,8 @@ TABLE_TOP_Z = 0.0
 GRASP_RADIUS_M = 0.03
 #: The checker sees a grasped object shrunk by this much on every side [m].
 GRASP_INSET_M = 0.002
+#: Joint motor force limits of the position controller: the seven arm joints [N·m], then the two fingers [N].
+MOTOR_FORCES = [300.0] * 7 + [100.0] * 2
 
 
 @dataclass
@@ -174,15 +176,19 @@ class World:
         self.q = np.asarray(q, dtype=np.float64).copy()
         for joint, value in zip(self.joint_ids, self.q):
             pybullet.resetJointState(self.robot_body, joint, value, 0.0, physicsClientId=self.client)
+        self._drive(self.q)
+        self.finger_velocity = np.zeros(2)
+
+    def _drive(self, targets: np.ndarray) -> None:
+        """Joint position targets for PyBullet's controller (arm 300 N·m, fingers 100 N)."""
         pybullet.setJointMotorControlArray(
             self.robot_body,
             self.joint_ids,
             pybullet.POSITION_CONTROL,
-            targetPositions=self.q,
-            forces=[300.0] * 7 + [100.0] * 2,
+            targetPositions=targets,
+            forces=MOTOR_FORCES,
             physicsClientId=self.client,
         )
-        self.finger_velocity = np.zeros(2)
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         states = pybullet.getJointStates(self.robot_body, self.joint_ids, physicsClientId=self.client)
@@ -219,14 +225,7 @@ class World:
         self.finger_velocity = (target[self.robot.gripper_indices] - self.q[self.robot.gripper_indices]) * CONTROL_HZ
         # PyBullet clamps targets to the joint limits, as a real controller would; the checker flags the overshoot.
         target_clamped = np.clip(target, self.robot.position_lower, self.robot.position_upper)
-        pybullet.setJointMotorControlArray(
-            self.robot_body,
-            self.joint_ids,
-            pybullet.POSITION_CONTROL,
-            targetPositions=target_clamped,
-            forces=[300.0] * 7 + [100.0] * 2,
-            physicsClientId=self.client,
-        )
+        self._drive(target_clamped)
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
             pybullet.stepSimulation(physicsClientId=self.client)
         self.q = target_clamped
@@ -281,14 +280,7 @@ class World:
         pybullet.restoreState(snapshot.state_id, physicsClientId=self.client)
         self.q = q.copy()
         self.finger_velocity = snapshot.finger_velocity.copy()
-        pybullet.setJointMotorControlArray(
-            self.robot_body,
-            self.joint_ids,
-            pybullet.POSITION_CONTROL,
-            targetPositions=self.q,
-            forces=[300.0] * 7 + [100.0] * 2,
-            physicsClientId=self.client,
-        )
+        self._drive(self.q)
         if snapshot.grasped is not None and snapshot.grasp_offset is not None:
             self._attach(snapshot.grasped, snapshot.grasp_offset)
 
