@@ -326,10 +326,12 @@ class CollisionModel:
         """Exact signed distances [m] of the given pair indices at q (coal GJK/EPA)."""
         self.place(q)
         geometry_model, geometry_data = self.geometry_model, self.geometry_data
-        return np.array(
+        out = np.array(
             [pin.computeDistance(geometry_model, geometry_data, pair).min_distance for pair in pairs.tolist()],
             dtype=np.float64,
         )
+        # Fail closed: a distance that could not be computed counts as a collision, never as clearance.
+        return np.where(np.isnan(out), -np.inf, out)
 
     def witness_points(self, q: np.ndarray, pair: int) -> WitnessPoints:
         """Signed distance and closest points of one pair at q."""

@@ -154,3 +154,20 @@ def test_ur5_checks(ur5: sf.Robot) -> None:
     checker = sf.KinematicChecker(ur5, sf.Scene.table_with_boxes(5, seed=2), sf.JointDelta(dt=0.05))
     verdict = checker.check(np.full((5, 6), 0.01), sf.State(ur5.home))
     assert verdict.passed, verdict.summary()
+
+
+def test_a_nan_distance_rejects(
+    table_checker: sf.KinematicChecker, panda: sf.Robot, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """If coal ever returned NaN, the pair counts as colliding: the verdict is a reject, never a pass."""
+    import pinocchio as pin
+
+    class Broken:
+        min_distance = float("nan")
+
+    monkeypatch.setattr(pin, "computeDistance", lambda *args: Broken())
+    ee = panda.frame_pose(panda.home)[:3, 3]
+    table_checker.scene.set_pose("box0", ((ee[0], ee[1], ee[2] - 0.15), (0, 0, 0, 1)))  # close enough to need coal
+    verdict = table_checker.check(panda.home[None], sf.State(panda.home))
+    assert not verdict.passed
+    assert any(v.amount == -np.inf for v in verdict.reasons)
