@@ -86,9 +86,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     if args.command == "demo":
-        from safefilter.demo import run_demo
+        from safefilter.demo import run_demo, run_episode_demo
 
         run_demo()
+        run_episode_demo()
         return 0
     if args.command == "bench":
         from safefilter.bench import bench_data, bench_kinematic, bench_repair

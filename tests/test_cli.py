@@ -14,6 +14,7 @@ def test_demo_prints_verdicts(capsys: pytest.CaptureFixture[str]) -> None:
     assert "joint_limit at step 3: panda_joint4" in out
     assert "between waypoints" in out  # the tunnelling case is caught by the sweep
     assert "p50" in out
+    assert "one pick_place episode" in out and "episode ends after" in out
 
 
 def test_unknown_command_exits_with_usage() -> None:
