@@ -190,17 +190,20 @@ def _execute(
     if ray_address is not None:
         import ray
 
-        ray.init(
-            address=None if ray_address == "local" else ray_address,
-            ignore_reinit_error=True,
-            include_dashboard=False,
-            log_to_driver=False,
-        )
-        remote = ray.remote(run_shard)
-        pending = [remote.remote(i, shards[i], rollout, str(out_dir)) for i in todo]
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(done[0])
+        started_here = not ray.is_initialized()
+        if started_here:
+            ray.init(
+                address=None if ray_address == "local" else ray_address, include_dashboard=False, log_to_driver=False
+            )
+        try:
+            remote = ray.remote(run_shard)
+            pending = [remote.remote(i, shards[i], rollout, str(out_dir)) for i in todo]
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                yield ray.get(done[0])
+        finally:
+            if started_here:
+                ray.shutdown()  # leave no local cluster behind
         return
     if workers <= 1:
         for i in todo:
