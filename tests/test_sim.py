@@ -83,3 +83,12 @@ def test_releasing_high_is_a_drop() -> None:
 def test_unknown_family_raises() -> None:
     with pytest.raises(sf.InputError, match="unknown task family"):
         TaskEnv("fold_laundry")
+
+
+@pytest.mark.parametrize("family", ["reach", "two_stage"])
+def test_passes_gymnasiums_env_checker(family: str) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = TaskEnv(family, render_images=False)
+    check_env(env, skip_render_check=True)
+    env.close()
