@@ -38,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     label.add_argument("--critic", help="a saved critic folder; default: train one and save it beside the file")
     label.add_argument("--stride", type=int, default=1, help="label a chunk every STRIDE steps (K: planning steps)")
     label.add_argument("--seed", type=int, default=0)
+    label.add_argument("--tau-a", type=float, default=-0.21, help="τ_A, the label threshold on Ã (paper: -0.21)")
     label.add_argument("--critic-rounds", type=int, default=8, help="PPO value rounds (returns recomputed)")
     label.add_argument("--critic-epochs", type=int, default=4, help="passes over the data per round")
     args = parser.parse_args(argv)
@@ -78,10 +79,13 @@ def main(argv: list[str] | None = None) -> int:
             critic = Critic.load(args.critic)
         else:
             episodes = list(dataset.iter_episodes(path))
-            config = CriticConfig(seed=args.seed, rounds=args.critic_rounds, epochs=args.critic_epochs)
-            critic = train_critic(episodes, n_tasks=len(FAMILY_NAMES), config=config)
+            critic_config = CriticConfig(seed=args.seed, rounds=args.critic_rounds, epochs=args.critic_epochs)
+            critic = train_critic(episodes, n_tasks=len(FAMILY_NAMES), config=critic_config)
             critic.save(path.parent / "critic")
-        summary = dataset.label_file(path, critic, task_count=len(FAMILY_NAMES), stride=args.stride)
+        from safefilter.data.labels import LabelConfig
+
+        config = LabelConfig(tau_A=args.tau_a)
+        summary = dataset.label_file(path, critic, config=config, task_count=len(FAMILY_NAMES), stride=args.stride)
         print(json.dumps(summary, indent=2, default=float))
         return 0
 
