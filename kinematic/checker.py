@@ -251,7 +251,8 @@ class KinematicChecker:
                         pair=collision.pair_names[p],
                         amount=float(distance[s, p]),
                         segment=True,
-                        detail="s=0.000, continues from the previous waypoint",
+                        s=0.0,
+                        detail="continues from the previous waypoint",
                     )
                 )
             flags |= carried.any(axis=1)
@@ -274,7 +275,7 @@ class KinematicChecker:
                     stats,
                 )
                 for hit in hits:
-                    detail = f"s={hit.s:.3f}" + ("" if hit.certified_collision else ", not certified: lower bound")
+                    detail = "" if hit.certified_collision else "not certified: lower bound"
                     reasons.append(
                         Violation(
                             collision.pair_kind[hit.pair],
@@ -282,6 +283,7 @@ class KinematicChecker:
                             pair=collision.pair_names[hit.pair],
                             amount=hit.distance,
                             segment=True,
+                            s=hit.s,
                             detail=detail,
                         )
                     )

@@ -268,7 +268,7 @@ class Repair:
             pair_names = checker.collision.pair_names
             path = np.vstack([q0, verdict.waypoints])
             for v in verdict.reasons:
-                if not v.segment or v.pair is None or _fraction(v.detail) <= 0.0:
+                if not v.segment or v.pair is None or not v.s:
                     continue
                 for pair in (i for i, name in enumerate(pair_names) if name == v.pair):
                     s_hit = self._closest_fraction(path, v.step, pair)
@@ -518,13 +518,6 @@ class Repair:
         if key not in self._workspaces:
             self._workspaces[key] = _Workspace(self, n_steps, has_dq0)
         return self._workspaces[key]
-
-
-def _fraction(detail: str) -> float:
-    """The ``s=...`` fraction in a sweep violation's detail."""
-    if detail.startswith("s="):
-        return float(detail[2:].split(",")[0])
-    return 0.0
 
 
 def ee_deltas_from_waypoints(

@@ -58,7 +58,9 @@ class Violation:
         amount: For limits, how far the limit is exceeded, in the joint's units ([rad], [rad/s], [rad/s^2] or
             [m], [m/s], [m/s^2] for prismatic joints). For collisions, the signed distance [m] found (negative is
             penetration), or its certified lower bound on a segment.
-        segment: True when the violation lies strictly between waypoint k-1 and waypoint k.
+        segment: True when the violation lies between waypoint k-1 and waypoint k.
+        s: For a segment violation, the fraction along q_{k-1} -> q_k where it was found (0 when it continues from
+            a waypoint in collision).
         detail: Free text for humans.
     """
 
@@ -68,10 +70,13 @@ class Violation:
     pair: tuple[str, str] | None = None
     amount: float | None = None
     segment: bool = False
+    s: float | None = None
     detail: str = ""
 
     def __str__(self) -> str:
-        where = f"step {self.step}" + (" (between waypoints)" if self.segment else "")
+        where = f"step {self.step}"
+        if self.segment:
+            where += " (between waypoints" + (f", s={self.s:.3f}" if self.s is not None else "") + ")"
         what = self.joint if self.joint is not None else (" vs ".join(self.pair) if self.pair else "")
         amount = "" if self.amount is None else f" amount={self.amount:+.4g}"
         detail = f" [{self.detail}]" if self.detail else ""

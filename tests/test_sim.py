@@ -85,6 +85,7 @@ def test_unknown_family_raises() -> None:
         TaskEnv("fold_laundry")
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space m")  # joints and poses are unbounded by nature
 @pytest.mark.parametrize("family", ["reach", "two_stage"])
 def test_passes_gymnasiums_env_checker(family: str) -> None:
     from gymnasium.utils.env_checker import check_env
