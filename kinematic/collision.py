@@ -416,7 +416,7 @@ class CollisionModel:
         joint_origins = origins[:n_steps][:, self._joint_of_q]  # (K, nq, 3)
         gap = start_centers[:, :, None, :] - joint_origins[:, None, :, :]
         reach = np.sqrt(np.einsum("kgjx,kgjx->kgj", gap, gap)) + self.sphere_radius[None, :, None]
-        inner = np.einsum("gji,gi,ki->kgj", self._below, coefficients, dq)
+        inner = np.einsum("gji,ki->kgj", self._below * coefficients[:, None, :], dq)
         tight = np.where(self._revolute_q, np.minimum(coefficients, reach + inner), coefficients)
         tight *= coefficients > 0  # joints off the geometry's chain stay at zero
         motion_a = np.einsum("kpj,pj,kj->kp", tight[:, self.pair_a], self._pair_mask_a, dq)

@@ -10,7 +10,6 @@ import numpy as np
 from tqdm import tqdm
 
 import safefilter as sf
-from safefilter.data.rollout import RolloutConfig
 
 
 @dataclass
@@ -113,8 +112,12 @@ def bench_kinematic(n_chunks: int = 1000, n_reference: int = 200, seed: int = 0,
         f"- safefilter check():            {_ms(times)}",
     ]
     reference = PyBulletReference(checker.robot, checker.scene, margin=checker.margin)
-    ref_times, agree = [], 0
+    ref_times, paired, agree = [], [], 0
+    # Interleaved, chunk by chunk: a drift in this shared machine's speed then slows both routes alike.
     for case, verdict in tqdm(list(zip(cases[:n_reference], verdicts)), desc="pybullet route", leave=False):
+        start = time.perf_counter()
+        checker.check(case.chunk, case.state)
+        paired.append(time.perf_counter() - start)
         start = time.perf_counter()
         path = np.vstack([case.state.q, case.chunk])
         limits_ok = not (
@@ -126,11 +129,16 @@ def bench_kinematic(n_chunks: int = 1000, n_reference: int = 200, seed: int = 0,
         ref_times.append(time.perf_counter() - start)
         agree += (limits_ok and not result.collides) == verdict.passed
     reference.close()
-    ref = np.array(ref_times)
-    ratio = np.median(ref) / np.median(times[: len(ref)])
+    # And each route in its own steady state (warm caches, as in a control loop), back to back.
+    steady, _ = latency(checker, cases[:n_reference])
+    ref, own = np.array(ref_times), np.array(paired)
     lines += [
         f"- PyBullet route (limits + getClosestPoints sampled every 1 cm of EE travel), {len(ref)} chunks: {_ms(ref)}",
-        f"- ratio (PyBullet p50 / safefilter p50): {ratio:.1f}x; verdicts agree on {agree}/{len(ref)}",
+        f"- safefilter check() on the same chunks, right after: {_ms(steady)}",
+        f"- ratio (PyBullet p50 / safefilter p50): {np.median(ref) / np.median(steady):.1f}x;"
+        f" verdicts agree on {agree}/{len(ref)}",
+        f"- interleaved chunk by chunk (each route on caches the other just used): safefilter {_ms(own)},"
+        f" ratio {np.median(ref) / np.median(own):.1f}x",
         "",
         "## Latency against chunk length K (Panda, 10 boxes)",
     ]
@@ -368,6 +376,7 @@ def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False
     from safefilter.data import dataset
     from safefilter.data.critic import Critic, ValueNetwork, feature_dim
     from safefilter.data.parallel import RunSpec, generate
+    from safefilter.data.rollout import RolloutConfig
 
     torch.set_num_threads(1)
     if quick:
