@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+import scipy.sparse
 
 from safefilter.core import InputError, ViolationKind
 from safefilter.kinematic.robot import Robot
@@ -189,6 +190,14 @@ class CollisionModel:
         # pair's bound only sums the joints on one chain and not on the other.
         self._pair_mask_a = (chain[self.pair_a] & ~chain[self.pair_b]).astype(np.float64)
         self._pair_mask_b = (chain[self.pair_b] & ~chain[self.pair_a]).astype(np.float64)
+        # Per-pair sums of per-geometry, per-joint motions as one product: selection[(g, j), p] = mask.
+        rows = np.concatenate([self.pair_a[:, None] * nq + np.arange(nq), self.pair_b[:, None] * nq + np.arange(nq)], 1)
+        columns = np.repeat(np.arange(len(self.pair_a)), 2 * nq)
+        values = np.concatenate([self._pair_mask_a, self._pair_mask_b], axis=1).ravel()
+        shape = (n_geometries * nq, len(self.pair_a))
+        selection = scipy.sparse.csr_matrix((values, (rows.ravel(), columns)), shape=shape)
+        # Dense while small (a BLAS product is fastest), sparse for large scenes.
+        self._pair_selection = selection.toarray() if shape[0] * shape[1] <= 2_000_000 else selection
         self._refresh_motion_base()
 
     def _refresh_motion_base(self) -> None:
@@ -219,7 +228,10 @@ class CollisionModel:
 
     def pair_coefficients_for_path(self, path: np.ndarray) -> np.ndarray:
         """Per-pair coefficients (P, nq) valid along ``path``."""
-        return self.pair_coefficients_for(self.coefficients_for_path(path))
+        coefficients = self.coefficients_for_path(path)
+        if coefficients is self.motion_coefficients:
+            return self.pair_coefficients  # the usual case: every prismatic joint within its limits
+        return self.pair_coefficients_for(coefficients)
 
     # ------------------------------------------------------------------------------------------ evaluation
     @property
@@ -416,12 +428,17 @@ class CollisionModel:
         joint_origins = origins[:n_steps][:, self._joint_of_q]  # (K, nq, 3)
         gap = start_centers[:, :, None, :] - joint_origins[:, None, :, :]
         reach = np.sqrt(np.einsum("kgjx,kgjx->kgj", gap, gap)) + self.sphere_radius[None, :, None]
-        inner = np.einsum("gji,ki->kgj", self._below * coefficients[:, None, :], dq)
+        n_geometries, nq = coefficients.shape
+        below = (self._below * coefficients[:, None, :]).reshape(n_geometries * nq, nq)
+        inner = (below @ dq.T).reshape(n_geometries, nq, n_steps).transpose(2, 0, 1)  # (K, G, nq)
         tight = np.where(self._revolute_q, np.minimum(coefficients, reach + inner), coefficients)
         tight *= coefficients > 0  # joints off the geometry's chain stay at zero
-        motion_a = np.einsum("kpj,pj,kj->kp", tight[:, self.pair_a], self._pair_mask_a, dq)
-        motion_b = np.einsum("kpj,pj,kj->kp", tight[:, self.pair_b], self._pair_mask_b, dq)
-        return motion_a + motion_b
+        motion = (tight * dq[:, None, :]).reshape(n_steps, n_geometries * nq)
+        return (
+            np.asarray(self._pair_selection.T @ motion.T).T
+            if scipy.sparse.issparse(self._pair_selection)
+            else motion @ self._pair_selection
+        )
 
     @staticmethod
     def pair_motion_bounds(pair_coefficients: np.ndarray, dq_abs: np.ndarray) -> np.ndarray:

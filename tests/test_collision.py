@@ -132,3 +132,22 @@ def test_tight_segment_bound_dominates_point_travel(panda: sf.Robot, rng: np.ran
             path_length = sum(np.linalg.norm(points[i + 1] - points[i], axis=1) for i in range(20))
             assert path_length.max() <= motion[pair] + 1e-9
     assert tighter > 0
+
+
+@pytest.mark.parametrize("n_boxes", [10, 200])  # a dense and a sparse pair-selection product
+def test_segment_bounds_match_the_reference_formula(panda: sf.Robot, rng: np.random.Generator, n_boxes: int) -> None:
+    model = _model(panda, sf.Scene.table_with_boxes(n_boxes, seed=3))
+    path = np.clip(panda.home + np.cumsum(rng.normal(0, 0.05, (6, panda.nq)), axis=0), panda.lower, panda.upper)
+    _, centers, origins = model.broadphase(path)
+    got = model.segment_motion_bounds(path, centers, origins)
+    # The same bound written term by term.
+    dq = np.abs(np.diff(path, axis=0))
+    coefficients = model.coefficients_for_path(path)
+    gap = centers[:, :-1].transpose(1, 2, 0)[:, :, None, :] - origins[:-1][:, model._joint_of_q][:, None, :, :]
+    reach = np.linalg.norm(gap, axis=-1) + model.sphere_radius[None, :, None]
+    inner = np.einsum("gji,gi,ki->kgj", model._below, coefficients, dq)
+    tight = np.where(model._revolute_q, np.minimum(coefficients, reach + inner), coefficients) * (coefficients > 0)
+    expected = np.einsum("kpj,pj,kj->kp", tight[:, model.pair_a], model._pair_mask_a, dq) + np.einsum(
+        "kpj,pj,kj->kp", tight[:, model.pair_b], model._pair_mask_b, dq
+    )
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
