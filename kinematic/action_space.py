@@ -6,6 +6,7 @@ waypoints are what a position-controlled robot is commanded at t0 + k dt; every 
 
 from __future__ import annotations
 
+import weakref
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -136,16 +137,17 @@ class EEDelta(ActionSpace):
         self.dt = _check_dt(self.dt)
         if self.damping < 0 or self.ik_iterations < 1:
             raise InputError("EEDelta: expected damping >= 0 and ik_iterations >= 1")
-        self._data: dict[int, pin.Data] = {}
+        # Keyed by the robot object itself (weakly): an id() could be reused by a later robot with another model.
+        self._data: weakref.WeakKeyDictionary[Robot, pin.Data] = weakref.WeakKeyDictionary()
 
     def action_dim(self, robot: Robot) -> int:
         return 7
 
     def _robot_data(self, robot: Robot) -> pin.Data:
         # A private Data per robot, so that mapping a chunk never disturbs the checker's own kinematics.
-        if id(robot) not in self._data:
-            self._data[id(robot)] = robot.model.createData()
-        return self._data[id(robot)]
+        if robot not in self._data:
+            self._data[robot] = robot.model.createData()
+        return self._data[robot]
 
     def gripper_step(self, robot: Robot, q_fingers: np.ndarray, v_fingers: np.ndarray, command: float) -> np.ndarray:
         """Next finger positions for a gripper command, within the finger velocity and acceleration limits."""

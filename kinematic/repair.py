@@ -66,7 +66,6 @@ class RepairReport:
     """What the repair did (kept in ``Verdict.info["repair"]``)."""
 
     iterations: int = 0
-    status: str = ""
     deviation_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
     deviation_rms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     active_constraints: list[str] = field(default_factory=list)
@@ -299,7 +298,6 @@ class Repair:
     ) -> Verdict:
         assert original.waypoints is not None and verdict.waypoints is not None
         deviation = verdict.waypoints - original.waypoints
-        report.status = "repaired"
         report.deviation_max = np.abs(deviation).max(axis=0)
         report.deviation_rms = np.sqrt((deviation**2).mean(axis=0))
         report.objective = self.objective(verdict.waypoints, original.waypoints)

@@ -44,10 +44,8 @@ class SegmentHit:
 
 @dataclass
 class SweepStats:
-    """Work done by the sweep (for benchmarks and tests)."""
+    """What the sweep saw across segments: the smallest distance evaluated at a midpoint [m]."""
 
-    midpoints: int = 0
-    distance_calls: int = 0
     min_distance: float = np.inf
 
 
@@ -73,7 +71,7 @@ def sweep_segment(
         d_end: Their signed distances (or lower bounds) at s = 1 [m].
         motion: Their motion bounds M over the whole segment [m].
         resolution_m: Smallest bound M worth bisecting [m].
-        stats: Optional counters.
+        stats: Collects the smallest midpoint distance across calls.
 
     Returns:
         One :class:`SegmentHit` per pair that is not certified free; empty when the segment is certified.
@@ -104,8 +102,6 @@ def sweep_segment(
             index, d_lo, d_hi = index[todo], d_lo[todo], d_hi[todo]
             s_mid = 0.5 * (s_lo + s_hi)
             d_mid = collision.distances(q_start + s_mid * (q_end - q_start), pairs[index])
-            stats.midpoints += 1
-            stats.distance_calls += len(index)
             stats.min_distance = min(stats.min_distance, float(d_mid.min()))
             colliding = d_mid < margin[index]
             for i in np.nonzero(colliding)[0]:

@@ -127,9 +127,6 @@ class Verdict:
     def reject(cls, reasons: list[Violation], **kwargs: Any) -> Verdict:
         return cls(passed=False, status=Status.REJECT, reasons=reasons, **kwargs)
 
-    def kinds(self) -> set[ViolationKind]:
-        return {v.kind for v in self.reasons}
-
     def summary(self) -> str:
         head = f"{self.status.value.upper():8s} min_distance={self.min_distance * 1e3:+.1f} mm"
         if not self.reasons:

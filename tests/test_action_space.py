@@ -77,3 +77,13 @@ def test_ee_delta_gripper_respects_finger_limits(panda: sf.Robot) -> None:
 def test_ee_delta_validates_width(panda: sf.Robot) -> None:
     with pytest.raises(sf.InputError, match=r"chunk: expected shape \(any, 7\)"):
         sf.EEDelta().validate(np.zeros((5, 6)), panda)
+
+
+def test_ee_delta_keeps_separate_kinematics_per_robot(panda: sf.Robot, ur5: sf.Robot) -> None:
+    """One EEDelta used on two robots maps each with its own model (never another robot's data)."""
+    space = sf.EEDelta(dt=0.05)
+    action = np.array([[0.005, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]])
+    on_panda = space.waypoints(action, panda.home, panda)
+    on_ur5 = space.waypoints(action, ur5.home, ur5)
+    assert on_panda.shape == (1, 9) and on_ur5.shape == (1, 6)
+    np.testing.assert_allclose(on_panda, sf.EEDelta(dt=0.05).waypoints(action, panda.home, panda))
