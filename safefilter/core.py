@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -169,6 +170,8 @@ class State:
         image: Camera image (H, W, 3) uint8, for the learned layer; None when absent.
         instruction: Language instruction, for the learned layer.
         t: Planning step index (the scheduler's warm-up counts it).
+        obs: Further named observations for the learned layer (e.g. ``ee_pose`` (7,), ``object_poses`` [m, xyzw],
+            ``goal`` [m]), each a flat numeric array; empty when absent. Keys follow the rollout files' ``obs``.
     """
 
     q: np.ndarray
@@ -176,6 +179,7 @@ class State:
     image: np.ndarray | None = None
     instruction: str | None = None
     t: int = 0
+    obs: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.q = as_float_array(self.q, "state.q", (None,))
@@ -191,3 +195,9 @@ class State:
         if isinstance(self.t, bool) or not isinstance(self.t, (int, np.integer)) or self.t < 0:
             raise InputError(f"state.t: expected an int >= 0, got {self.t!r}")
         self.t = int(self.t)
+        if not isinstance(self.obs, Mapping):
+            raise InputError(f"state.obs: expected a mapping of name -> array, got {type(self.obs).__name__}")
+        self.obs = {
+            str(key): as_float_array(np.ravel(np.asarray(value, dtype=object)).tolist(), f"state.obs[{key!r}]", (None,))
+            for key, value in self.obs.items()
+        }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -62,3 +64,13 @@ def test_as_float_array_accepts_ints_and_any_sizes() -> None:
     assert out.dtype == np.float64 and out.shape == (2, 2)
     with pytest.raises(sf.InputError, match=r"x: expected shape \(any, 3\)"):
         as_float_array([[1, 2]], "x", (None, 3))
+
+
+def test_state_obs_are_flat_float_arrays_and_malformed_ones_raise() -> None:
+    State, InputError = sf.State, sf.InputError
+    state = State(q=np.zeros(3), obs={"goal": [0.1, 0.2, 0.3], "ee_pose": np.ones((1, 7))})
+    assert state.obs["goal"].shape == (3,) and state.obs["ee_pose"].shape == (7,)
+    assert State(q=np.zeros(3)).obs == {}
+    for bad, needle in (({"goal": "abc"}, "state.obs['goal']"), ({"goal": [np.nan]}, "finite"), ([1.0], "mapping")):
+        with pytest.raises(InputError, match=re.escape(needle)):
+            State(q=np.zeros(3), obs=bad)
