@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-import scipy.sparse
 
 from safefilter.core import InputError, ViolationKind
+from safefilter.kinematic import _kernels
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 
@@ -190,14 +190,6 @@ class CollisionModel:
         # pair's bound only sums the joints on one chain and not on the other.
         self._pair_mask_a = (chain[self.pair_a] & ~chain[self.pair_b]).astype(np.float64)
         self._pair_mask_b = (chain[self.pair_b] & ~chain[self.pair_a]).astype(np.float64)
-        # Per-pair sums of per-geometry, per-joint motions as one product: selection[(g, j), p] = mask.
-        rows = np.concatenate([self.pair_a[:, None] * nq + np.arange(nq), self.pair_b[:, None] * nq + np.arange(nq)], 1)
-        columns = np.repeat(np.arange(len(self.pair_a)), 2 * nq)
-        values = np.concatenate([self._pair_mask_a, self._pair_mask_b], axis=1).ravel()
-        shape = (n_geometries * nq, len(self.pair_a))
-        selection = scipy.sparse.csr_matrix((values, (rows.ravel(), columns)), shape=shape)
-        # Dense while small (a BLAS product is fastest), sparse for large scenes.
-        self._pair_selection = selection.toarray() if shape[0] * shape[1] <= 2_000_000 else selection
         self._refresh_motion_base()
 
     def _refresh_motion_base(self) -> None:
@@ -266,13 +258,12 @@ class CollisionModel:
             # An attached object's reach from its joint enters the motion bounds; static objects do not.
             self._refresh_motion_base()
         # Gathered per pair once per pose change, not once per check.
-        a, b = self.pair_a[self._box_pairs], self.pair_b[self._box_pairs]
+        b = self.pair_b[self._box_pairs]
         self._pair_box = (
-            a,
-            self._box_rotation[b].transpose(1, 0, 2).copy(),
-            self._box_translation[b],
-            self._box_half[b],
-            self.sphere_radius[a],
+            self._box_pairs,
+            self._box_rotation[b].copy(),
+            self._box_translation[b].copy(),
+            self._box_half[b].copy(),
         )
         self._pose_version = self.scene.pose_version
 
@@ -296,22 +287,16 @@ class CollisionModel:
         See :meth:`sphere_lower_bounds` for what the bounds prove.
         """
         placements = self.joint_placements(configurations)
-        parent = self.parent_joint
-        # Coordinates lead (3, S, G) so that every later operation runs on contiguous (S, P) planes.
-        centers = np.einsum("sgij,gj->isg", placements[:, parent, :3, :], self._sphere_center_h)
-        difference = centers[:, :, self.pair_a] - centers[:, :, self.pair_b]
-        bounds = np.sqrt(np.einsum("isp,isp->sp", difference, difference)) - self._pair_radius
-        if len(self._box_pairs):
-            a, (r0, r1, r2), translation, half, radius = self._pair_box
-            delta = centers[:, :, a] - translation.T[:, None, :]
-            # delta in the object's frame, R^T delta, written out: einsum is slow on these small shapes.
-            offset = delta[0:1] * r0.T[:, None, :] + delta[1:2] * r1.T[:, None, :] + delta[2:3] * r2.T[:, None, :]
-            outside = np.maximum(np.abs(offset) - half.T[:, None, :], 0.0)
-            # Valid whenever positive (it then proves separation); a non-positive value only sends the pair to
-            # the exact distance, since every caller treats bounds below the margin that way.
-            box_bound = np.sqrt(np.einsum("isp,isp->sp", outside, outside)) - radius
-            bounds[:, self._box_pairs] = np.maximum(bounds[:, self._box_pairs], box_bound)
-        return bounds, centers, placements[:, :, :3, 3].copy()
+        return _kernels.sphere_bounds(
+            placements,
+            self.parent_joint,
+            self._sphere_center_h,
+            self.pair_a,
+            self.pair_b,
+            self.sphere_radius,
+            self._pair_radius,
+            *self._pair_box,
+        )
 
     def sphere_lower_bounds(self, configurations: np.ndarray) -> np.ndarray:
         """Lower bounds on every pair's signed distance [m], from bounding spheres and object boxes.
@@ -421,23 +406,19 @@ class CollisionModel:
             centers: Bounding-sphere centres at q_0..q_K, shape (3, K+1, G) (from :meth:`broadphase`).
             origins: Joint origins at q_0..q_K, shape (K+1, J, 3).
         """
-        n_steps = path.shape[0] - 1
-        dq = np.abs(np.diff(path, axis=0))  # (K, nq)
-        coefficients = self.coefficients_for_path(path)  # (G, nq)
-        start_centers = centers[:, :n_steps].transpose(1, 2, 0)  # (K, G, 3)
-        joint_origins = origins[:n_steps][:, self._joint_of_q]  # (K, nq, 3)
-        gap = start_centers[:, :, None, :] - joint_origins[:, None, :, :]
-        reach = np.sqrt(np.einsum("kgjx,kgjx->kgj", gap, gap)) + self.sphere_radius[None, :, None]
-        n_geometries, nq = coefficients.shape
-        below = (self._below * coefficients[:, None, :]).reshape(n_geometries * nq, nq)
-        inner = (below @ dq.T).reshape(n_geometries, nq, n_steps).transpose(2, 0, 1)  # (K, G, nq)
-        tight = np.where(self._revolute_q, np.minimum(coefficients, reach + inner), coefficients)
-        tight *= coefficients > 0  # joints off the geometry's chain stay at zero
-        motion = (tight * dq[:, None, :]).reshape(n_steps, n_geometries * nq)
-        return (
-            np.asarray(self._pair_selection.T @ motion.T).T
-            if scipy.sparse.issparse(self._pair_selection)
-            else motion @ self._pair_selection
+        return _kernels.segment_motion_bounds(
+            np.abs(np.diff(path, axis=0)),
+            centers,
+            origins,
+            self.coefficients_for_path(path),
+            self._below,
+            self._revolute_q,
+            self._joint_of_q,
+            self.sphere_radius,
+            self.pair_a,
+            self.pair_b,
+            self._pair_mask_a,
+            self._pair_mask_b,
         )
 
     @staticmethod

@@ -134,7 +134,7 @@ def test_tight_segment_bound_dominates_point_travel(panda: sf.Robot, rng: np.ran
     assert tighter > 0
 
 
-@pytest.mark.parametrize("n_boxes", [10, 200])  # a dense and a sparse pair-selection product
+@pytest.mark.parametrize("n_boxes", [10, 200])
 def test_segment_bounds_match_the_reference_formula(panda: sf.Robot, rng: np.random.Generator, n_boxes: int) -> None:
     model = _model(panda, sf.Scene.table_with_boxes(n_boxes, seed=3))
     path = np.clip(panda.home + np.cumsum(rng.normal(0, 0.05, (6, panda.nq)), axis=0), panda.lower, panda.upper)
@@ -151,3 +151,30 @@ def test_segment_bounds_match_the_reference_formula(panda: sf.Robot, rng: np.ran
         "kpj,pj,kj->kp", tight[:, model.pair_b], model._pair_mask_b, dq
     )
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("n_boxes", [0, 10])
+def test_broadphase_matches_the_reference_formula(panda: sf.Robot, rng: np.random.Generator, n_boxes: int) -> None:
+    model = _model(panda, sf.Scene.table_with_boxes(n_boxes, seed=4))
+    path = np.clip(panda.home + np.cumsum(rng.normal(0, 0.1, (4, panda.nq)), axis=0), panda.lower, panda.upper)
+    bounds, centers, origins = model.broadphase(path)
+    # Written out with Pinocchio's own placements: sphere-sphere bounds, raised by the sphere-to-box bound.
+    data = panda.model.createData()
+    for s, q in enumerate(path):
+        pin.forwardKinematics(panda.model, data, q)
+        world = np.array(
+            [data.oMi[int(j)].act(c) for j, c in zip(model.parent_joint, model.sphere_center)]
+        )  # (G, 3); static objects sit on joint 0, the identity
+        np.testing.assert_allclose(centers[:, s].T, world, atol=1e-12)
+        np.testing.assert_allclose(origins[s], [data.oMi[j].translation for j in range(panda.model.njoints)])
+        expected = (
+            np.linalg.norm(world[model.pair_a] - world[model.pair_b], axis=1)
+            - model.sphere_radius[model.pair_a]
+            - model.sphere_radius[model.pair_b]
+        )
+        for p in np.nonzero(model.parent_joint[model.pair_b] == 0)[0]:
+            a, b = model.pair_a[p], model.pair_b[p]
+            local = model._box_rotation[b].T @ (world[a] - model._box_translation[b])
+            outside = np.maximum(np.abs(local) - model._box_half[b], 0.0)
+            expected[p] = max(expected[p], np.linalg.norm(outside) - model.sphere_radius[a])
+        np.testing.assert_allclose(bounds[s], expected, atol=1e-12)

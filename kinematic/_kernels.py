@@ -1,0 +1,166 @@
+"""Compiled inner loops of the collision broadphase and the segment motion bounds (numba).
+
+The NumPy versions of these loops spent most of their time in per-call overhead on small arrays (a few hundred
+pairs, K + 1 configurations); one compiled pass over the same data is several times faster. The maths is the one
+documented on :meth:`safefilter.kinematic.collision.CollisionModel.broadphase` and
+:meth:`~safefilter.kinematic.collision.CollisionModel.segment_motion_bounds`; ``tests/test_collision.py`` checks
+both against their NumPy reference formulas.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["segment_motion_bounds", "sphere_bounds"]
+
+
+@numba.njit(cache=True, fastmath=False)
+def sphere_bounds(
+    placements: np.ndarray,
+    parent_joint: np.ndarray,
+    sphere_center_h: np.ndarray,
+    pair_a: np.ndarray,
+    pair_b: np.ndarray,
+    sphere_radius: np.ndarray,
+    pair_radius: np.ndarray,
+    box_pairs: np.ndarray,
+    box_rotation: np.ndarray,
+    box_translation: np.ndarray,
+    box_half: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pair lower bounds (S, P) [m], sphere centres (3, S, G) and joint origins (S, J, 3).
+
+    Args:
+        placements: Joint placements (S, J, 4, 4) in the world frame.
+        parent_joint: Joint of each geometry (G,).
+        sphere_center_h: Bounding-sphere centre of each geometry in its joint frame, homogeneous (G, 4).
+        pair_a: First geometry of each pair (P,); its sphere enters the sphere-to-box bound.
+        pair_b: Second geometry of each pair (P,).
+        sphere_radius: Bounding-sphere radius of each geometry (G,) [m].
+        pair_radius: Sum of the two sphere radii of each pair (P,) [m].
+        box_pairs: Pairs whose second geometry is static (B,): they also get a sphere-to-box bound.
+        box_rotation: World rotation of each such pair's box (B, 3, 3).
+        box_translation: World centre of each such pair's box (B, 3) [m].
+        box_half: Half extents of each such pair's box (B, 3) [m].
+    """
+    n_configs, n_joints = placements.shape[0], placements.shape[1]
+    n_geometries, n_pairs = parent_joint.shape[0], pair_a.shape[0]
+    centers = np.empty((3, n_configs, n_geometries))
+    origins = np.empty((n_configs, n_joints, 3))
+    bounds = np.empty((n_configs, n_pairs))
+    for s in range(n_configs):
+        for j in range(n_joints):
+            for i in range(3):
+                origins[s, j, i] = placements[s, j, i, 3]
+        for g in range(n_geometries):
+            m = placements[s, parent_joint[g]]
+            c = sphere_center_h[g]
+            for i in range(3):
+                centers[i, s, g] = m[i, 0] * c[0] + m[i, 1] * c[1] + m[i, 2] * c[2] + m[i, 3] * c[3]
+        for p in range(n_pairs):
+            a, b = pair_a[p], pair_b[p]
+            dx = centers[0, s, a] - centers[0, s, b]
+            dy = centers[1, s, a] - centers[1, s, b]
+            dz = centers[2, s, a] - centers[2, s, b]
+            bounds[s, p] = math.sqrt(dx * dx + dy * dy + dz * dz) - pair_radius[p]
+    tighten_with_boxes(bounds, centers, pair_a, sphere_radius, box_pairs, box_rotation, box_translation, box_half)
+    return bounds, centers, origins
+
+
+@numba.njit(cache=True, fastmath=False)
+def tighten_with_boxes(
+    bounds: np.ndarray,
+    centers: np.ndarray,
+    pair_a: np.ndarray,
+    sphere_radius: np.ndarray,
+    box_pairs: np.ndarray,
+    box_rotation: np.ndarray,
+    box_translation: np.ndarray,
+    box_half: np.ndarray,
+) -> None:
+    """Raise each box pair's bound to its sphere-to-box bound where that is larger (in place)."""
+    n_configs = bounds.shape[0]
+    for s in range(n_configs):
+        for i in range(box_pairs.shape[0]):
+            p = box_pairs[i]
+            a = pair_a[p]
+            d0 = centers[0, s, a] - box_translation[i, 0]
+            d1 = centers[1, s, a] - box_translation[i, 1]
+            d2 = centers[2, s, a] - box_translation[i, 2]
+            squared = 0.0
+            for axis in range(3):
+                # R^T delta: the sphere centre in the box's frame.
+                offset = box_rotation[i, 0, axis] * d0 + box_rotation[i, 1, axis] * d1 + box_rotation[i, 2, axis] * d2
+                outside = abs(offset) - box_half[i, axis]
+                if outside > 0.0:
+                    squared += outside * outside
+            box_bound = math.sqrt(squared) - sphere_radius[a]
+            if box_bound > bounds[s, p]:
+                bounds[s, p] = box_bound
+
+
+@numba.njit(cache=True, fastmath=False)
+def segment_motion_bounds(
+    dq_abs: np.ndarray,
+    centers: np.ndarray,
+    origins: np.ndarray,
+    coefficients: np.ndarray,
+    below: np.ndarray,
+    revolute_q: np.ndarray,
+    joint_of_q: np.ndarray,
+    sphere_radius: np.ndarray,
+    pair_a: np.ndarray,
+    pair_b: np.ndarray,
+    mask_a: np.ndarray,
+    mask_b: np.ndarray,
+) -> np.ndarray:
+    """Per-pair motion bounds (K, P) [m] of each segment, tightened by the configuration at its start.
+
+    Args:
+        dq_abs: |q_k - q_{k-1}| of each segment (K, nq).
+        centers: Sphere centres at q_0..q_K (3, K+1, G) (only q_0..q_{K-1} are read).
+        origins: Joint origins at q_0..q_K (K+1, J, 3).
+        coefficients: Chain coefficients r_{j,g} (G, nq).
+        below: below[g, j, i] = 1 when joint i lies between joint j and geometry g (G, nq, nq).
+        revolute_q: Whether each coordinate is revolute (nq,).
+        joint_of_q: Pinocchio joint index of each coordinate (nq,).
+        sphere_radius: Bounding-sphere radius of each geometry (G,) [m].
+        pair_a: First geometry of each pair (P,).
+        pair_b: Second geometry of each pair (P,).
+        mask_a: Joints on a's chain and not on b's (P, nq).
+        mask_b: Joints on b's chain and not on a's (P, nq).
+    """
+    n_steps, nq = dq_abs.shape
+    n_geometries, n_pairs = coefficients.shape[0], pair_a.shape[0]
+    motion = np.zeros((n_steps, n_geometries, nq))
+    for k in range(n_steps):
+        for g in range(n_geometries):
+            for j in range(nq):
+                chain = coefficients[g, j]
+                if chain <= 0.0:
+                    continue
+                tight = chain
+                if revolute_q[j]:
+                    o = joint_of_q[j]
+                    dx = centers[0, k, g] - origins[k, o, 0]
+                    dy = centers[1, k, g] - origins[k, o, 1]
+                    dz = centers[2, k, g] - origins[k, o, 2]
+                    reach = math.sqrt(dx * dx + dy * dy + dz * dz) + sphere_radius[g]
+                    for i in range(nq):
+                        if below[g, j, i] != 0.0:
+                            reach += coefficients[g, i] * dq_abs[k, i]
+                    if reach < tight:
+                        tight = reach
+                motion[k, g, j] = tight * dq_abs[k, j]
+    out = np.zeros((n_steps, n_pairs))
+    for k in range(n_steps):
+        for p in range(n_pairs):
+            a, b = pair_a[p], pair_b[p]
+            total = 0.0
+            for j in range(nq):
+                total += motion[k, a, j] * mask_a[p, j] + motion[k, b, j] * mask_b[p, j]
+            out[k, p] = total
+    return out
