@@ -14,7 +14,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["segment_motion_bounds", "sphere_bounds"]
+__all__ = ["PRISMATIC", "REVOLUTE", "joint_placements", "segment_motion_bounds", "sphere_bounds"]
 
 
 @numba.njit(cache=True, fastmath=False)
@@ -164,3 +164,82 @@ def segment_motion_bounds(
                 total += motion[k, a, j] * mask_a[p, j] + motion[k, b, j] * mask_b[p, j]
             out[k, p] = total
     return out
+
+
+#: Joint kinds the compiled forward kinematics handles (a robot with any other joint uses Pinocchio's loop).
+REVOLUTE, PRISMATIC = 0, 1
+
+
+@numba.njit(cache=True, fastmath=False)
+def joint_placements(
+    configurations: np.ndarray,
+    parents: np.ndarray,
+    static_placements: np.ndarray,
+    kinds: np.ndarray,
+    axes: np.ndarray,
+    idx_q: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """World placements (S, J, 4, 4) of every joint of a chain of 1-dof revolute / prismatic joints, in ``out``.
+
+    .. math::
+
+        {}^0M_j(q) = {}^0M_{\\lambda(j)}(q)\\, M_j^{static}\\, \\exp(\\hat a_j q_{i_j})
+
+    with the joint's unit axis :math:`a_j` (Rodrigues' formula for a revolute joint, a translation along
+    :math:`a_j` for a prismatic one). Joint 0 is the world (identity); parents precede children.
+
+    Args:
+        configurations: Joint positions (S, nq) [rad] / [m].
+        parents: Parent joint of each joint (J,).
+        static_placements: Each joint's placement in its parent, as 4x4 (J, 4, 4).
+        kinds: :data:`REVOLUTE` or :data:`PRISMATIC` per joint (J,) (entry 0 unused).
+        axes: Unit axis of each joint in its own frame (J, 3).
+        idx_q: Index of each joint's coordinate in q (J,).
+        out: Output (>= S, J, 4, 4); row 0 of every configuration must hold the identity.
+    """
+    n_configs, n_joints = configurations.shape[0], parents.shape[0]
+    motion = np.zeros((4, 4))
+    local = np.zeros((4, 4))
+    for s in range(n_configs):
+        for j in range(1, n_joints):
+            value = configurations[s, idx_q[j]]
+            x, y, z = axes[j, 0], axes[j, 1], axes[j, 2]
+            motion[:, :] = 0.0
+            motion[3, 3] = 1.0
+            if kinds[j] == REVOLUTE:
+                c, sn = math.cos(value), math.sin(value)
+                t = 1.0 - c
+                motion[0, 0] = c + x * x * t
+                motion[0, 1] = x * y * t - z * sn
+                motion[0, 2] = x * z * t + y * sn
+                motion[1, 0] = y * x * t + z * sn
+                motion[1, 1] = c + y * y * t
+                motion[1, 2] = y * z * t - x * sn
+                motion[2, 0] = z * x * t - y * sn
+                motion[2, 1] = z * y * t + x * sn
+                motion[2, 2] = c + z * z * t
+            else:
+                motion[0, 0] = motion[1, 1] = motion[2, 2] = 1.0
+                motion[0, 3] = x * value
+                motion[1, 3] = y * value
+                motion[2, 3] = z * value
+            static = static_placements[j]
+            for r in range(4):
+                for col in range(4):
+                    local[r, col] = (
+                        static[r, 0] * motion[0, col]
+                        + static[r, 1] * motion[1, col]
+                        + static[r, 2] * motion[2, col]
+                        + static[r, 3] * motion[3, col]
+                    )
+            parent = out[s, parents[j]]
+            target = out[s, j]
+            for r in range(4):
+                for col in range(4):
+                    target[r, col] = (
+                        parent[r, 0] * local[0, col]
+                        + parent[r, 1] * local[1, col]
+                        + parent[r, 2] * local[2, col]
+                        + parent[r, 3] * local[3, col]
+                    )

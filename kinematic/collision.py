@@ -139,6 +139,7 @@ class CollisionModel:
             self._box_center[gid] = 0.5 * (np.array(box.min_) + np.array(box.max_))
             self._box_half[gid] = 0.5 * (np.array(box.max_) - np.array(box.min_))
         self._placements = np.tile(np.eye(4), (1, model.njoints, 1, 1))
+        self._chain = _compiled_chain(model)
         self._build_motion_bounds()
         self._pose_version = -1
         self._object_versions: dict[int, int] = {}
@@ -272,6 +273,9 @@ class CollisionModel:
         n, njoints = configurations.shape[0], self.robot.model.njoints
         if self._placements.shape[0] < n:
             self._placements = np.tile(np.eye(4), (n, njoints, 1, 1))
+        if self._chain is not None:
+            _kernels.joint_placements(configurations, *self._chain, self._placements)
+            return self._placements[:n]
         model, data = self.robot.model, self.data
         # One `homogeneous` read per joint is the cheapest way out of Pinocchio (cheaper than FK in NumPy).
         for s in range(n):
@@ -433,3 +437,31 @@ class CollisionModel:
             Shape (P,) or (S, P).
         """
         return dq_abs @ pair_coefficients.T
+
+
+_AXES = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
+
+
+def _compiled_chain(model: pin.Model) -> tuple[np.ndarray, ...] | None:
+    """The joint description of :func:`_kernels.joint_placements`, or None when a joint is not 1-dof R / P."""
+    njoints = model.njoints
+    parents = np.array(model.parents, dtype=np.int64)
+    static = np.array([model.jointPlacements[j].homogeneous for j in range(njoints)])
+    kinds = np.zeros(njoints, dtype=np.int64)
+    axes = np.zeros((njoints, 3))
+    idx_q = np.zeros(njoints, dtype=np.int64)
+    for j in range(1, njoints):
+        joint = model.joints[j]
+        name = joint.shortname().removeprefix("JointModel")
+        if joint.nq != 1 or joint.nv != 1:
+            return None
+        if name in ("RX", "RY", "RZ", "PX", "PY", "PZ"):
+            kinds[j] = _kernels.REVOLUTE if name[0] == "R" else _kernels.PRISMATIC
+            axes[j] = _AXES[name[1]]
+        elif name in ("RevoluteUnaligned", "PrismaticUnaligned"):
+            kinds[j] = _kernels.REVOLUTE if name[0] == "R" else _kernels.PRISMATIC
+            axes[j] = np.asarray(joint.extract().axis, dtype=np.float64)
+        else:
+            return None
+        idx_q[j] = joint.idx_q
+    return parents, static, kinds, axes, idx_q

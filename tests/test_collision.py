@@ -178,3 +178,17 @@ def test_broadphase_matches_the_reference_formula(panda: sf.Robot, rng: np.rando
             outside = np.maximum(np.abs(local) - model._box_half[b], 0.0)
             expected[p] = max(expected[p], np.linalg.norm(outside) - model.sphere_radius[a])
         np.testing.assert_allclose(bounds[s], expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("preset", ["panda", "ur5"])
+def test_compiled_joint_placements_match_pinocchio(preset: str, rng: np.random.Generator) -> None:
+    robot = sf.Robot.from_preset(preset)
+    model = _model(robot, sf.Scene.table_with_boxes(0))
+    assert model._chain is not None
+    configurations = rng.uniform(robot.lower, robot.upper, (8, robot.nq))
+    got = model.joint_placements(configurations).copy()
+    data = robot.model.createData()
+    for s, q in enumerate(configurations):
+        pin.forwardKinematics(robot.model, data, q)
+        for j in range(robot.model.njoints):
+            np.testing.assert_allclose(got[s, j], data.oMi[j].homogeneous, atol=1e-12)
