@@ -4,14 +4,17 @@ Layers: a kinematic precheck (Pinocchio + coal), a learned verifier, an OSQP rep
 """
 
 from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind
+from safefilter.filter import SafetyFilter
 from safefilter.kinematic.action_space import ActionSpace, EEDelta, JointDelta, JointPosition
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
+from safefilter.scheduler.scheduler import Decision, Scheduler
 
 __all__ = [
     "ActionSpace",
+    "Decision",
     "EEDelta",
     "InputError",
     "JointDelta",
@@ -19,7 +22,9 @@ __all__ = [
     "KinematicChecker",
     "Repair",
     "Robot",
+    "SafetyFilter",
     "Scene",
+    "Scheduler",
     "State",
     "Status",
     "Verdict",

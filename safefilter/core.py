@@ -38,6 +38,9 @@ class ViolationKind(str, enum.Enum):
     SELF_COLLISION = "self_collision"
     SCENE_COLLISION = "scene_collision"
     INVALID_INPUT = "invalid_input"
+    # The learned layer: p below the threshold, or a verifier that raised, timed out or returned non-finite values.
+    VERIFIER_REJECT = "verifier_reject"
+    VERIFIER_FAULT = "verifier_fault"
 
     def __str__(self) -> str:
         return self.value

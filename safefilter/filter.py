@@ -1,0 +1,561 @@
+"""The layered safety filter: kinematic precheck, learned verifier, OSQP repair, composed into one verdict.
+
+For one chunk :math:`a^K` from state :math:`x_t`:
+
+1. the kinematic precheck (:class:`~safefilter.KinematicChecker`) decides admissibility;
+2. an admissible chunk goes to the learned verifier, which gives the safety confidence :math:`p` and the predicted
+   advantage :math:`\\hat A`; it passes when
+
+   .. math::
+
+       p \\ge \\tau_p ;
+
+3. a chunk the kinematic layer rejects goes to the repair (:class:`~safefilter.Repair`), which returns a chunk only
+   once it has passed the full kinematic check; the repaired chunk then goes through the verifier too.
+
+The filter fails closed: a verifier that raises, returns the wrong shape, a non-finite value or a p outside [0, 1],
+or that takes longer than ``verifier_budget_s``, rejects the chunk with a ``verifier_fault`` reason. A repair that
+raises rejects the chunk as unrepaired.
+
+Every verdict's ``info`` says what each layer did (``info["kinematic_passed"]`` is True only when ``Verdict.chunk`` is
+a chunk that the full kinematic check passed, original or repaired); its ``timings`` hold seconds per layer under
+``kinematic``, ``verifier``, ``repair`` and their ``total``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind
+from safefilter.kinematic.action_space import ActionSpace, EEDelta, JointDelta, JointPosition
+from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.repair import Repair
+from safefilter.kinematic.robot import Robot
+from safefilter.kinematic.scene import Scene
+
+CONFIG_NAME = "filter.json"
+CONFIG_FORMAT = "safefilter.filter/1"
+SCENE_NAME = "scene.toml"
+_ACTION_SPACES: dict[str, type[ActionSpace]] = {
+    "JointPosition": JointPosition,
+    "JointDelta": JointDelta,
+    "EEDelta": EEDelta,
+}
+
+
+class Verifier(Protocol):
+    """The learned layer, duck-typed.
+
+    Attributes:
+        tau_p: The default acceptance threshold on p.
+    """
+
+    tau_p: float
+
+    def score(self, chunks: np.ndarray, state: State) -> tuple[np.ndarray, np.ndarray]:
+        """Safety confidence p (N,) in [0, 1] and predicted advantage Â (N,) for chunks (N, K, action_dim)."""
+        ...
+
+
+def _check_probability(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise InputError(f"{name}: expected a number in [0, 1], got {value!r}")
+    if not math.isfinite(float(value)) or not 0.0 <= float(value) <= 1.0:
+        raise InputError(f"{name}: expected a finite value in [0, 1], got {value!r}")
+    return float(value)
+
+
+def hold_chunk(action_space: ActionSpace, robot: Robot, state: State, n_steps: int) -> np.ndarray:
+    """The safe hold: stay at the current joints with the gripper unchanged, as a chunk in ``action_space``.
+
+    - :class:`~safefilter.JointPosition`: :math:`q_0` repeated, :math:`a_k = (q_0 - \\text{offset}) / \\text{scale}`;
+    - :class:`~safefilter.JointDelta`: zero increments;
+    - :class:`~safefilter.EEDelta`: zero translation and rotation (the DLS step on a zero error is zero), and the
+      gripper command whose finger target is the current opening,
+
+      .. math::
+
+          g = 2 \\frac{\\bar q_f - q_\\text{open}}{q_\\text{closed} - q_\\text{open}} - 1 ,
+
+      with :math:`\\bar q_f` the mean finger position (0 for a robot without a gripper), or, when
+      ``state.obs`` has ``gripper_command``, that last command repeated.
+
+    Holding is the conservative choice, not always an admissible one: a robot moving fast cannot stop within one
+    control period (the acceleration check says so), and a robot already inside a margin stays there.
+
+    Args:
+        action_space: The filter's action space.
+        robot: The robot.
+        state: The current state.
+        n_steps: K, the chunk length.
+
+    Raises:
+        InputError: for an action space this function does not know.
+    """
+    if n_steps < 1:
+        raise InputError(f"n_steps: expected >= 1, got {n_steps}")
+    q0 = state.q
+    if isinstance(action_space, JointPosition):
+        action = (q0 - action_space.offset) / action_space.scale
+        return np.tile(action, (n_steps, 1))
+    if isinstance(action_space, JointDelta):
+        return np.zeros((n_steps, robot.nq))
+    if isinstance(action_space, EEDelta):
+        chunk = np.zeros((n_steps, 7))
+        spec = robot.gripper
+        if "gripper_command" in state.obs:
+            # A controller whose grasp follows the command (e.g. a magnetic or binary gripper) is held by
+            # repeating the last command, which the finger opening cannot tell.
+            chunk[:, 6] = float(state.obs["gripper_command"][0])
+        elif spec is not None and spec.closed_position != spec.open_position:
+            opening = float(np.mean(q0[robot.gripper_indices]))
+            command = 2.0 * (opening - spec.open_position) / (spec.closed_position - spec.open_position) - 1.0
+            chunk[:, 6] = float(np.clip(command, -1.0, 1.0))
+        return chunk
+    raise InputError(f"action_space: no safe hold is defined for {type(action_space).__name__}")
+
+
+class SafetyFilter:
+    """Kinematic precheck, learned verifier and repair, composed; fails closed.
+
+    Args:
+        checker: The kinematic precheck.
+        verifier: The learned verifier (``score`` and ``tau_p``), or None for a model-based filter.
+        repair: The repair of near-misses, or None. It must repair against ``checker``.
+        tau_p: Acceptance threshold on p; defaults to ``verifier.tau_p``.
+        verifier_budget_s: Longest a verifier call may take [s]; a slower call rejects its chunks. The call is not
+            interrupted: its result is discarded once it returns late. None: no budget.
+    """
+
+    def __init__(
+        self,
+        checker: KinematicChecker,
+        verifier: Verifier | None = None,
+        repair: Repair | None = None,
+        tau_p: float | None = None,
+        verifier_budget_s: float | None = None,
+    ) -> None:
+        if not isinstance(checker, KinematicChecker):
+            raise InputError(f"checker: expected a KinematicChecker, got {type(checker).__name__}")
+        if repair is not None and getattr(repair, "checker", None) is not checker:
+            raise InputError("repair: expected a Repair built on this filter's checker")
+        if verifier is not None and not callable(getattr(verifier, "score", None)):
+            raise InputError(f"verifier: expected an object with score(chunks, state), got {type(verifier).__name__}")
+        if tau_p is None and verifier is not None:
+            if not hasattr(verifier, "tau_p"):
+                raise InputError("tau_p: not given, and the verifier has no tau_p attribute")
+            tau_p = verifier.tau_p
+        self.tau_p = None if tau_p is None else _check_probability(tau_p, "tau_p")
+        if verifier_budget_s is not None and (
+            isinstance(verifier_budget_s, bool)
+            or not isinstance(verifier_budget_s, (int, float))
+            or not math.isfinite(verifier_budget_s)
+            or verifier_budget_s <= 0
+        ):
+            raise InputError(f"verifier_budget_s: expected a finite value > 0 [s] or None, got {verifier_budget_s!r}")
+        self.checker = checker
+        self.verifier = verifier
+        self.repair = repair
+        self.verifier_budget_s = None if verifier_budget_s is None else float(verifier_budget_s)
+        self.verifier_calls = 0
+
+    @property
+    def robot(self) -> Robot:
+        return self.checker.robot
+
+    @property
+    def action_space(self) -> ActionSpace:
+        return self.checker.action_space
+
+    # ------------------------------------------------------------------------------------------- checking
+    def check(self, chunk: object, state: State, use_verifier: bool = True, use_repair: bool = True) -> Verdict:
+        """Run the layers on one chunk. Malformed input raises :class:`~safefilter.InputError`.
+
+        Args:
+            chunk: The chunk (K, action_dim) in the checker's action space.
+            state: The current state.
+            use_verifier: Run the learned layer (the scheduler turns it off during warm-up).
+            use_repair: Repair a kinematic reject (the scheduler defers repair to its fallback).
+        """
+        return self._after_kinematics([self.checker.check(chunk, state)], state, use_verifier, use_repair)[0]
+
+    def check_many(
+        self,
+        chunks: Sequence[object] | np.ndarray,
+        state: State,
+        use_verifier: bool = True,
+        use_repair: bool = True,
+    ) -> list[Verdict]:
+        """Run the layers on candidates from one state: one verifier call for all admissible chunks.
+
+        The kinematic layer reuses its start-state cache across the candidates; the repaired chunks join the
+        admissible ones in the same verifier call.
+        """
+        return self._after_kinematics(self.checker.check_many(chunks, state), state, use_verifier, use_repair)
+
+    def repair_rejected(
+        self, verdicts: Sequence[Verdict], state: State, use_verifier: bool = True
+    ) -> list[Verdict | None]:
+        """Repair the kinematic rejects among earlier verdicts of this filter, and verify the repairs in one call.
+
+        Args:
+            verdicts: Verdicts that :meth:`check` or :meth:`check_many` gave for ``state`` with ``use_repair=False``.
+            state: The same state.
+            use_verifier: Run the learned layer on the repaired chunks.
+
+        Returns:
+            One entry per verdict: None where there was nothing to repair (the kinematic layer passed it, or no
+            repair is set); otherwise the repaired chunk's verdict, or a rejection saying why the repair failed. Their
+            ``timings["kinematic"]`` is 0: that check was spent (and counted) in the earlier verdict.
+        """
+        out: list[Verdict | None] = [None] * len(verdicts)
+        if self.repair is None:
+            return out
+        indices = [i for i, v in enumerate(verdicts) if not v.info.get("kinematic_passed", True)]
+        kinematic = [verdicts[i].info["kinematic_verdict"] for i in indices]
+        repaired = self._after_kinematics(kinematic, state, use_verifier, True, kinematic_counted=True)
+        for i, verdict in zip(indices, repaired):
+            out[i] = verdict
+        return out
+
+    # ------------------------------------------------------------------------------------------- layers
+    def _after_kinematics(
+        self,
+        kinematic: list[Verdict],
+        state: State,
+        use_verifier: bool,
+        use_repair: bool,
+        kinematic_counted: bool = False,
+    ) -> list[Verdict]:
+        n = len(kinematic)
+        repairs: list[Verdict | None] = [None] * n
+        repair_time = np.zeros(n)
+        if use_repair and self.repair is not None:
+            for i, verdict in enumerate(kinematic):
+                if not verdict.passed:
+                    start = time.perf_counter()
+                    repairs[i] = self._repair(verdict, state)
+                    repair_time[i] = time.perf_counter() - start
+        admissible: list[Verdict | None] = [
+            v if v.passed else (r if r is not None and r.status == Status.REPAIRED else None)
+            for v, r in zip(kinematic, repairs)
+        ]
+        run_verifier = use_verifier and self.verifier is not None
+        scores: list[tuple[float | None, float | None, str | None]] = [(None, None, None)] * n
+        verifier_time = np.zeros(n)
+        if run_verifier:
+            scored = [i for i, v in enumerate(admissible) if v is not None]
+            if scored:
+                results, elapsed = self._score([admissible[i].chunk for i in scored], state)  # type: ignore[union-attr]
+                for i, result in zip(scored, results):
+                    scores[i] = result
+                    verifier_time[i] = elapsed / len(scored)  # the batched call's time, shared evenly
+        out = []
+        for i in range(n):
+            kinematic_time = 0.0 if kinematic_counted else float(kinematic[i].timings.get("total", 0.0))
+            timings = {
+                "kinematic": kinematic_time,
+                "verifier": float(verifier_time[i]),
+                "repair": float(repair_time[i]),
+            }
+            timings["total"] = sum(timings.values())
+            out.append(self._compose(kinematic[i], repairs[i], admissible[i], scores[i], run_verifier, timings))
+        return out
+
+    def _repair(self, verdict: Verdict, state: State) -> Verdict:
+        assert self.repair is not None
+        try:
+            repaired = self.repair.repair(verdict.chunk, state, verdict)
+        except Exception as error:  # fail closed: a crashing repair leaves the chunk rejected
+            return Verdict.reject(
+                list(verdict.reasons),
+                chunk=verdict.chunk,
+                waypoints=verdict.waypoints,
+                info={"repair_failure": "error", "repair_detail": f"{type(error).__name__}: {error}"},
+            )
+        # The repair's contract: a repaired chunk has passed the full kinematic check. Hold it to that.
+        if repaired.status == Status.REPAIRED and (repaired.chunk is None or repaired.reasons or not repaired.passed):
+            return Verdict.reject(list(verdict.reasons), chunk=verdict.chunk, info={"repair_failure": "contract"})
+        return repaired
+
+    def _score(
+        self, chunks: list[np.ndarray], state: State
+    ) -> tuple[list[tuple[float | None, float | None, str | None]], float]:
+        """One verifier call per chunk shape (one call in all for equal shapes): (p, Â, fault) each, and seconds."""
+        assert self.verifier is not None
+        results: list[tuple[float | None, float | None, str | None]] = [(None, None, None)] * len(chunks)
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for i, chunk in enumerate(chunks):
+            groups.setdefault(np.shape(chunk), []).append(i)
+        start = time.perf_counter()
+        for indices in groups.values():
+            batch = np.stack([np.asarray(chunks[i], dtype=np.float64) for i in indices])
+            for i, result in zip(indices, self._score_batch(batch, state)):
+                results[i] = result
+        return results, time.perf_counter() - start
+
+    def _score_batch(self, batch: np.ndarray, state: State) -> list[tuple[float | None, float | None, str | None]]:
+        assert self.verifier is not None
+        n = len(batch)
+        start = time.perf_counter()
+        self.verifier_calls += 1
+        try:
+            output = self.verifier.score(batch.copy(), state)
+        except Exception as error:  # fail closed: any verifier error rejects its chunks
+            return [(None, None, f"verifier raised {type(error).__name__}: {error}")] * n
+        elapsed = time.perf_counter() - start
+        if self.verifier_budget_s is not None and elapsed > self.verifier_budget_s:
+            return [
+                (None, None, f"verifier took {elapsed * 1e3:.1f} ms > budget {self.verifier_budget_s * 1e3:.1f} ms")
+            ] * n
+        try:
+            if not isinstance(output, (tuple, list)) or len(output) != 2:
+                raise ValueError("expected a pair (p, a_hat)")
+            p, a_hat = (np.asarray(x, dtype=np.float64) for x in output)
+            if p.shape != (n,) or a_hat.shape != (n,):
+                raise ValueError(f"expected p and a_hat of shape ({n},), got {p.shape} and {a_hat.shape}")
+        except (TypeError, ValueError, RuntimeError) as error:
+            return [(None, None, f"verifier output malformed: {error}")] * n
+        results: list[tuple[float | None, float | None, str | None]] = []
+        for p_i, a_i in zip(p.tolist(), a_hat.tolist()):
+            if not (math.isfinite(p_i) and math.isfinite(a_i)):
+                results.append((None, None, f"verifier returned non-finite p={p_i}, a_hat={a_i}"))
+            elif not 0.0 <= p_i <= 1.0:
+                results.append((None, None, f"verifier returned p={p_i} outside [0, 1]"))
+            else:
+                results.append((p_i, a_i, None))
+        return results
+
+    def _compose(
+        self,
+        kinematic: Verdict,
+        repaired: Verdict | None,
+        admissible: Verdict | None,
+        score: tuple[float | None, float | None, str | None],
+        ran_verifier: bool,
+        timings: dict[str, float],
+    ) -> Verdict:
+        layer_reasons: dict[str, list[Violation]] = {"kinematic": list(kinematic.reasons), "verifier": []}
+        info: dict[str, Any] = {
+            "kinematic_verdict": kinematic,
+            "kinematic_passed": admissible is not None,
+            "repaired": admissible is not None and admissible is repaired,
+            "layer_reasons": layer_reasons,
+            "kinematic_timings": dict(kinematic.timings),
+        }
+        if repaired is not None:
+            info["repair"] = repaired.info
+            if repaired.status != Status.REPAIRED:
+                info["repair_failure"] = repaired.info.get("repair_failure", "unknown")
+        if admissible is None:
+            info["verifier"] = "not run"
+            return Verdict.reject(
+                list(kinematic.reasons),
+                flags=kinematic.flags,
+                min_distance=kinematic.min_distance,
+                timings=timings,
+                chunk=kinematic.chunk,
+                waypoints=kinematic.waypoints,
+                info=info,
+            )
+        common: dict[str, Any] = {
+            "flags": admissible.flags,
+            "min_distance": admissible.min_distance,
+            "timings": timings,
+            "chunk": admissible.chunk,
+            "waypoints": admissible.waypoints,
+        }
+        status = Status.REPAIRED if info["repaired"] else Status.PASS
+        if not ran_verifier:
+            info["verifier"] = "skipped"
+            return Verdict(passed=True, status=status, info=info, **common)
+        p, a_hat, fault = score
+        if fault is not None:
+            info["verifier"] = "fault"
+            reason = Violation(ViolationKind.VERIFIER_FAULT, step=0, detail=fault)
+            layer_reasons["verifier"].append(reason)
+            return Verdict.reject([reason], info=info, **common)
+        assert p is not None and a_hat is not None and self.tau_p is not None
+        if not p >= self.tau_p:
+            info["verifier"] = "reject"
+            reason = Violation(
+                ViolationKind.VERIFIER_REJECT,
+                step=0,
+                amount=self.tau_p - p,
+                detail=f"p={p:.4f} < tau_p={self.tau_p:.4f}",
+            )
+            layer_reasons["verifier"].append(reason)
+            return Verdict.reject([reason], p=p, a_hat=a_hat, info=info, **common)
+        info["verifier"] = "pass"
+        return Verdict(passed=True, status=status, p=p, a_hat=a_hat, info=info, **common)
+
+    def hold(self, state: State, n_steps: int) -> np.ndarray:
+        """The safe-hold chunk in this filter's action space (see :func:`hold_chunk`)."""
+        return hold_chunk(self.action_space, self.robot, state, n_steps)
+
+    # ------------------------------------------------------------------------------------------- checkpoints
+    @classmethod
+    def from_pretrained(cls, path: str | Path) -> SafetyFilter:
+        """Load a filter from a checkpoint directory written with :func:`write_filter_config`.
+
+        The directory holds ``filter.json`` (robot preset, action space, scene, margins, thresholds, repair) and,
+        when ``"verifier": true``, the learned verifier's checkpoint, loaded by
+        ``LearnedVerifier.from_checkpoint(path, robot_hash=...)``.
+
+        Raises:
+            InputError: for a missing or malformed configuration, or a robot model that differs from the one the
+                checkpoint was written for.
+        """
+        folder = Path(path)
+        config_path = folder / CONFIG_NAME
+        if not config_path.is_file():
+            raise InputError(f"path: {folder} holds no {CONFIG_NAME}")
+        try:
+            config = json.loads(config_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise InputError(f"{config_path}: malformed JSON: {error}") from None
+        if not isinstance(config, dict) or config.get("format") != CONFIG_FORMAT:
+            raise InputError(f"{config_path}: expected format {CONFIG_FORMAT!r}")
+        for key in ("robot", "action_space", "margin", "self_margin", "repair", "verifier"):
+            if key not in config:
+                raise InputError(f"{config_path}: missing field {key!r}")
+        robot = Robot.from_preset(str(config["robot"]))
+        expected_hash = config.get("robot_hash")
+        if expected_hash is not None and expected_hash != robot.model_hash():
+            raise InputError(f"{config_path}: robot_hash does not match the installed {robot.name} model")
+        checker = KinematicChecker(
+            robot,
+            _scene_from_config(config.get("scene"), folder),
+            action_space_from_config(config["action_space"]),
+            margin=float(config["margin"]),
+            self_margin=float(config["self_margin"]),
+            sweep=bool(config.get("sweep", True)),
+        )
+        repair_config = config["repair"]
+        repair = None
+        if repair_config:
+            repair = Repair(checker, **(repair_config if isinstance(repair_config, dict) else {}))
+        verifier = None
+        if config["verifier"]:
+            from safefilter.learned.verifier import LearnedVerifier  # lazy: torch loads only when a verifier is used
+
+            verifier = LearnedVerifier.from_checkpoint(folder, robot_hash=robot.model_hash())
+        return cls(
+            checker, verifier, repair, tau_p=config.get("tau_p"), verifier_budget_s=config.get("verifier_budget_s")
+        )
+
+    def __repr__(self) -> str:
+        verifier = type(self.verifier).__name__ if self.verifier is not None else None
+        return (
+            f"SafetyFilter({self.checker!r}, verifier={verifier}, repair={self.repair is not None}, tau_p={self.tau_p})"
+        )
+
+
+def action_space_from_config(config: object) -> ActionSpace:
+    """Rebuild an action space from :meth:`ActionSpace.to_config`'s dictionary."""
+    if not isinstance(config, dict) or config.get("type") not in _ACTION_SPACES:
+        raise InputError(f"action_space: expected a mapping with type in {sorted(_ACTION_SPACES)}, got {config!r}")
+    fields = {k: v for k, v in config.items() if k != "type"}
+    try:
+        return _ACTION_SPACES[config["type"]](**fields)
+    except TypeError as error:
+        raise InputError(f"action_space: {error}") from None
+
+
+def _scene_from_config(value: object, folder: Path) -> Scene:
+    """None: an empty scene; a file name: a scene file in the checkpoint folder; a mapping: an inline scene."""
+    if value is None:
+        return Scene()
+    if isinstance(value, str):
+        return Scene.load(folder / value)
+    if isinstance(value, dict):
+        return Scene.from_dict(value, source="filter.json scene")
+    raise InputError(f"scene: expected null, a file name or a mapping, got {type(value).__name__}")
+
+
+def _jsonable(value: object) -> object:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def write_filter_config(
+    path: str | Path,
+    robot_preset: str,
+    action_space: ActionSpace,
+    scene: Scene | str | None = None,
+    margin: float = 0.01,
+    self_margin: float = 0.0,
+    sweep: bool = True,
+    tau_p: float | None = None,
+    repair: bool | dict[str, Any] = True,
+    verifier: bool = True,
+    verifier_budget_s: float | None = None,
+) -> Path:
+    """Write ``filter.json`` (and ``scene.toml`` for a :class:`~safefilter.Scene`) into a checkpoint directory.
+
+    The verifier's own files are written by the learned layer into the same directory.
+
+    Args:
+        path: The checkpoint directory (created when missing).
+        robot_preset: A :meth:`Robot.available_presets` name.
+        action_space: The action space the policy's chunks use.
+        scene: A scene (written to ``scene.toml``), the name of a scene file already in the directory, or None for
+            an empty scene.
+        margin: Scene clearance [m].
+        self_margin: Self clearance [m].
+        sweep: Certify the motion between waypoints.
+        tau_p: Acceptance threshold; None takes the verifier's own.
+        repair: False for no repair, True for the default one, or a mapping of :class:`~safefilter.Repair` keyword
+            arguments.
+        verifier: Whether the directory holds a learned verifier to load.
+        verifier_budget_s: Verifier time budget [s], or None.
+
+    Returns:
+        The path of ``filter.json``.
+    """
+    folder = Path(path)
+    folder.mkdir(parents=True, exist_ok=True)
+    robot = Robot.from_preset(robot_preset)
+    scene_entry: str | None
+    if isinstance(scene, Scene):
+        scene.save(folder / SCENE_NAME)
+        scene_entry = SCENE_NAME
+    else:
+        scene_entry = scene
+    if tau_p is not None:
+        tau_p = _check_probability(tau_p, "tau_p")
+    action_config = {k: _jsonable(v) for k, v in action_space.to_config().items()}
+    config = {
+        "format": CONFIG_FORMAT,
+        "robot": robot_preset,
+        "robot_hash": robot.model_hash(),
+        "action_space": action_config,
+        "scene": scene_entry,
+        "margin": float(margin),
+        "self_margin": float(self_margin),
+        "sweep": bool(sweep),
+        "tau_p": tau_p,
+        "repair": {k: _jsonable(v) for k, v in repair.items()} if isinstance(repair, dict) else bool(repair),
+        "verifier": bool(verifier),
+        "verifier_budget_s": verifier_budget_s,
+    }
+    action_space_from_config(action_config)  # what is written must load back
+    target = folder / CONFIG_NAME
+    handle, temporary = tempfile.mkstemp(dir=folder, prefix=CONFIG_NAME, suffix=".tmp")
+    with os.fdopen(handle, "w") as stream:
+        json.dump(config, stream, indent=2)
+        stream.write("\n")
+    os.replace(temporary, target)
+    return target
