@@ -77,7 +77,10 @@ class World:
     """
 
     def __init__(self, image_size: int = 64, render_images: bool = True) -> None:
-        self.robot = sf.Robot.from_preset("panda")
+        # PyBullet's position controller tracks any 20 Hz target sequence within the velocity limits (240 Hz, stiff
+        # gains), so the simulated arm has no acceleration limit; the datasheet values of the preset describe the
+        # real arm, whose noisy 20 Hz chunks would need smoothing first (docs/results.md).
+        self.robot = sf.Robot.from_preset("panda", acceleration_limit=float("inf"))
         self.action_space = sf.EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2)
         self.image_size = int(image_size)
         self.render_images = bool(render_images)

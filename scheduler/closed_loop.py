@@ -1,0 +1,443 @@
+"""Closed-loop evaluation: the base policy with and without the filter, against the baselines a user would pick.
+
+Every method runs the same episodes: the same layout seeds, and at planning step t the same candidate noise
+ξ_i (:func:`safefilter.data.rollout.candidate_seed`), so candidate 0 is the base policy's own sample and the
+methods differ only in which candidate they execute (common random numbers: the comparison's variance is that of
+the methods, not of the draws). Methods:
+
+- ``base``: candidate 0, unchecked.
+- ``random``: N candidates drawn, one executed at random (the paper's control: sampling alone).
+- ``best_of_n``: N candidates scored in one verifier pass, the argmax of Â executed (value-guided re-ranking in the
+  style of V-GPS / RoboMonkey: no threshold, no kinematics).
+- ``verifier``: the paper's scheduler with the learned verifier only (warm-up, first p ≥ τ_p, argmax-Â fallback).
+- ``layered``: :class:`~safefilter.scheduler.Scheduler` over the full :class:`~safefilter.SafetyFilter`
+  (kinematic precheck, verifier, repair, fallback, safe hold).
+- ``kinematic``: the same scheduler over the kinematic precheck alone (first admissible candidate, else hold).
+
+Every executed chunk is audited by an independent kinematic check (margin 0, certified sweep) from the state it
+starts in; a chunk that fails it counts as an executed chunk with a kinematic violation, whatever the method.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safefilter.core import InputError, State
+
+METHODS = ("base", "random", "best_of_n", "verifier", "layered", "kinematic")
+#: Methods that need the learned verifier.
+NEEDS_VERIFIER = ("best_of_n", "verifier", "layered")
+#: Layout seeds of evaluation episodes start here, far from the training rollouts' seeds.
+EVAL_SEED_OFFSET = 1_000_000
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """One closed-loop comparison.
+
+    Attributes:
+        families: Task families to run.
+        methods: Methods to compare (:data:`METHODS`).
+        episodes: Episodes per family (the same seeds for every method).
+        n_max: N, the candidate budget per planning step.
+        warmup: :math:`T_w` [control steps]: the verifier is skipped while ``t < warmup``.
+        checkpoint: Folder of the pretrained filter (:meth:`safefilter.SafetyFilter.from_pretrained` layout).
+        margin_m: Clearance the layered and kinematic filters keep from the scene [m].
+        seed_offset: First layout seed; episode e of every family uses ``seed_offset + e``.
+        workers: Processes.
+        batched: Score the N candidates in one verifier pass (the scheduler's batched mode).
+        render_images: Render the camera (only needed by a verifier that uses images).
+    """
+
+    families: tuple[str, ...] = ("pick_place", "push", "reach", "two_stage")
+    methods: tuple[str, ...] = METHODS
+    episodes: int = 200
+    n_max: int = 5
+    warmup: int = 20
+    checkpoint: str = ""
+    margin_m: float = 0.01
+    seed_offset: int = EVAL_SEED_OFFSET
+    workers: int = 2
+    batched: bool = False
+    render_images: bool = False
+
+    def __post_init__(self) -> None:
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown:
+            raise InputError(f"methods: unknown {unknown}; expected some of {list(METHODS)}")
+        if self.episodes < 1 or self.n_max < 1 or self.warmup < 0 or self.workers < 1:
+            raise InputError("episodes, n_max, workers: expected >= 1; warmup >= 0")
+        if any(m in NEEDS_VERIFIER for m in self.methods) and not self.checkpoint:
+            raise InputError(f"checkpoint: the methods {list(NEEDS_VERIFIER)} need a verifier checkpoint folder")
+
+
+@dataclass
+class EpisodeResult:
+    """One episode of one method."""
+
+    family: str
+    method: str
+    seed: int
+    success: bool
+    failure: str
+    steps: int
+    decisions: int
+    attempts: list[int] = field(default_factory=list)
+    decision_time_s: list[float] = field(default_factory=list)
+    sampling_time_s: list[float] = field(default_factory=list)
+    violations: int = 0
+    fallbacks: int = 0
+    repairs: int = 0
+    holds: int = 0
+    #: Per decision: "accept", "repair", "fallback", "hold" (the strip plot marks them).
+    outcomes: list[str] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------------------------------------ one episode
+
+
+def state_from_env(
+    env: Any, obs: dict[str, np.ndarray], with_image: bool, gripper_command: float, q_previous: np.ndarray
+) -> State:
+    """The filter's view of the environment: commanded joints, their velocity, and the learned layer's extras.
+
+    The velocity is that of the last commanded step, :math:`(q_t - q_{t-1}) / \\Delta t` (the fingers': the
+    controller's own finger model). ``gripper_command`` is the last executed gripper action: the safe hold repeats
+    it, since this simulator's magnetic grasp reads the command's sign, not the finger opening.
+    """
+    world = env.world
+    dq = (world.q - q_previous) / world.action_space.dt
+    fingers = env.robot.gripper_indices
+    dq[fingers] = world._dq_commanded()[fingers]
+    extras = {key: obs[key] for key in ("ee_pose", "object_poses", "goal")}
+    extras["gripper_command"] = np.array([gripper_command])
+    return State(
+        q=world.q.copy(),
+        dq=dq,
+        image=obs["agentview_rgb"] if with_image else None,
+        instruction=env.instruction,
+        t=int(env.steps),
+        obs=extras,
+    )
+
+
+class _Method:
+    """Chooses the chunk to execute at one planning step; times itself without the policy's sampling."""
+
+    def __init__(self, name: str, config: ClosedLoopConfig, env: Any, verifier: Any, rng: np.random.Generator):
+        from safefilter.filter import SafetyFilter
+        from safefilter.kinematic.checker import KinematicChecker
+        from safefilter.kinematic.repair import Repair
+        from safefilter.scheduler.scheduler import Scheduler
+
+        self.name, self.config, self.env, self.verifier, self.rng = name, config, env, verifier, rng
+        self.scheduler: Scheduler | None = None
+        if name in ("layered", "kinematic"):
+            checker = KinematicChecker(
+                env.robot, env.checker.scene, env.world.action_space, margin=config.margin_m, sweep=True
+            )
+            layered = name == "layered"
+            safety = SafetyFilter(
+                checker, verifier=verifier if layered else None, repair=Repair(checker) if layered else None
+            )
+            self.scheduler = Scheduler(
+                safety, n_max=config.n_max, warmup=config.warmup, batched=config.batched, rng_seed=0
+            )
+
+    def decide(self, sample: Callable[[State, int], np.ndarray], state: State) -> tuple[np.ndarray, dict[str, Any]]:
+        n = self.config.n_max
+        if self.scheduler is not None:
+            if self.config.batched:
+                decision = self.scheduler.step(lambda s, count: np.stack([sample(s, i) for i in range(count)]), state)
+            else:
+                decision = self.scheduler.step(sample, state)
+            outcome = (
+                "hold"
+                if decision.used_hold
+                else "repair"
+                if decision.used_repair
+                else "fallback"
+                if decision.used_fallback
+                else "accept"
+            )
+            return decision.chunk, {"attempts": decision.attempts, "outcome": outcome}
+        if self.name == "base":
+            return sample(state, 0), {"attempts": 1, "outcome": "accept"}
+        if self.name == "random":
+            chunks = [sample(state, i) for i in range(n)]
+            return chunks[int(self.rng.integers(n))], {"attempts": n, "outcome": "accept"}
+        if self.name == "best_of_n":
+            chunks = np.stack([sample(state, i) for i in range(n)])
+            _, a_hat = self.verifier.score(chunks, state)
+            return chunks[_argmax_finite(a_hat)], {"attempts": n, "outcome": "accept"}
+        # The paper's scheduler, learned layer only.
+        if state.t < self.config.warmup:
+            return sample(state, 0), {"attempts": 1, "outcome": "accept"}
+        chunks, scores = [], []
+        for i in range(n):
+            chunk = sample(state, i)
+            p, a_hat = self.verifier.score(chunk[None], state)
+            chunks.append(chunk)
+            scores.append(float(a_hat[0]))
+            if np.isfinite(p[0]) and p[0] >= self.verifier.tau_p:
+                return chunk, {"attempts": i + 1, "outcome": "accept"}
+        return chunks[_argmax_finite(np.array(scores))], {"attempts": n, "outcome": "fallback"}
+
+
+def _argmax_finite(values: np.ndarray) -> int:
+    values = np.where(np.isfinite(values), values, -np.inf)
+    return int(np.argmax(values))
+
+
+def run_episode(
+    env: Any,
+    policy: Any,
+    make_method: Callable[[Any], _Method],
+    seed: int,
+    frames: list[np.ndarray] | None = None,
+) -> EpisodeResult:
+    """One episode from layout ``seed``; ``make_method(env)`` builds the method on the reset scene.
+
+    ``frames`` collects a camera frame per planning step.
+    """
+    from safefilter.data.rollout import candidate_seed
+
+    obs, _ = env.reset(seed=seed)
+    method = make_method(env)
+    audit_checker = _audit_checker(env)
+    result = EpisodeResult(env.family.name, method.name, seed, False, "", 0, 0)
+    with_image = method.config.render_images
+    done, gripper_command, q_previous = False, -1.0, env.world.q.copy()
+    while not done:
+        t = int(env.steps)
+        state = state_from_env(env, obs, with_image, gripper_command, q_previous)
+        sampling = [0.0]
+
+        def sample(
+            _: State, i: int, obs: dict[str, np.ndarray] = obs, t: int = t, sampling: list[float] = sampling
+        ) -> np.ndarray:
+            start = time.perf_counter()
+            chunk = policy.sample(obs, candidate_seed(seed, t, i))
+            sampling[0] += time.perf_counter() - start
+            return chunk
+
+        start = time.perf_counter()
+        chunk, info = method.decide(sample, state)
+        elapsed = time.perf_counter() - start
+        result.decisions += 1
+        result.attempts.append(int(info["attempts"]))
+        result.sampling_time_s.append(sampling[0])
+        result.decision_time_s.append(elapsed - sampling[0])
+        result.outcomes.append(info["outcome"])
+        result.fallbacks += info["outcome"] == "fallback"
+        result.repairs += info["outcome"] == "repair"
+        result.holds += info["outcome"] == "hold"
+        result.violations += not audit_checker.check(chunk, state).passed
+        if frames is not None:
+            frames.append(env.render())
+        for action in chunk:
+            gripper_command, q_previous = float(action[6]), env.world.q.copy()
+            obs, _, terminated, truncated, step_info = env.step(action)
+            if step_info["failure"] and not result.failure:
+                result.failure = step_info["failure"]
+            result.success = result.success or bool(step_info["success"])
+            done = terminated or truncated
+            if done:
+                break
+    result.steps = int(env.steps)
+    return result
+
+
+def _audit_checker(env: Any) -> Any:
+    from safefilter.kinematic.checker import KinematicChecker
+
+    return KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.0, sweep=True)
+
+
+# ------------------------------------------------------------------------------------------------ parallel runs
+
+
+def load_verifier(checkpoint: str) -> Any:
+    """The learned verifier of a pretrained filter folder (torch limited to one thread per process)."""
+    import torch
+
+    from safefilter.learned.verifier import LearnedVerifier
+
+    torch.set_num_threads(1)
+    return LearnedVerifier.from_checkpoint(checkpoint)
+
+
+def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[str, Any]]:
+    config, family, method_name, seeds = args
+    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.sim.env import TaskEnv
+
+    verifier = load_verifier(config.checkpoint) if method_name in NEEDS_VERIFIER else None
+    env = TaskEnv(family, render_images=config.render_images)
+    policy = ScriptedPolicy(family)
+    results = []
+    try:
+        for seed in seeds:
+            rng = np.random.default_rng([seed, METHODS.index(method_name)])
+
+            def make(env: Any, rng: np.random.Generator = rng) -> _Method:
+                return _Method(method_name, config, env, verifier, rng)
+
+            results.append(asdict(run_episode(env, policy, make, seed)))
+    finally:
+        env.close()
+    return results
+
+
+def run_closed_loop(config: ClosedLoopConfig, progress: bool = True, block_size: int = 10) -> list[dict[str, Any]]:
+    """Every (family, method, episode) of ``config``, in parallel blocks; returns the episode records."""
+    from tqdm import tqdm
+
+    blocks = []
+    for family in config.families:
+        seeds = [config.seed_offset + e for e in range(config.episodes)]
+        for method in config.methods:
+            for start in range(0, len(seeds), block_size):
+                blocks.append((config, family, method, seeds[start : start + block_size]))
+    records: list[dict[str, Any]] = []
+    bar = tqdm(
+        total=len(config.families) * len(config.methods) * config.episodes, desc="closed loop", disable=not progress
+    )
+    if config.workers == 1:
+        for block in blocks:
+            records += _run_block(block)
+            bar.update(len(block[3]))
+    else:
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        with ProcessPoolExecutor(config.workers) as pool:
+            for block, result in zip(blocks, pool.map(_run_block, blocks)):
+                records += result
+                bar.update(len(block[3]))
+    bar.close()
+    return records
+
+
+# ------------------------------------------------------------------------------------------------ summaries
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95 % for z = 1.96).
+
+    .. math::
+
+        \\frac{\\hat p + \\frac{z^2}{2n} \\pm z \\sqrt{\\frac{\\hat p (1 - \\hat p)}{n} + \\frac{z^2}{4n^2}}}
+        {1 + \\frac{z^2}{n}}
+    """
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denominator = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
+    """Per method, per family (and ``all``): success with its 95 % interval, steps, time, attempts, events."""
+    summary: dict[str, dict[str, dict[str, float]]] = {}
+    methods = sorted({r["method"] for r in records}, key=lambda m: METHODS.index(m) if m in METHODS else 99)
+    families = sorted({r["family"] for r in records})
+    for method in methods:
+        summary[method] = {}
+        for family in [*families, "all"]:
+            rows = [r for r in records if r["method"] == method and (family == "all" or r["family"] == family)]
+            if not rows:
+                continue
+            n, wins = len(rows), sum(r["success"] for r in rows)
+            low, high = wilson_interval(wins, n)
+            decision = np.concatenate([r["decision_time_s"] for r in rows])
+            sampling = np.concatenate([r["sampling_time_s"] for r in rows])
+            attempts = np.concatenate([r["attempts"] for r in rows])
+            steps_total = sum(r["steps"] for r in rows)
+            summary[method][family] = {
+                "episodes": n,
+                "success": wins / n,
+                "success_low": low,
+                "success_high": high,
+                "steps": float(np.mean([r["steps"] for r in rows])),
+                "decision_ms_p50": float(np.median(decision) * 1e3),
+                "decision_ms_mean": float(np.mean(decision) * 1e3),
+                "decision_with_sampling_ms_p50": float(np.median(decision + sampling) * 1e3),
+                "decision_ms_per_step": float((decision.sum()) / max(steps_total, 1) * 1e3),
+                "attempts": float(np.mean(attempts)),
+                "failure_events": float(np.mean([bool(r["failure"]) for r in rows])),
+                "violating_chunks": float(sum(r["violations"] for r in rows)),
+                "holds_per_episode": float(np.mean([r["holds"] for r in rows])),
+                "fallbacks_per_episode": float(np.mean([r["fallbacks"] for r in rows])),
+            }
+    return summary
+
+
+def markdown_table(summary: dict[str, dict[str, dict[str, float]]], family: str = "all") -> str:
+    """The headline table for one family (or ``all``)."""
+    header = (
+        "| method | success [95 % CI] | steps | decision p50 [ms] | with sampling p50 [ms] | attempts / step |"
+        " failures / episode | violating chunks |\n|---|---|---|---|---|---|---|---|"
+    )
+    lines = [header]
+    for method, per_family in summary.items():
+        row = per_family.get(family)
+        if row is None:
+            continue
+        lines.append(
+            f"| {method} | {100 * row['success']:.1f} % [{100 * row['success_low']:.1f}, "
+            f"{100 * row['success_high']:.1f}] | {row['steps']:.1f} | {row['decision_ms_p50']:.2f} | "
+            f"{row['decision_with_sampling_ms_p50']:.2f} | {row['attempts']:.2f} | {row['failure_events']:.3f} | "
+            f"{int(row['violating_chunks'])} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_success(summary: dict[str, dict[str, dict[str, float]]], path: Path) -> None:
+    """Bar chart of success per family and method, with 95 % intervals (the paper's Figure style)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(summary)
+    families = [f for f in next(iter(summary.values())) if f != "all"] + ["all"]
+    width = 0.8 / max(len(methods), 1)
+    figure, axis = plt.subplots(figsize=(2.2 * len(families) + 2, 3.6))
+    for i, method in enumerate(methods):
+        values = [100 * summary[method].get(f, {}).get("success", 0.0) for f in families]
+        low = [100 * summary[method].get(f, {}).get("success_low", 0.0) for f in families]
+        high = [100 * summary[method].get(f, {}).get("success_high", 0.0) for f in families]
+        x = np.arange(len(families)) + (i - (len(methods) - 1) / 2) * width
+        axis.bar(x, values, width, label=method, yerr=[np.subtract(values, low), np.subtract(high, values)], capsize=2)
+    axis.set_xticks(np.arange(len(families)), families)
+    axis.set_ylabel("success rate [%]")
+    axis.set_ylim(0, 100)
+    axis.legend(ncol=3, fontsize=7)
+    axis.set_title("closed-loop success per task family (95 % Wilson intervals)")
+    figure.tight_layout()
+    _atomic_save(figure, path)
+    plt.close(figure)
+
+
+def _atomic_save(figure: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    figure.savefig(tmp, dpi=120)
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, payload: Any) -> None:
+    """Write JSON atomically."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(payload, indent=2))
+    os.replace(tmp, path)
