@@ -93,6 +93,7 @@ class KinematicChecker:
         self._collision: CollisionModel | None = None
         self._structure_version = -1
         self._start: _StartState | None = None
+        _ = self.collision  # compile the pairs and load the kernels here, not in the first check of a loop
 
     # ------------------------------------------------------------------------------------------- plumbing
     @property
