@@ -1,0 +1,627 @@
+r"""Training data of the learned verifier: labelled chunks held in memory, episode splits and batch samplers.
+
+:class:`ChunkTable` reads every labelled chunk of one or more rollout files (layout in
+:mod:`safefilter.data.dataset`) into numpy arrays. Chunks that share a context x_t (the executed chunk at t and the
+counterfactual candidates drawn at t) share one *context row*: its state vector and image are stored once, and
+the context index doubles as the candidate-group id used by the ranking term.
+
+:func:`split_by_episode` splits by episode (never by chunk, so no context leaks across splits).
+
+:class:`BalancedBatchSampler` gives every batch exactly :math:`n_- = \lfloor 0.3 B + 0.5 \rfloor` negatives, the
+paper's fixed 30% share; :class:`UniformBatchSampler` streams the natural class mix (the plain-BCE ablation);
+:class:`GroupBatchSampler` draws whole candidate groups for the ranking term. All three shard their batches over
+DDP ranks: batch i of the epoch goes to rank i mod world_size, and every rank gets the same number of batches.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from safefilter.core import InputError
+from safefilter.data.dataset import _demo_names, _meta, _obs_rows
+from safefilter.learned.batch import ContextBatch, StateSpec
+
+__all__ = [
+    "BalancedBatchSampler",
+    "ChunkTable",
+    "EpisodeSplit",
+    "GroupBatchSampler",
+    "UniformBatchSampler",
+    "split_by_episode",
+]
+
+PathLike = str | os.PathLike
+#: Image observation keys tried in order (ours, then robomimic's).
+IMAGE_KEYS = ("agentview_rgb", "agentview_image")
+
+
+@dataclass
+class ChunkTable:
+    """Every labelled chunk of some rollout files, in memory. M chunks, C contexts, E episodes.
+
+    Per chunk (length M):
+        chunks: (M, K, A) float32 action chunks (the executed a_t..a_{t+K-1}, or candidate n's chunk).
+        context: (M,) int64 context row of the chunk (= candidate-group id: chunks of one x_t share it).
+        binary: (M,) int8 label, 1 = valid (pass), 0 = invalid.
+        soft: (M,) float32 soft label σ((Ã − τ_A)/τ_temp).
+        advantage_tilde: (M,) float32 Ã.
+        collision: (M,) int8, 1 when a collision flag d_{t+1}..d_{t+K} is set on the chunk's branch.
+        candidate_index: (M,) int64, -1 for the executed chunk, n >= 0 for candidate n.
+    Per context (length C):
+        context_states: (C, S) float32 state vectors (``state_keys``, as :class:`StateSpec` builds them).
+        context_images: (C, H, W, 3) uint8 images, or None when loaded without images.
+        context_episode: (C,) int64 episode id.
+        context_t: (C,) int64 planning step t.
+        context_instruction: (C,) int64 index into ``instructions``.
+    Per episode (length E; ids number every demo of the files in order, unlabelled ones included):
+        episode_success, episode_failed: (E,) bool attributes of the episode.
+        episode_task_id: (E,) int64.
+    Other:
+        instructions: Distinct instruction strings.
+        tasks: task id -> task name.
+        state_keys: Observation keys of the state vector, in order.
+        state_sizes: Flattened size of each key's piece of the state vector (e.g. (9, 7, 28, 3)), when known.
+        sources: The files read.
+    """
+
+    chunks: np.ndarray
+    context: np.ndarray
+    binary: np.ndarray
+    soft: np.ndarray
+    advantage_tilde: np.ndarray
+    collision: np.ndarray
+    candidate_index: np.ndarray
+    context_states: np.ndarray
+    context_episode: np.ndarray
+    context_t: np.ndarray
+    context_instruction: np.ndarray
+    episode_success: np.ndarray
+    episode_failed: np.ndarray
+    episode_task_id: np.ndarray
+    instructions: list[str]
+    tasks: dict[int, str]
+    state_keys: tuple[str, ...]
+    context_images: np.ndarray | None = None
+    state_sizes: tuple[int, ...] = ()
+    sources: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        m = self.chunks.shape[0]
+        if self.chunks.ndim != 3:
+            raise InputError(f"chunks: expected (M, K, A), got shape {self.chunks.shape}")
+        for name in ("context", "binary", "soft", "advantage_tilde", "collision", "candidate_index"):
+            if getattr(self, name).shape != (m,):
+                raise InputError(f"{name}: expected shape ({m},), got {getattr(self, name).shape}")
+        c = self.context_states.shape[0]
+        for name in ("context_episode", "context_t", "context_instruction"):
+            if getattr(self, name).shape != (c,):
+                raise InputError(f"{name}: expected shape ({c},), got {getattr(self, name).shape}")
+        if m and (self.context.min() < 0 or self.context.max() >= c):
+            raise InputError(f"context: expected indices in [0, {c}), got [{self.context.min()}, {self.context.max()}]")
+        if self.context_images is not None and self.context_images.shape[0] != c:
+            raise InputError(f"context_images: expected {c} rows, got {self.context_images.shape[0]}")
+        if not np.all(np.isin(self.binary, (0, 1))):
+            raise InputError("binary: expected 0/1 labels")
+        self.state_sizes = tuple(int(size) for size in self.state_sizes)
+        if self.state_sizes and sum(self.state_sizes) != self.context_states.shape[1]:
+            raise InputError(f"state_sizes: {self.state_sizes} do not sum to S = {self.context_states.shape[1]}")
+
+    # ----------------------------------------------------------------------------------------------- per chunk
+
+    def __len__(self) -> int:
+        return int(self.chunks.shape[0])
+
+    @property
+    def episode(self) -> np.ndarray:
+        """(M,) episode id of each chunk."""
+        return self.context_episode[self.context]
+
+    @property
+    def chunk_start(self) -> np.ndarray:
+        """(M,) planning step t of each chunk."""
+        return self.context_t[self.context]
+
+    @property
+    def task_id(self) -> np.ndarray:
+        """(M,) task id of each chunk."""
+        return self.episode_task_id[self.episode]
+
+    @property
+    def chunk_len(self) -> int:
+        return int(self.chunks.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.chunks.shape[2])
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.context_states.shape[1])
+
+    def batch(self, rows: np.ndarray, with_images: bool = True) -> ContextBatch:
+        """The :class:`ContextBatch` of chunk rows ``rows`` (images only when loaded and ``with_images``)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        ctx = self.context[rows]
+        images = None
+        if with_images:
+            if self.context_images is None:
+                raise InputError("with_images: the table was loaded without images (with_images=False)")
+            images = torch.from_numpy(self.context_images[ctx])
+        return ContextBatch(
+            instructions=[self.instructions[i] for i in self.context_instruction[ctx].tolist()],
+            states=torch.from_numpy(self.context_states[ctx]),
+            chunks=torch.from_numpy(self.chunks[rows]),
+            images=images,
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """Counts for logs: chunks, contexts, episodes, negative share, collision share, tasks."""
+        m = len(self)
+        return {
+            "chunks": m,
+            "contexts": int(self.context_states.shape[0]),
+            "episodes": int(np.unique(self.context_episode).size),
+            "negative_share": float(np.mean(self.binary == 0)) if m else float("nan"),
+            "collision_share": float(np.mean(self.collision == 1)) if m else float("nan"),
+            "candidate_share": float(np.mean(self.candidate_index >= 0)) if m else float("nan"),
+            "tasks": {str(k): v for k, v in sorted(self.tasks.items())},
+            "state_keys": list(self.state_keys),
+            "chunk_shape": [self.chunk_len, self.action_dim],
+            "state_dim": self.state_dim,
+            "images": self.context_images is not None,
+        }
+
+    # ----------------------------------------------------------------------------------------------- loading
+
+    @classmethod
+    def from_files(
+        cls,
+        paths: PathLike | Sequence[PathLike],
+        state_spec: StateSpec | None = None,
+        with_images: bool = True,
+        progress: bool = True,
+        max_episodes: int | None = None,
+    ) -> ChunkTable:
+        """Load every labelled chunk of ``paths`` (unlabelled demos are skipped but keep their episode id).
+
+        Args:
+            paths: One rollout file or several; their episodes are numbered in order.
+            state_spec: How to build the state vector (default :class:`StateSpec`'s keys).
+            with_images: Also load the camera image of every context (``agentview_rgb`` / ``agentview_image``).
+            progress: Show a tqdm bar over episodes (on stderr).
+            max_episodes: Read only the first this many episodes of all files (for quick runs).
+
+        Raises:
+            InputError: On a missing file, no labelled chunk at all, a missing obs key, or K / A that differ
+                between episodes.
+        """
+        spec = state_spec if state_spec is not None else StateSpec()
+        files = [Path(paths)] if isinstance(paths, (str, os.PathLike)) else [Path(p) for p in paths]
+        if not files:
+            raise InputError("paths: expected at least one rollout file")
+        for path in files:
+            if not path.is_file():
+                raise InputError(f"paths: no such file {str(path)!r}")
+        parts: dict[str, list[np.ndarray]] = {
+            key: []
+            for key in (
+                "chunks",
+                "context",
+                "binary",
+                "soft",
+                "advantage_tilde",
+                "collision",
+                "candidate_index",
+                "context_states",
+                "context_images",
+                "context_episode",
+                "context_t",
+                "context_instruction",
+            )
+        }
+        instructions: dict[str, int] = {}
+        tasks: dict[int, str] = {}
+        success: list[bool] = []
+        failed: list[bool] = []
+        task_ids: list[int] = []
+        shape: tuple[int, int] | None = None
+        state_sizes: tuple[int, ...] = ()
+        n_contexts = 0
+        handles = [h5py.File(path, "r") for path in files]
+        try:
+            demos = [(handle, name) for handle in handles for name in _demo_names(handle)]
+            if max_episodes is not None:
+                demos = demos[: max(0, int(max_episodes))]
+            for handle, name in tqdm(demos, desc="loading chunks", unit="episode", disable=not progress):
+                episode_id = len(success)
+                demo = handle["data"][name]
+                meta = _meta(handle, demo)
+                success.append(bool(demo.attrs.get("success", False)))
+                failed.append(bool(demo.attrs.get("failed", False)))
+                task_ids.append(meta["task_id"])
+                if tasks.setdefault(meta["task_id"], meta["task"]) != meta["task"]:
+                    raise InputError(
+                        f"{demo.name}: task id {meta['task_id']} is {meta['task']!r} here and "
+                        f"{tasks[meta['task_id']]!r} elsewhere"
+                    )
+                if "labels" not in demo or demo["labels"]["chunk_start"].shape[0] == 0:
+                    continue
+                group = demo["labels"]
+                starts = group["chunk_start"][()].astype(np.int64)
+                cands = group["candidate_index"][()].astype(np.int64)
+                K = int(group.attrs["K"])
+                rows, context = np.unique(starts, return_inverse=True)
+                obs_rows = {key: _rows(demo, key, rows) for key in spec.keys if key in demo["obs"]}
+                states = spec.vector_from_obs(obs_rows, np.arange(rows.size))  # raises on a missing key
+                sizes = spec.sizes_from_obs(obs_rows)
+                if state_sizes and sizes != state_sizes:
+                    raise InputError(f"{demo.name}/obs: state pieces of sizes {sizes}, earlier ones {state_sizes}")
+                state_sizes = sizes
+                actions = demo["actions"][()]
+                cand_chunks = demo["candidates"]["chunks"][()] if np.any(cands >= 0) else None
+                cand_group = (
+                    {int(t): g for g, t in enumerate(demo["candidates"]["t"][()].tolist())}
+                    if cand_chunks is not None
+                    else {}
+                )
+                chunks = np.empty((starts.size, K, actions.shape[1]), dtype=np.float32)
+                for j, (t, n) in enumerate(zip(starts.tolist(), cands.tolist())):
+                    chunks[j] = actions[t : t + K] if n < 0 else cand_chunks[cand_group[t], n]
+                if shape is None:
+                    shape = (K, actions.shape[1])
+                elif shape != (K, actions.shape[1]):
+                    raise InputError(f"{demo.name}: chunks of shape {(K, actions.shape[1])}, earlier ones {shape}")
+                if with_images:
+                    key = next((k for k in IMAGE_KEYS if k in demo["obs"]), None)
+                    if key is None:
+                        raise InputError(f"{demo.name}/obs: no image key among {list(IMAGE_KEYS)}")
+                    parts["context_images"].append(np.asarray(_rows(demo, key, rows), dtype=np.uint8))
+                instruction = instructions.setdefault(meta["instruction"], len(instructions))
+                parts["chunks"].append(chunks)
+                parts["context"].append(context.astype(np.int64) + n_contexts)
+                parts["binary"].append(group["binary"][()].astype(np.int8))
+                parts["soft"].append(group["soft"][()].astype(np.float32))
+                parts["advantage_tilde"].append(group["advantage_tilde"][()].astype(np.float32))
+                parts["collision"].append(group["collision"][()].astype(np.int8))
+                parts["candidate_index"].append(cands)
+                parts["context_states"].append(states)
+                parts["context_episode"].append(np.full(rows.size, episode_id, dtype=np.int64))
+                parts["context_t"].append(rows.astype(np.int64))
+                parts["context_instruction"].append(np.full(rows.size, instruction, dtype=np.int64))
+                n_contexts += rows.size
+        finally:
+            for handle in handles:
+                handle.close()
+        if not parts["chunks"]:
+            raise InputError(f"paths: no labelled chunk in {[str(p) for p in files]} (run the labeller first)")
+        joined = {key: np.concatenate(value) for key, value in parts.items() if value}
+        return cls(
+            chunks=joined["chunks"],
+            context=joined["context"],
+            binary=joined["binary"],
+            soft=joined["soft"],
+            advantage_tilde=joined["advantage_tilde"],
+            collision=joined["collision"],
+            candidate_index=joined["candidate_index"],
+            context_states=joined["context_states"],
+            context_images=joined.get("context_images"),
+            context_episode=joined["context_episode"],
+            context_t=joined["context_t"],
+            context_instruction=joined["context_instruction"],
+            episode_success=np.asarray(success, dtype=bool),
+            episode_failed=np.asarray(failed, dtype=bool),
+            episode_task_id=np.asarray(task_ids, dtype=np.int64),
+            instructions=list(instructions),
+            tasks=tasks,
+            state_keys=tuple(spec.keys),
+            state_sizes=state_sizes,
+            sources=[str(p) for p in files],
+        )
+
+
+def _rows(demo: h5py.Group, key: str, rows: np.ndarray) -> np.ndarray:
+    """Rows ``rows`` (sorted, unique) of ``obs/<key>``.
+
+    Reading the whole (small, compressed) dataset and indexing in memory is about 10x faster than h5py's fancy
+    indexing, which decompresses chunk by chunk per row; the robomimic layout falls back to the library reader.
+    """
+    dataset = demo["obs"][key]
+    if rows.size and rows[-1] < dataset.shape[0]:
+        return dataset[()][rows]
+    return _obs_rows(demo, key, rows)
+
+
+# ------------------------------------------------------------------------------------------------------ split
+
+
+@dataclass(frozen=True)
+class EpisodeSplit:
+    """Chunk rows and episode ids of the train / validation / test splits (disjoint by episode)."""
+
+    train: np.ndarray
+    val: np.ndarray
+    test: np.ndarray
+    train_episodes: np.ndarray
+    val_episodes: np.ndarray
+    test_episodes: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        """Episode ids per split (JSON-able), to record which episodes were held out."""
+        return {
+            "train_episodes": self.train_episodes.tolist(),
+            "val_episodes": self.val_episodes.tolist(),
+            "test_episodes": self.test_episodes.tolist(),
+            "chunks": {"train": int(self.train.size), "val": int(self.val.size), "test": int(self.test.size)},
+        }
+
+
+def _take_episodes(
+    rng: np.random.Generator, episodes: np.ndarray, counts: np.ndarray, target: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shuffle ``episodes`` and take them in order until their chunk count reaches ``target`` (at least one)."""
+    order = rng.permutation(episodes.size)
+    cumulative = np.cumsum(counts[order])
+    n = int(np.searchsorted(cumulative, target - 1e-9, side="left")) + 1 if target > 0 else 0
+    n = min(n, episodes.size)
+    return episodes[order[:n]], episodes[order[n:]]
+
+
+def split_by_episode(table: ChunkTable, test_frac: float = 0.08, val_frac: float = 0.08, seed: int = 0) -> EpisodeSplit:
+    r"""Split the chunks by episode, stratified by task.
+
+    Per task family, the labelled episodes are shuffled (``numpy.random.default_rng(seed)``) and taken in that
+    order into the test split until it holds at least ``test_frac`` of the family's chunks, then likewise into the
+    validation split until it holds at least ``val_frac`` of them (fractions of *all* the family's chunks); the
+    rest is training data. Hence each split's share is :math:`\ge` its fraction (overshooting by less than one
+    episode per family), and no episode, and so no context, appears in two splits.
+
+    Args:
+        table: The chunks.
+        test_frac: Minimum share of test chunks, in [0, 1).
+        val_frac: Minimum share of validation chunks, in [0, 1); ``test_frac + val_frac < 1``.
+        seed: Seed of the shuffle.
+    """
+    if not (0.0 <= test_frac < 1.0 and 0.0 <= val_frac < 1.0 and test_frac + val_frac < 1.0):
+        raise InputError(f"test_frac / val_frac: expected fractions with a sum < 1, got {test_frac}, {val_frac}")
+    rng = np.random.default_rng(seed)
+    episode = table.episode
+    labelled, counts = np.unique(episode, return_counts=True)
+    tasks = table.episode_task_id[labelled]
+    chosen: dict[str, list[np.ndarray]] = {"test": [], "val": [], "train": []}
+    for task in np.unique(tasks):
+        in_task = tasks == task
+        episodes, task_counts = labelled[in_task], counts[in_task]
+        total = float(task_counts.sum())
+        lookup = dict(zip(episodes.tolist(), task_counts.tolist()))
+        test, rest = _take_episodes(rng, episodes, task_counts, test_frac * total)
+        rest_counts = np.array([lookup[e] for e in rest.tolist()], dtype=np.int64)
+        val, train = _take_episodes(rng, rest, rest_counts, val_frac * total)
+        chosen["test"].append(test)
+        chosen["val"].append(val)
+        chosen["train"].append(train)
+    ids = {name: np.sort(np.concatenate(parts)).astype(np.int64) for name, parts in chosen.items()}
+    rows = {name: np.flatnonzero(np.isin(episode, value)) for name, value in ids.items()}
+    return EpisodeSplit(
+        train=rows["train"],
+        val=rows["val"],
+        test=rows["test"],
+        train_episodes=ids["train"],
+        val_episodes=ids["val"],
+        test_episodes=ids["test"],
+    )
+
+
+# ----------------------------------------------------------------------------------------------------- samplers
+
+
+def _check_int(value: Any, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise InputError(f"{name}: expected an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+class _ShardedSampler:
+    """Common part: seeds, epochs and the round-robin sharding of batches over DDP ranks."""
+
+    def __init__(self, seed: int, rank: int, world_size: int) -> None:
+        self.seed = int(seed)
+        self.world_size = _check_int(world_size, "world_size", 1)
+        self.rank = _check_int(rank, "rank", 0)
+        if self.rank >= self.world_size:
+            raise InputError(f"rank: expected < world_size = {self.world_size}, got {self.rank}")
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch: batches are a function of (seed, epoch) only, identical on every rank."""
+        self.epoch = int(epoch)
+
+    def _rng(self) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.epoch])
+
+    def _global_batches(self) -> int:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        """Batches per epoch on this rank (equal on every rank)."""
+        return max(1, math.ceil(self._global_batches() / self.world_size))
+
+    def _all_batches(self) -> list[np.ndarray]:
+        raise NotImplementedError
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        batches = self._all_batches()
+        per_rank = len(self)
+        # Wrap around so that every rank runs the same number of steps (DDP would hang otherwise).
+        for i in range(per_rank):
+            yield batches[(i * self.world_size + self.rank) % len(batches)]
+
+
+def _cycled(rng: np.random.Generator, pool: np.ndarray, count: int) -> np.ndarray:
+    """``count`` entries of ``pool``: whole random permutations, then part of one more (with replacement overall)."""
+    reps = math.ceil(count / pool.size)
+    return np.concatenate([rng.permutation(pool) for _ in range(reps)])[:count]
+
+
+class BalancedBatchSampler(_ShardedSampler):
+    r"""Batches that each hold exactly :math:`n_- = \lfloor s B + 1/2 \rfloor` negatives (s = ``negative_share``).
+
+    An epoch runs :math:`\lceil n_{pos} / (B - n_-) \rceil` batches (every positive seen about once). Positives are
+    a random permutation (topped up from a second one for the last batch); negatives come from as many random
+    permutations of the negatives as needed, i.e. they are oversampled (with replacement across permutations).
+    Each batch is shuffled. Yields arrays of positions into ``labels``.
+
+    Args:
+        labels: (n,) 0/1 labels, 1 = valid (positive), 0 = invalid (negative).
+        batch_size: B.
+        negative_share: s in [0, 1]; the paper uses 0.3.
+        seed: Seed; the batches of epoch e come from ``numpy.random.default_rng([seed, e])``.
+        rank, world_size: DDP sharding (batch i goes to rank i mod world_size).
+        batches_per_epoch: Override the number of (global) batches per epoch.
+    """
+
+    def __init__(
+        self,
+        labels: Any,
+        batch_size: int,
+        negative_share: float = 0.30,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        batches_per_epoch: int | None = None,
+    ) -> None:
+        super().__init__(seed, rank, world_size)
+        y = np.asarray(labels)
+        if y.ndim != 1 or not np.all(np.isin(y, (0, 1))):
+            raise InputError("labels: expected a 1-D array of 0/1 labels")
+        self.batch_size = _check_int(batch_size, "batch_size", 1)
+        if not (0.0 <= float(negative_share) <= 1.0):
+            raise InputError(f"negative_share: expected a value in [0, 1], got {negative_share!r}")
+        self.negative_share = float(negative_share)
+        self.n_negative = math.floor(self.negative_share * self.batch_size + 0.5)
+        self.n_positive = self.batch_size - self.n_negative
+        self.positives = np.flatnonzero(y == 1)
+        self.negatives = np.flatnonzero(y == 0)
+        if self.n_negative and self.negatives.size == 0:
+            raise InputError("labels: a negative share > 0 needs at least one negative (label 0)")
+        if self.n_positive and self.positives.size == 0:
+            raise InputError("labels: a negative share < 1 needs at least one positive (label 1)")
+        if batches_per_epoch is not None:
+            batches_per_epoch = _check_int(batches_per_epoch, "batches_per_epoch", 1)
+        self.batches_per_epoch = batches_per_epoch
+
+    def _global_batches(self) -> int:
+        if self.batches_per_epoch is not None:
+            return self.batches_per_epoch
+        pool = self.positives.size if self.n_positive else self.negatives.size
+        per_batch = self.n_positive if self.n_positive else self.n_negative
+        return max(1, math.ceil(pool / per_batch))
+
+    def _all_batches(self) -> list[np.ndarray]:
+        rng = self._rng()
+        n = max(self._global_batches(), self.world_size)
+        pos = _cycled(rng, self.positives, n * self.n_positive) if self.n_positive else np.zeros(0, np.int64)
+        neg = _cycled(rng, self.negatives, n * self.n_negative) if self.n_negative else np.zeros(0, np.int64)
+        batches = []
+        for i in range(n):
+            take_pos = pos[i * self.n_positive : (i + 1) * self.n_positive]
+            take_neg = neg[i * self.n_negative : (i + 1) * self.n_negative]
+            batches.append(rng.permutation(np.concatenate([take_pos, take_neg])))
+        return batches
+
+
+class UniformBatchSampler(_ShardedSampler):
+    """Batches of a random permutation of all n items (the natural class mix), the last one topped up.
+
+    Args:
+        n: Number of items.
+        batch_size: B.
+        seed, rank, world_size, batches_per_epoch: As :class:`BalancedBatchSampler`.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        batch_size: int,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        batches_per_epoch: int | None = None,
+    ) -> None:
+        super().__init__(seed, rank, world_size)
+        self.n = _check_int(n, "n", 1)
+        self.batch_size = _check_int(batch_size, "batch_size", 1)
+        if batches_per_epoch is not None:
+            batches_per_epoch = _check_int(batches_per_epoch, "batches_per_epoch", 1)
+        self.batches_per_epoch = batches_per_epoch
+
+    def _global_batches(self) -> int:
+        if self.batches_per_epoch is not None:
+            return self.batches_per_epoch
+        return math.ceil(self.n / self.batch_size)
+
+    def _all_batches(self) -> list[np.ndarray]:
+        rng = self._rng()
+        n = max(self._global_batches(), self.world_size)
+        order = _cycled(rng, np.arange(self.n), n * self.batch_size)
+        return [order[i * self.batch_size : (i + 1) * self.batch_size] for i in range(n)]
+
+
+class GroupBatchSampler(_ShardedSampler):
+    """Whole candidate groups (items sharing a group id) for the ranking term, ``groups_per_batch`` per batch.
+
+    Only groups of at least two items are drawn (a single item has nothing to be ranked against); the groups of a
+    batch are distinct and drawn uniformly. Yields positions into ``group_ids``.
+
+    Args:
+        group_ids: (n,) group id per item.
+        groups_per_batch: Groups per batch.
+        num_batches: Global batches per epoch (set it to the main sampler's global count to pair them).
+        seed, rank, world_size: As :class:`BalancedBatchSampler`.
+    """
+
+    def __init__(
+        self,
+        group_ids: Any,
+        groups_per_batch: int,
+        num_batches: int,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
+        super().__init__(seed, rank, world_size)
+        ids = np.asarray(group_ids)
+        if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
+            raise InputError("group_ids: expected a 1-D integer array")
+        self.groups_per_batch = _check_int(groups_per_batch, "groups_per_batch", 1)
+        self.num_batches = _check_int(num_batches, "num_batches", 1)
+        order = np.argsort(ids, kind="stable")
+        unique, starts, counts = np.unique(ids[order], return_index=True, return_counts=True)
+        keep = counts >= 2
+        self.members = [order[s : s + c] for s, c in zip(starts[keep], counts[keep])]
+        if not self.members:
+            raise InputError("group_ids: no group holds two or more items (the data has no candidate groups)")
+        del unique
+
+    def _global_batches(self) -> int:
+        return self.num_batches
+
+    def _all_batches(self) -> list[np.ndarray]:
+        rng = self._rng()
+        n = max(self.num_batches, self.world_size)
+        # Distinct groups within a batch (repeats only when there are fewer groups than groups_per_batch).
+        distinct = len(self.members) >= self.groups_per_batch
+        batches = []
+        for _ in range(n):
+            picks = rng.choice(len(self.members), size=self.groups_per_batch, replace=not distinct)
+            batches.append(np.concatenate([self.members[g] for g in picks.tolist()]))
+        return batches

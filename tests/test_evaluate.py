@@ -1,0 +1,90 @@
+"""Evaluation: the ablation table's numbers and files, and a tiny end-to-end pipeline run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from _learned_data import synthetic_table, tiny_config, tiny_rollouts
+
+from safefilter.learned.calibrate import Calibration
+from safefilter.learned.evaluate import AblationEntry, ablation_table, group_ranking_accuracy, precheck_mask
+from safefilter.learned.pipeline import ROW_NAMES, evaluate_run, run_training_pipeline
+from safefilter.learned.train import TrainConfig
+from safefilter.learned.verifier import LearnedVerifier
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def test_ablation_table_writes_json_and_pngs(tmp_path: Path) -> None:
+    table = synthetic_table(contexts=40)
+    table.collision[:6] = 1  # the first two contexts fail the precheck
+    rows = np.arange(len(table))
+    valid = table.binary[rows] == 1
+    # Row "perfect": logit +5 on valid chunks, -5 on invalid ones -> no error at 0.5.
+    perfect = np.where(valid, 5.0, -5.0)
+    everything = np.full(rows.size, 5.0)  # passes every chunk
+    entries = [
+        AblationEntry("pass all", "always passes", everything, Calibration(), 0.5),
+        AblationEntry("perfect", "oracle", perfect, Calibration(), 0.5),
+        AblationEntry("tempered", "oracle, T = 2", perfect, Calibration("temperature", 2.0), 0.9),
+    ]
+    document = ablation_table(table, rows, entries, tmp_path, extra={"note": "test"})
+    on_disk = json.loads((tmp_path / "ablation.json").read_text())
+    assert on_disk["note"] == "test" and [r["name"] for r in on_disk["rows"]] == ["pass all", "perfect", "tempered"]
+    everything_row, perfect_row, tempered_row = document["rows"]
+    assert everything_row["all"]["false_pass_rate"] == 1.0 and everything_row["all"]["false_reject_rate"] == 0.0
+    assert everything_row["all"]["invalid_precision"] is None  # undefined (nothing rejected) -> null in JSON
+    assert perfect_row["all"]["f1_invalid"] == 1.0 and perfect_row["group_ranking"]["accuracy"] == 1.0
+    # sigmoid(5 / 2) = 0.924 >= 0.9 on valid chunks, sigmoid(-2.5) < 0.9: still perfect.
+    assert tempered_row["all"]["accuracy"] == 1.0
+    assert perfect_row["precheck_passed"]["n"] == len(table) - 6 == int(precheck_mask(table, rows).sum())
+    assert everything_row["trajectory"]["n_success_episodes"] + everything_row["trajectory"]["n_failed_episodes"] == 10
+    assert "| perfect | 1.0000 | 1.0000 |" in (tmp_path / "ablation.md").read_text()
+    for name in ("reliability.png", "score_histogram.png"):
+        assert (tmp_path / name).read_bytes()[:8] == PNG
+
+
+def test_group_ranking_accuracy_by_hand() -> None:
+    scores = np.array([0.9, 0.1, 0.5, 0.4, 0.6, 0.2])
+    valid = np.array([1, 0, 1, 0, 0, 1], dtype=bool)
+    groups = np.array([0, 0, 1, 1, 1, 2])
+    # group 0: (0.9 > 0.1) 1 pair won; group 1: valid 0.5 vs 0.4 (win), 0.6 (loss); group 2 has no pair.
+    assert group_ranking_accuracy(scores, valid, groups) == (2 / 3, 3)
+
+
+def test_pipeline_end_to_end(tmp_path: Path) -> None:
+    data = tiny_rollouts(tmp_path / "tiny.h5")
+    lines: list[str] = []
+    summary = run_training_pipeline(
+        data,
+        tmp_path / "run",
+        model_config=tiny_config(),
+        train_config=TrainConfig(epochs=1, batch_size=16, num_threads=1),
+        robot_hash="abc123",
+        action_space={"kind": "ee_delta"},
+        progress=False,
+        log=lines.append,
+        val_frac=0.2,
+        lambda_rank_compare=0.5,
+    )
+    run = tmp_path / "run"
+    names = [row["name"] for row in summary["rows"]]
+    assert names[:3] == list(ROW_NAMES) and len(names) == 5  # + conformal row + ranking row
+    assert summary["split"]["chunks"]["test"] >= 0.08 * summary["data"]["chunks"]
+    for name in ("ablation.json", "ablation.md", "reliability.png", "score_histogram.png"):
+        assert (run / "eval" / name).is_file()
+    assert any("Raw Score Thresholding" in line for line in lines)
+    verifier = LearnedVerifier.from_checkpoint(run / "verifier", robot_hash="abc123")
+    assert verifier.tau_p == pytest.approx(summary["tau_p"])
+    assert verifier.meta["tasks"] == ["reach", "push"] and verifier.meta["action_space"] == {"kind": "ee_delta"}
+    again = evaluate_run(run, out_dir=tmp_path / "eval2", progress=False, log=lambda _: None)
+    assert [row["all"] for row in again["rows"][:3]] == [row["all"] for row in summary["rows"][:3]]
