@@ -6,6 +6,7 @@ import os
 import platform
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -408,4 +409,121 @@ def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False
                 f" {rows} labelled chunks in {total:.1f} s (rollouts {rolled:.1f} s) ="
                 f" **{rows / total:.0f} chunks/s/core**"
             )
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------- learned layer
+def _recorded_states(n_states: int, seed: int = 0) -> list[tuple[sf.State, dict[str, np.ndarray], object]]:
+    """(state, obs, env) at the planning steps of base-policy episodes: the verifier's and scheduler's real input."""
+    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.rollout import candidate_seed
+    from safefilter.data.sim.env import TaskEnv
+    from safefilter.scheduler.closed_loop import state_from_env
+
+    out: list[tuple[sf.State, dict[str, np.ndarray], object]] = []
+    families = ("pick_place", "push", "reach", "two_stage")
+    episode = 0
+    while len(out) < n_states:
+        family = families[episode % len(families)]
+        env = TaskEnv(family, render_images=False)
+        policy = ScriptedPolicy(family)
+        obs, _ = env.reset(seed=2_000_000 + seed + episode)
+        done, gripper, q_previous = False, -1.0, env.world.q.copy()
+        while not done and len(out) < n_states:
+            state = state_from_env(env, obs, False, gripper, q_previous)
+            out.append((state, obs, env))
+            for action in policy.sample(obs, candidate_seed(seed + episode, env.steps, 0)):
+                gripper, q_previous = float(action[6]), env.world.q.copy()
+                obs, _, terminated, truncated, _ = env.step(action)
+                done = terminated or truncated
+                if done:
+                    break
+        episode += 1
+    return out
+
+
+def _verifier(checkpoint: str) -> tuple[object, str]:
+    """The checkpoint's verifier, or (when there is none) an untrained default model of the same architecture."""
+    import torch
+
+    from safefilter.learned.batch import StateSpec
+    from safefilter.learned.model import VerifierConfig, build_model
+    from safefilter.learned.verifier import LearnedVerifier
+
+    torch.set_num_threads(1)
+    if (Path(checkpoint) / "verifier.json").is_file():
+        return LearnedVerifier.from_checkpoint(checkpoint), f"checkpoint {checkpoint}"
+    spec = StateSpec()
+    config = VerifierConfig.embedded(state_dim=47, state_keys=spec.keys, state_groups=(9, 7, 28, 3), use_image=False)
+    return LearnedVerifier(build_model(config), spec), "untrained default architecture (no checkpoint found)"
+
+
+def bench_verifier(checkpoint: str, quick: bool = False, n_calls: int = 2000) -> str:
+    """Single-chunk and N=5 forward latency of the learned verifier on CPU (one torch thread)."""
+    if quick:
+        n_calls = 100
+    verifier, source = _verifier(checkpoint)
+    recorded = _recorded_states(20)
+    rng = np.random.default_rng(0)
+    chunks = rng.normal(0.0, 0.01, (n_calls, 5, 5, 7))
+    for state, _, _ in recorded[:5]:
+        verifier.score(chunks[0], state)  # type: ignore[attr-defined]  # warm-up: allocator, caches
+    lines = [f"# safefilter bench verifier ({time.strftime('%Y-%m-%d')}, {machine_description()})", "", f"- {source}"]
+    for n in (1, 5):
+        times = []
+        for i in range(n_calls):
+            state = recorded[i % len(recorded)][0]
+            start = time.perf_counter()
+            verifier.score(chunks[i, :n], state)  # type: ignore[attr-defined]
+            times.append(time.perf_counter() - start)
+        array = np.array(times)
+        lines.append(
+            f"- N={n} candidates in one pass, {n_calls} calls, 1 torch thread: {_ms(array)};"
+            f" throughput {n / np.median(array):.0f} chunks/s"
+        )
+    return "\n".join(lines)
+
+
+def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -> str:
+    """Sequential against batched candidate scoring in the layered filter's scheduler, on recorded states."""
+    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.rollout import candidate_seed
+    from safefilter.filter import SafetyFilter
+    from safefilter.kinematic.checker import KinematicChecker
+    from safefilter.kinematic.repair import Repair
+    from safefilter.scheduler.scheduler import Scheduler, bench_scheduler_batching
+
+    if quick:
+        n_states = 20
+    verifier, source = _verifier(checkpoint)
+    recorded = _recorded_states(n_states)
+    lines = [f"# safefilter bench scheduler ({time.strftime('%Y-%m-%d')}, {machine_description()})", "", f"- {source}"]
+    results = []
+    for env in dict.fromkeys(e for _, _, e in recorded):
+        states = [(s, o) for s, o, e in recorded if e is env]
+        obs_of = {id(s): o for s, o in states}
+        policy = ScriptedPolicy(env.family.name)  # type: ignore[attr-defined]
+        checker = KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.01)  # type: ignore[attr-defined]
+
+        def sample(state: sf.State, i: int, obs_of: dict = obs_of, policy: ScriptedPolicy = policy) -> np.ndarray:
+            return policy.sample(obs_of[id(state)], candidate_seed(0, state.t, i))
+
+        def sample_batch(state: sf.State, n: int, sample: object = sample) -> np.ndarray:
+            return np.stack([sample(state, i) for i in range(n)])  # type: ignore[operator]
+
+        def factory(batched: bool, checker: KinematicChecker = checker) -> Scheduler:
+            layered = SafetyFilter(checker, verifier=verifier, repair=Repair(checker))
+            return Scheduler(layered, n_max=5, warmup=0, batched=batched)
+
+        results.append(bench_scheduler_batching(factory, sample, sample_batch, [s for s, _ in states]))
+    for mode in ("sequential", "batched"):
+        p50 = np.median([r[mode]["decision_ms_p50"] for r in results])
+        calls = np.mean([r[mode]["verifier_calls_mean"] for r in results])
+        attempts = np.mean([r[mode]["attempts_mean"] for r in results])
+        lines.append(
+            f"- {mode:10s}: decision p50 {p50:.2f} ms (sampling excluded), verifier calls / step {calls:.2f},"
+            f" attempts / step {attempts:.2f}"
+        )
+    same = np.mean([r["same_decisions"] for r in results])
+    lines.append(f"- same decisions in both modes: {100 * same:.1f} % of {len(recorded)} states (T_w = 0, N = 5)")
     return "\n".join(lines)

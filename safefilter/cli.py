@@ -1,10 +1,14 @@
-"""``safefilter <subcommand>``: demo and benchmarks."""
+"""``safefilter <subcommand>``: demo, benchmarks, rollouts, labels, training and evaluation."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
+
+from safefilter.paths import DEFAULT_FILTER
 
 # The suite's families, by name (kept here so that `safefilter --help` does not start PyBullet).
 FAMILY_NAMES = ("pick_place", "push", "reach", "two_stage")
@@ -15,12 +19,15 @@ def main(argv: list[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("demo", help="check hand-made and random chunks on a Panda at a table with boxes")
     bench = commands.add_parser("bench", help="benchmarks (speed targets are checked here)")
-    bench.add_argument("target", choices=["kinematic", "repair", "data"])
+    bench.add_argument("target", choices=["kinematic", "repair", "data", "verifier", "scheduler"])
     bench.add_argument("--chunks", type=int, default=1000, help="chunks (kinematic) or near-miss cases (repair)")
     bench.add_argument("--reference-chunks", type=int, default=200, help="chunks run through the PyBullet route")
     bench.add_argument("--seed", type=int, default=0)
     bench.add_argument("--quick", action="store_true", help="a small run, for smoke tests")
     bench.add_argument("--out", help="also write the Markdown report to this file")
+    bench.add_argument(
+        "--checkpoint", default=str(DEFAULT_FILTER), help="verifier / filter folder (verifier, scheduler)"
+    )
     rollout = commands.add_parser("rollout", help="roll out the base policy in the PyBullet task suite (resumable)")
     rollout.add_argument("out_dir", help="output folder: run.json, shards/, rollouts.h5")
     rollout.add_argument("--families", default=",".join(sorted(FAMILY_NAMES)), help="comma-separated task families")
@@ -41,7 +48,45 @@ def main(argv: list[str] | None = None) -> int:
     label.add_argument("--tau-a", type=float, default=-0.21, help="τ_A, the label threshold on Ã (paper: -0.21)")
     label.add_argument("--critic-rounds", type=int, default=8, help="PPO value rounds (returns recomputed)")
     label.add_argument("--critic-epochs", type=int, default=4, help="passes over the data per round")
+    train = commands.add_parser("train", help="train, calibrate and evaluate the learned verifier on labelled rollouts")
+    train.add_argument("rollouts", nargs="+", help="labelled HDF5 rollout files")
+    train.add_argument("--out", required=True, help="run folder (train_full/, train_raw_bce/, verifier/, eval/)")
+    train.add_argument("--epochs", type=int, default=10)
+    train.add_argument("--batch-size", type=int, default=512)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--threads", type=int, default=2, help="torch threads")
+    train.add_argument("--images", action="store_true", help="the embedded backbone also reads the camera image")
+    train.add_argument("--rank", type=float, default=None, help="also train with the ranking term (this λ_rank)")
+    train.add_argument("--no-ablation", action="store_true", help="skip the raw-BCE ablation model")
+    train.add_argument("--max-episodes", type=int, default=None, help="use only the first episodes (quick runs)")
+    train.add_argument("--ship", default=None, help="also write a pretrained filter folder (filter.json + verifier)")
+    evaluate = commands.add_parser("evaluate", help="the ablation table of a finished training run on its test split")
+    evaluate.add_argument("run_dir", help="a `safefilter train` run folder")
+    evaluate.add_argument("--rollouts", nargs="*", default=None, help="rollout files (default: the recorded ones)")
+    evaluate.add_argument("--out", default=None, help="output folder (default RUN_DIR/eval)")
+    closed = commands.add_parser("evaluate-closed-loop", help="closed-loop comparison of the filter and baselines")
+    closed.add_argument("--checkpoint", default=str(DEFAULT_FILTER), help="pretrained filter folder")
+    closed.add_argument("--out", default="closed_loop_out", help="output folder (Markdown, JSON, PNG)")
+    closed.add_argument("--episodes", type=int, default=200, help="episodes per family (same seeds for every method)")
+    closed.add_argument("--families", default=",".join(sorted(FAMILY_NAMES)))
+    closed.add_argument("--methods", default="base,random,best_of_n,verifier,layered,kinematic")
+    closed.add_argument("--n-max", type=int, default=5, help="N, candidates per planning step")
+    closed.add_argument("--warmup", type=int, default=20, help="T_w [control steps]")
+    closed.add_argument("--workers", type=int, default=2)
+    closed.add_argument("--batched", action="store_true", help="score the N candidates in one verifier pass")
+    closed.add_argument("--budgets", default="1,3,5,10", help="N values of the decision-time sweep ('' to skip)")
+    closed.add_argument("--budget-episodes", type=int, default=25, help="episodes per family in the sweep")
     args = parser.parse_args(argv)
+
+    if args.command == "train":
+        return _train(args)
+    if args.command == "evaluate":
+        from safefilter.learned.pipeline import evaluate_run
+
+        evaluate_run(args.run_dir, paths=args.rollouts or None, out_dir=args.out)
+        return 0
+    if args.command == "evaluate-closed-loop":
+        return _closed_loop(args, argv)
 
     if args.command == "rollout":
         from safefilter.data.parallel import RunSpec, flag_agreement, generate, summarize_rollouts
@@ -90,15 +135,19 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     if args.command == "demo":
-        from safefilter.demo import run_demo, run_episode_demo
+        from safefilter.demo import run_closed_loop_demo, run_demo
 
         run_demo()
-        run_episode_demo()
+        run_closed_loop_demo()
         return 0
     if args.command == "bench":
-        from safefilter.bench import bench_data, bench_kinematic, bench_repair
+        from safefilter.bench import bench_data, bench_kinematic, bench_repair, bench_scheduler, bench_verifier
 
-        if args.target == "kinematic":
+        if args.target == "verifier":
+            report = bench_verifier(args.checkpoint, quick=args.quick)
+        elif args.target == "scheduler":
+            report = bench_scheduler(args.checkpoint, quick=args.quick)
+        elif args.target == "kinematic":
             report = bench_kinematic(args.chunks, args.reference_chunks, args.seed, quick=args.quick)
         elif args.target == "data":
             report = bench_data(seed=args.seed, quick=args.quick)
@@ -111,3 +160,66 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     parser.print_help(sys.stderr)
     return 2
+
+
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    import safefilter as sf
+    from safefilter.learned.pipeline import run_training_pipeline
+    from safefilter.learned.train import TrainConfig
+
+    torch.set_num_threads(args.threads)
+    robot = sf.Robot.from_preset("panda")
+    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, seed=args.seed, num_threads=args.threads)
+    run_training_pipeline(
+        args.rollouts,
+        args.out,
+        train_config=config,
+        use_image=args.images,
+        robot_hash=robot.model_hash(),
+        action_space={"kind": "ee_delta"},
+        lambda_rank_compare=args.rank,
+        train_ablation=not args.no_ablation,
+        max_episodes=args.max_episodes,
+    )
+    if args.ship:
+        ship_filter(Path(args.out) / "verifier", Path(args.ship))
+    return 0
+
+
+def ship_filter(verifier_dir: Path, out: Path) -> None:
+    """A pretrained filter folder: the verifier checkpoint plus ``filter.json`` for the simulator's Panda."""
+    import shutil
+
+    from safefilter.data.sim.world import CONTROL_HZ
+    from safefilter.filter import write_filter_config
+    from safefilter.kinematic.action_space import EEDelta
+
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("verifier.json", "verifier.safetensors"):
+        shutil.copyfile(verifier_dir / name, out / f".{name}.tmp")
+        os.replace(out / f".{name}.tmp", out / name)
+    write_filter_config(out, "panda", EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2), margin=0.01)
+    print(f"pretrained filter: {out}")
+
+
+def _closed_loop(args: argparse.Namespace, argv: list[str] | None) -> int:
+    from safefilter.scheduler.closed_loop import ClosedLoopConfig, budget_sweep, run_closed_loop, write_report
+
+    config = ClosedLoopConfig(
+        families=tuple(f for f in args.families.split(",") if f),
+        methods=tuple(m for m in args.methods.split(",") if m),
+        episodes=args.episodes,
+        n_max=args.n_max,
+        warmup=args.warmup,
+        checkpoint=args.checkpoint,
+        workers=args.workers,
+        batched=args.batched,
+    )
+    records = run_closed_loop(config)
+    budgets = [int(n) for n in args.budgets.split(",") if n]
+    sweep = budget_sweep(config, budgets, episodes=args.budget_episodes) if budgets else None
+    command = "safefilter " + " ".join(argv if argv is not None else sys.argv[1:])
+    print(write_report(records, Path(args.out), config, sweep, command=command))
+    return 0

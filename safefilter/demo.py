@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 
 import safefilter as sf
 from safefilter.bench import policy_like_cases
+from safefilter.paths import DEFAULT_FILTER
 
 
 def _hand_made(robot: sf.Robot) -> list[tuple[str, sf.KinematicChecker | None, np.ndarray, sf.State]]:
@@ -107,3 +110,112 @@ def run_episode_demo(family: str = "pick_place", seed: int = 1) -> None:
     result = "success" if outcome.get("success") else (outcome.get("failure") or "timeout")
     print(f"  episode ends after {step} steps: {result}")
     env.close()
+
+
+# ------------------------------------------------------------------------------------------- closed loop (main job)
+_COLORS = {
+    "accept": (0.2, 0.7, 0.2),
+    "resampled": (1.0, 0.6, 0.0),
+    "fallback": (0.9, 0.4, 0.0),
+    "repair": (0.1, 0.4, 0.9),
+    "hold": (0.5, 0.5, 0.5),
+    "reject": (0.85, 0.1, 0.1),
+    "pass": (0.2, 0.7, 0.2),
+}
+
+
+def strip_episodes(checkpoint: Path, family: str, seed: int, out_path: Path) -> dict[str, object]:
+    """One unfiltered (base) and one filtered (layered) episode from the same layout, as a PNG strip.
+
+    Frames are the camera at each planning step. Borders: green, the policy's first chunk executed as proposed;
+    orange, the scheduler resampled (or fell back); blue, a repaired chunk; grey, the safe hold. On the unfiltered
+    row, red marks the chunks that the layered filter (run in the shadow, not acting) would have rejected.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.sim.env import TaskEnv
+    from safefilter.scheduler.closed_loop import ClosedLoopConfig, _Method, load_verifier, run_episode
+
+    config = ClosedLoopConfig(families=(family,), methods=("base", "layered"), episodes=1, checkpoint=str(checkpoint))
+    verifier = load_verifier(str(checkpoint))
+    env = TaskEnv(family, render_images=True)
+    policy = ScriptedPolicy(family)
+    rows = {}
+    for name in ("base", "layered"):
+        frames: list[np.ndarray] = []
+        shadow: list[_Method] = []
+
+        def make(env: TaskEnv, name: str = name, shadow: list[_Method] = shadow) -> _Method:
+            shadow.append(_Method("layered", config, env, verifier, np.random.default_rng(0)))
+            return _Method(name, config, env, verifier, np.random.default_rng(0))
+
+        def observe(state: sf.State, chunk: np.ndarray, shadow: list[_Method] = shadow) -> str:
+            scheduler = shadow[0].scheduler
+            assert scheduler is not None
+            verdict = scheduler.filter.check(chunk, state, use_verifier=state.t >= config.warmup, use_repair=False)
+            return "pass" if verdict.passed else "reject"
+
+        result = run_episode(env, policy, make, seed, frames=frames, observer=observe if name == "base" else None)
+        if name == "base":
+            labels = ["reject" if mark == "reject" else "accept" for mark in result.marks]
+        else:
+            labels = [
+                "resampled" if (outcome == "accept" and attempts > 1) else outcome
+                for outcome, attempts in zip(result.outcomes, result.attempts)
+            ]
+        rows[name] = (frames, labels, result)
+    env.close()
+    columns = max(len(rows["base"][0]), len(rows["layered"][0]))
+    figure, axes = plt.subplots(2, columns, figsize=(1.1 * columns, 2.8), squeeze=False)
+    for r, name in enumerate(("base", "layered")):
+        frames, labels, result = rows[name]
+        status = "success" if result.success else (result.failure or "timeout")
+        axes[r, 0].set_title(f"{name}: {status}", loc="left", fontsize=8)
+        for c in range(columns):
+            axis = axes[r, c]
+            axis.set_xticks([])
+            axis.set_yticks([])
+            if c >= len(frames):
+                axis.axis("off")
+                continue
+            axis.imshow(frames[c])
+            for spine in axis.spines.values():
+                spine.set_color(_COLORS[labels[c]])
+                spine.set_linewidth(3)
+    figure.suptitle(
+        f"{family}, seed {seed}: green as proposed, orange resampled, blue repaired, grey hold; "
+        "red = the filter would reject",
+        fontsize=7,
+    )
+    figure.tight_layout()
+    tmp = out_path.with_name(f".{out_path.name}.tmp.png")
+    figure.savefig(tmp, dpi=110)
+    plt.close(figure)
+    os.replace(tmp, out_path)
+    return {name: {"success": rows[name][2].success, "failure": rows[name][2].failure} for name in rows}
+
+
+def run_closed_loop_demo(
+    checkpoint: Path = DEFAULT_FILTER, episodes: int = 5, out_dir: Path = Path("demo_out"), workers: int = 2
+) -> str:
+    """The main job of ``make demo``: base against the layered filter, a few episodes per family, plus a strip."""
+    from safefilter.scheduler.closed_loop import ClosedLoopConfig, markdown_table, run_closed_loop, summarize
+
+    if not (checkpoint / "verifier.json").is_file():
+        raise sf.InputError(f"checkpoint: {checkpoint} holds no verifier checkpoint (see docs/verifier.md)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config = ClosedLoopConfig(
+        methods=("base", "layered"), episodes=episodes, checkpoint=str(checkpoint), workers=workers
+    )
+    summary = summarize(run_closed_loop(config))
+    table = markdown_table(summary, "all")
+    print(f"\nClosed loop, {episodes} episodes per family (same seeds for both methods):\n{table}\n")
+    for family in config.families:
+        print(f"{family}:\n{markdown_table(summary, family)}\n")
+    strip = strip_episodes(checkpoint, "pick_place", config.seed_offset + 1, out_dir / "strip.png")
+    print(f"strip of one unfiltered and one filtered episode: {out_dir / 'strip.png'} ({strip})")
+    return table

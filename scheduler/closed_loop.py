@@ -101,6 +101,8 @@ class EpisodeResult:
     holds: int = 0
     #: Per decision: "accept", "repair", "fallback", "hold" (the strip plot marks them).
     outcomes: list[str] = field(default_factory=list)
+    #: Per decision, the observer's label of the executed chunk (see :func:`run_episode`).
+    marks: list[str] = field(default_factory=list)
 
 
 # ------------------------------------------------------------------------------------------------ one episode
@@ -205,10 +207,12 @@ def run_episode(
     make_method: Callable[[Any], _Method],
     seed: int,
     frames: list[np.ndarray] | None = None,
+    observer: Callable[[State, np.ndarray], str] | None = None,
 ) -> EpisodeResult:
     """One episode from layout ``seed``; ``make_method(env)`` builds the method on the reset scene.
 
-    ``frames`` collects a camera frame per planning step.
+    ``frames`` collects a camera frame per planning step; ``observer(state, chunk)`` (e.g. a shadow filter on an
+    unfiltered run) labels each executed chunk, in :attr:`EpisodeResult.marks`.
     """
     from safefilter.data.rollout import candidate_seed
 
@@ -245,6 +249,8 @@ def run_episode(
         result.violations += not audit_checker.check(chunk, state).passed
         if frames is not None:
             frames.append(env.render())
+        if observer is not None:
+            result.marks.append(observer(state, chunk))
         for action in chunk:
             gripper_command, q_previous = float(action[6]), env.world.q.copy()
             obs, _, terminated, truncated, step_info = env.step(action)
@@ -441,3 +447,114 @@ def write_json(path: Path, payload: Any) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(payload, indent=2))
     os.replace(tmp, path)
+
+
+def case_study(summary: dict[str, dict[str, dict[str, float]]], top: int = 2) -> str:
+    """Base against the layered filter on the families where base already does best (the paper's case study)."""
+    if "base" not in summary or "layered" not in summary:
+        return ""
+    families = sorted((f for f in summary["base"] if f != "all"), key=lambda f: -summary["base"][f]["success"])
+    lines = [
+        "| family | base success | layered success | gain [points] | base steps | layered steps |",
+        "|---|---|---|---|---|---|",
+    ]
+    for family in families[:top]:
+        base, layered = summary["base"][family], summary["layered"].get(family)
+        if layered is None:
+            continue
+        lines.append(
+            f"| {family} | {100 * base['success']:.1f} % | {100 * layered['success']:.1f} % | "
+            f"{100 * (layered['success'] - base['success']):+.1f} | {base['steps']:.1f} | {layered['steps']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def budget_sweep(
+    config: ClosedLoopConfig, budgets: Sequence[int] = (1, 3, 5, 10), episodes: int = 25, progress: bool = True
+) -> list[dict[str, float]]:
+    """The layered filter's decision time and success against the budget N (fewer episodes per family)."""
+    from dataclasses import replace
+
+    rows = []
+    for n_max in budgets:
+        sweep = replace(config, methods=("layered",), n_max=int(n_max), episodes=episodes)
+        summary = summarize(run_closed_loop(sweep, progress=progress))["layered"]["all"]
+        rows.append(
+            {
+                "n_max": int(n_max),
+                "success": summary["success"],
+                "decision_ms_p50": summary["decision_ms_p50"],
+                "decision_ms_mean": summary["decision_ms_mean"],
+                "attempts": summary["attempts"],
+                "episodes": summary["episodes"],
+            }
+        )
+    return rows
+
+
+def budget_table(rows: Sequence[dict[str, float]]) -> str:
+    lines = ["| N | success | decision p50 [ms] | decision mean [ms] | attempts / step |", "|---|---|---|---|---|"]
+    for row in rows:
+        lines.append(
+            f"| {row['n_max']} | {100 * row['success']:.1f} % | {row['decision_ms_p50']:.2f} | "
+            f"{row['decision_ms_mean']:.2f} | {row['attempts']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_bars(summary: dict[str, dict[str, dict[str, float]]], key: str, label: str, path: Path) -> None:
+    """One bar per method (all families together) of ``key``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [m for m in summary if "all" in summary[m]]
+    values = [summary[m]["all"][key] for m in methods]
+    figure, axis = plt.subplots(figsize=(6, 3))
+    axis.bar(methods, values, color="tab:gray")
+    axis.set_ylabel(label)
+    axis.tick_params(axis="x", labelrotation=20)
+    figure.tight_layout()
+    _atomic_save(figure, path)
+    plt.close(figure)
+
+
+def write_report(
+    records: Sequence[dict[str, Any]],
+    out_dir: Path,
+    config: ClosedLoopConfig,
+    budgets: Sequence[dict[str, float]] | None = None,
+    command: str = "",
+) -> str:
+    """The Markdown report, ``closed_loop.json`` and the PNG charts under ``out_dir``; returns the Markdown."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(records)
+    parts = [
+        f"# Closed-loop comparison ({time.strftime('%Y-%m-%d')})",
+        "",
+        f"Command: `{command}`" if command else "",
+        f"Episodes per family and method: {config.episodes}; N = {config.n_max}; T_w = {config.warmup} steps;"
+        f" families: {', '.join(config.families)}.",
+        "",
+        "## All families",
+        markdown_table(summary, "all"),
+    ]
+    for family in config.families:
+        parts += ["", f"## {family}", markdown_table(summary, family)]
+    study = case_study(summary)
+    if study:
+        parts += ["", "## Case study: the families where base does best", study]
+    if budgets:
+        parts += ["", "## Decision time against the budget N (layered filter)", budget_table(budgets)]
+    markdown = "\n".join(parts) + "\n"
+    (out_dir / ".closed_loop.md.tmp").write_text(markdown)
+    os.replace(out_dir / ".closed_loop.md.tmp", out_dir / "closed_loop.md")
+    write_json(
+        out_dir / "closed_loop.json",
+        {"config": asdict(config), "summary": summary, "budgets": list(budgets or []), "episodes": list(records)},
+    )
+    plot_success(summary, out_dir / "success.png")
+    plot_bars(summary, "failure_events", "failure events / episode", out_dir / "failures.png")
+    plot_bars(summary, "decision_ms_p50", "decision p50 [ms] (no sampling)", out_dir / "decision_time.png")
+    return markdown
