@@ -17,7 +17,11 @@ FAMILY_NAMES = ("pick_place", "push", "reach", "two_stage")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="safefilter", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
-    commands.add_parser("demo", help="check hand-made and random chunks on a Panda at a table with boxes")
+    demo = commands.add_parser("demo", help="kinematic examples, then base vs the layered filter in closed loop")
+    demo.add_argument("--episodes", type=int, default=5, help="closed-loop episodes per family")
+    demo.add_argument("--checkpoint", default=str(DEFAULT_FILTER), help="pretrained filter folder")
+    demo.add_argument("--out", default="demo_out", help="folder of the PNG strip")
+    demo.add_argument("--workers", type=int, default=2)
     bench = commands.add_parser("bench", help="benchmarks (speed targets are checked here)")
     bench.add_argument("target", choices=["kinematic", "repair", "data", "verifier", "scheduler"])
     bench.add_argument("--chunks", type=int, default=1000, help="chunks (kinematic) or near-miss cases (repair)")
@@ -138,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         from safefilter.demo import run_closed_loop_demo, run_demo
 
         run_demo()
-        run_closed_loop_demo()
+        run_closed_loop_demo(Path(args.checkpoint), args.episodes, Path(args.out), args.workers)
         return 0
     if args.command == "bench":
         from safefilter.bench import bench_data, bench_kinematic, bench_repair, bench_scheduler, bench_verifier

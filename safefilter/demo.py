@@ -83,35 +83,6 @@ def run_demo() -> None:
     )
 
 
-def run_episode_demo(family: str = "pick_place", seed: int = 1) -> None:
-    """One episode of the noisy base policy in the PyBullet suite, chunk by chunk, with the precheck's flags."""
-    from safefilter.data.policy import ScriptedPolicy
-    from safefilter.data.rollout import candidate_seed
-    from safefilter.data.sim import TaskEnv
-
-    env = TaskEnv(family, render_images=False)
-    policy = ScriptedPolicy(family)
-    obs, info = env.reset(seed=seed)
-    print(f"\none {family} episode ({info['instruction']!r}), seed {seed}: per chunk, the d^collision flags")
-    step, done, outcome = 0, False, {}
-    while not done:
-        chunk = policy.sample(obs, candidate_seed(seed, step, 0))
-        flags = []
-        for action in chunk:
-            obs, _, terminated, truncated, outcome = env.step(action)
-            flags.append(int(outcome["collision"]))
-            step += 1
-            done = terminated or truncated
-            if done:
-                break
-        print(
-            f"  t={step - len(flags):3d} flags {flags}" + (f"  -> {outcome['failure']}" if outcome["failure"] else "")
-        )
-    result = "success" if outcome.get("success") else (outcome.get("failure") or "timeout")
-    print(f"  episode ends after {step} steps: {result}")
-    env.close()
-
-
 # ------------------------------------------------------------------------------------------- closed loop (main job)
 _COLORS = {
     "accept": (0.2, 0.7, 0.2),

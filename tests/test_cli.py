@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from safefilter.cli import main
 
 
-def test_demo_prints_verdicts(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["demo"]) == 0
+def test_demo_prints_verdicts_and_the_closed_loop_table(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["demo", "--episodes", "1", "--workers", "1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "PASS" in out and "REJECT" in out
     assert "joint_limit at step 3: panda_joint4" in out
     assert "between waypoints" in out  # the tunnelling case is caught by the sweep
     assert "p50" in out
-    assert "one pick_place episode" in out and "episode ends after" in out
+    assert "| base |" in out and "| layered |" in out
+    assert (tmp_path / "strip.png").is_file()
 
 
 def test_unknown_command_exits_with_usage() -> None:
