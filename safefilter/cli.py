@@ -80,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     closed.add_argument("--batched", action="store_true", help="score the N candidates in one verifier pass")
     closed.add_argument("--budgets", default="1,3,5,10", help="N values of the decision-time sweep ('' to skip)")
     closed.add_argument("--budget-episodes", type=int, default=25, help="episodes per family in the sweep")
+    closed.add_argument(
+        "--merge", nargs="*", default=[], help="closed_loop.json files of earlier runs (same seeds) to report together"
+    )
     args = parser.parse_args(argv)
 
     if args.command == "train":
@@ -222,6 +225,9 @@ def _closed_loop(args: argparse.Namespace, argv: list[str] | None) -> int:
         batched=args.batched,
     )
     records = run_closed_loop(config)
+    for earlier in args.merge:
+        previous = json.loads(Path(earlier).read_text())["episodes"]
+        records += [r for r in previous if r["method"] not in config.methods]
     budgets = [int(n) for n in args.budgets.split(",") if n]
     sweep = budget_sweep(config, budgets, episodes=args.budget_episodes) if budgets else None
     command = "safefilter " + " ".join(argv if argv is not None else sys.argv[1:])
