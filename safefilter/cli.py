@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from safefilter.paths import DEFAULT_FILTER
+from safefilter.paths import DEFAULT_DYNAMICS, DEFAULT_FILTER
 
 # The suite's families, by name (kept here so that `safefilter --help` does not start PyBullet).
 FAMILY_NAMES = ("pick_place", "push", "reach", "two_stage")
@@ -83,6 +83,13 @@ def main(argv: list[str] | None = None) -> int:
     closed.add_argument(
         "--merge", nargs="*", default=[], help="closed_loop.json files of earlier runs (same seeds) to report together"
     )
+    imagine = commands.add_parser("evaluate-world-model", help="imagined rollouts with and without the filter's gate")
+    imagine.add_argument("--checkpoint", default=str(DEFAULT_FILTER), help="pretrained filter folder")
+    imagine.add_argument("--dynamics", default=str(DEFAULT_DYNAMICS), help="learned dynamics folder")
+    imagine.add_argument("--episodes", type=int, default=25, help="rollouts per family")
+    imagine.add_argument("--horizon", type=int, default=10, help="imagined chunks per rollout")
+    imagine.add_argument("--tau-trunc", type=float, default=-1.0, help="truncate when the best Â is below it")
+    imagine.add_argument("--out", default="world_model_out", help="output folder (world_model.json)")
     args = parser.parse_args(argv)
 
     if args.command == "train":
@@ -94,6 +101,22 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "evaluate-closed-loop":
         return _closed_loop(args, argv)
+    if args.command == "evaluate-world-model":
+        from safefilter.scheduler.closed_loop import load_verifier, write_json
+        from safefilter.scheduler.dynamics import LearnedDynamics
+        from safefilter.scheduler.imagine_eval import world_model_gate_report
+
+        report = world_model_gate_report(
+            load_verifier(args.checkpoint),
+            LearnedDynamics.load(args.dynamics),
+            episodes=args.episodes,
+            horizon_chunks=args.horizon,
+            tau_trunc=args.tau_trunc,
+        )
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        write_json(Path(args.out) / "world_model.json", report)
+        print(json.dumps(report, indent=2))
+        return 0
 
     if args.command == "rollout":
         from safefilter.data.parallel import RunSpec, flag_agreement, generate, summarize_rollouts
@@ -121,8 +144,6 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(summary, indent=2))
         return 0
     if args.command == "label":
-        from pathlib import Path
-
         from safefilter.data import dataset
         from safefilter.data.critic import Critic, CriticConfig, train_critic
 

@@ -1,0 +1,42 @@
+"""The world-model gate against the simulator: a tiny real run with an untrained verifier and the shipped model."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from safefilter.core import State
+from safefilter.learned.batch import StateSpec
+from safefilter.learned.model import VerifierConfig, build_model
+from safefilter.learned.verifier import LearnedVerifier
+from safefilter.paths import DEFAULT_DYNAMICS
+from safefilter.scheduler.dynamics import LearnedDynamics
+from safefilter.scheduler.imagine_eval import world_model_gate_report
+
+
+class CountingModel:
+    """The shipped dynamics model, counting the chunks it is asked to imagine."""
+
+    def __init__(self) -> None:
+        self.model = LearnedDynamics.load(DEFAULT_DYNAMICS)
+        self.chunks: list[np.ndarray] = []
+
+    def predict(self, state: State, chunk: np.ndarray) -> State:
+        self.chunks.append(np.array(chunk))
+        return self.model.predict(state, chunk)
+
+
+def test_gated_imagination_calls_the_model_only_on_chosen_chunks() -> None:
+    torch.set_num_threads(1)
+    spec = StateSpec()
+    config = VerifierConfig.embedded(state_dim=47, state_keys=spec.keys, state_groups=(9, 7, 28, 3), use_image=False)
+    verifier = LearnedVerifier(build_model(config, seed=0), spec, tau_p=0.5)
+    model = CountingModel()
+    report = world_model_gate_report(verifier, model, families=("reach",), episodes=1, horizon_chunks=3)
+    ungated, gated = report["ungated"], report["gated"]
+    assert ungated["world_model_calls"] == ungated["imagined_steps"] <= 3
+    assert gated["world_model_calls"] == gated["imagined_steps"] <= 3
+    assert len(model.chunks) == ungated["world_model_calls"] + gated["world_model_calls"]
+    # Every drawn candidate that was not imagined is a saved call.
+    assert report["calls_saved_vs_imagining_every_candidate"] == gated["candidates_drawn"] - gated["world_model_calls"]
+    assert all(np.isfinite(e) and e >= 0 for e in ungated["ee_error_mm_mean"])
