@@ -63,7 +63,16 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--rank", type=float, default=None, help="also train with the ranking term (this λ_rank)")
     train.add_argument("--no-ablation", action="store_true", help="skip the raw-BCE ablation model")
     train.add_argument("--max-episodes", type=int, default=None, help="use only the first episodes (quick runs)")
-    train.add_argument("--ship", default=None, help="also write a pretrained filter folder (filter.json + verifier)")
+    train.add_argument("--ship", default=None, help="also write a pretrained filter folder (see `safefilter ship`)")
+    ship = commands.add_parser("ship", help="a pretrained filter folder (verifier + filter.json) from a training run")
+    ship.add_argument("run_dir", help="a `safefilter train` run folder")
+    ship.add_argument("--out", default=str(DEFAULT_FILTER))
+    ship.add_argument(
+        "--criterion",
+        default="youden",
+        choices=["youden", "f1", "f1_at_false_pass", "checkpoint"],
+        help="the deployed τ_p, chosen on the run's validation split ('checkpoint': the run's own τ_p)",
+    )
     evaluate = commands.add_parser("evaluate", help="the ablation table of a finished training run on its test split")
     evaluate.add_argument("run_dir", help="a `safefilter train` run folder")
     evaluate.add_argument("--rollouts", nargs="*", default=None, help="rollout files (default: the recorded ones)")
@@ -94,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.command == "train":
         return _train(args)
+    if args.command == "ship":
+        ship_filter(Path(args.run_dir) / "verifier", Path(args.out), args.criterion)
+        return 0
     if args.command == "evaluate":
         from safefilter.learned.pipeline import evaluate_run
 
@@ -216,20 +228,47 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def ship_filter(verifier_dir: Path, out: Path) -> None:
-    """A pretrained filter folder: the verifier checkpoint plus ``filter.json`` for the simulator's Panda."""
+def deployed_tau_p(verifier_dir: Path, criterion: str) -> float:
+    """τ_p by ``criterion`` on the validation split recorded in a pipeline checkpoint."""
+    import numpy as np
+    import torch
+
+    from safefilter.learned.calibrate import calibration_from_dict, choose_tau_p
+    from safefilter.learned.checkpoint import load_checkpoint
+    from safefilter.learned.evaluate import predict
+    from safefilter.learned.sampler import ChunkTable
+
+    torch.set_num_threads(2)
+    model, meta = load_checkpoint(verifier_dir)
+    if criterion == "checkpoint":
+        return float(meta["thresholds"]["tau_p"])
+    with_images = bool(model.config.backbone.get("use_image", False))
+    table = ChunkTable.from_files(meta["data"]["paths"], state_spec=model.config.state_spec, with_images=with_images)
+    rows = np.flatnonzero(np.isin(table.context_episode[table.context], meta["split"]["val_episodes"]))
+    logits, _ = predict(model, table, rows, with_images=with_images)
+    p = calibration_from_dict(meta["calibration"]).apply(logits)
+    return float(choose_tau_p(p, table.binary[rows], criterion=criterion).tau_p)
+
+
+def ship_filter(verifier_dir: Path, out: Path, criterion: str = "youden") -> None:
+    """A pretrained filter folder: the verifier checkpoint, and ``filter.json`` for the simulator's Panda.
+
+    The deployed τ_p (in ``filter.json``) follows ``criterion`` on the validation split; the checkpoint keeps the
+    offline table's own τ_p.
+    """
     import shutil
 
     from safefilter.data.sim.world import CONTROL_HZ
     from safefilter.filter import write_filter_config
     from safefilter.kinematic.action_space import EEDelta
 
+    tau_p = deployed_tau_p(verifier_dir, criterion)
     out.mkdir(parents=True, exist_ok=True)
     for name in ("verifier.json", "verifier.safetensors"):
         shutil.copyfile(verifier_dir / name, out / f".{name}.tmp")
         os.replace(out / f".{name}.tmp", out / name)
-    write_filter_config(out, "panda", EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2), margin=0.01)
-    print(f"pretrained filter: {out}")
+    write_filter_config(out, "panda", EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2), margin=0.01, tau_p=tau_p)
+    print(f"pretrained filter: {out} (deployed tau_p {tau_p:.4f}, criterion {criterion})")
 
 
 def _closed_loop(args: argparse.Namespace, argv: list[str] | None) -> int:

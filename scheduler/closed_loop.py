@@ -274,13 +274,22 @@ def _audit_checker(env: Any) -> Any:
 
 
 def load_verifier(checkpoint: str) -> Any:
-    """The learned verifier of a pretrained filter folder (torch limited to one thread per process)."""
+    """The learned verifier of a pretrained filter folder (torch limited to one thread per process).
+
+    A ``filter.json`` beside the checkpoint sets the deployed τ_p (as :meth:`SafetyFilter.from_pretrained` does).
+    """
     import torch
 
     from safefilter.learned.verifier import LearnedVerifier
 
     torch.set_num_threads(1)
-    return LearnedVerifier.from_checkpoint(checkpoint)
+    verifier = LearnedVerifier.from_checkpoint(checkpoint)
+    config = Path(checkpoint) / "filter.json"
+    if config.is_file():
+        tau_p = json.loads(config.read_text()).get("tau_p")
+        if tau_p is not None:
+            verifier.tau_p = float(tau_p)
+    return verifier
 
 
 def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[str, Any]]:
