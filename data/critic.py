@@ -132,6 +132,7 @@ def state_features(
     n_tasks: int,
     *,
     max_objects: int = MAX_OBJECTS,
+    joint_velocity: bool = True,
 ) -> np.ndarray:
     """Low-dimensional state features of a batch of observations, the input of the default critic.
 
@@ -151,6 +152,8 @@ def state_features(
         task_id: Task family index, an int for the whole batch or an integer array of shape (B,).
         n_tasks: Number of task families.
         max_objects: Number of object poses kept.
+        joint_velocity: Keep the ``joint_vel`` block; False writes zeros there (same D). The executed chunk's last
+            step sets the velocity at x_{t+K}, so velocities add noise to V(x_{t+K}) − V(x_t) (docs/data.md).
 
     Returns:
         Float32 array of shape (B, D).
@@ -191,6 +194,8 @@ def state_features(
     obj_feat[:, :keep] = objs[:, :keep]
     one_hot = np.zeros((batch, int(n_tasks)))
     one_hot[np.arange(batch), ids] = 1.0
+    if not joint_velocity:
+        dq = np.zeros_like(dq)
     return np.concatenate([q, dq, ee, obj_feat, goal, one_hot], axis=1).astype(np.float32)
 
 
@@ -269,6 +274,7 @@ class CriticConfig:
             the range of the returns. Total passes: ``rounds`` × ``epochs``.
         activation: ``"tanh"`` or ``"relu"``.
         max_objects: Object poses kept by :func:`state_features`.
+        joint_velocity: Feed the joint velocities to the critic (False: zeros, see :func:`state_features`).
     """
 
     gamma: float = 0.99
@@ -283,6 +289,7 @@ class CriticConfig:
     rounds: int = 10
     activation: str = "tanh"
     max_objects: int = MAX_OBJECTS
+    joint_velocity: bool = True
 
     def validate(self) -> None:
         """Raise :class:`InputError` naming the first invalid field."""
@@ -464,7 +471,13 @@ class Critic:
             task_id = obs_batch.get("task_id", self.default_task_id) if isinstance(obs_batch, Mapping) else None
         if task_id is None:
             raise InputError("task_id: not given, no 'task_id' key in the batch and no default_task_id")
-        feats = state_features(obs_batch, task_id, self.n_tasks, max_objects=self.config.max_objects)
+        feats = state_features(
+            obs_batch,
+            task_id,
+            self.n_tasks,
+            max_objects=self.config.max_objects,
+            joint_velocity=self.config.joint_velocity,
+        )
         if feats.shape[1] != self.feature_dim:
             raise InputError(
                 f"obs['joint_pos']: expected {self.n_joints} joints (D={self.feature_dim}), got features of width "
@@ -614,7 +627,7 @@ def _check_episode(i: int, ep: Episode, n_tasks: int) -> None:
         raise InputError(f"episodes[{i}].task_id: expected in [0, {n_tasks}), got {ep.task_id}")
 
 
-def _prepare(episodes: Sequence[Episode], n_tasks: int, max_objects: int) -> _Data:
+def _prepare(episodes: Sequence[Episode], n_tasks: int, max_objects: int, joint_velocity: bool = True) -> _Data:
     if len(episodes) == 0:
         raise InputError("episodes: expected at least one episode")
     feats: list[np.ndarray] = []
@@ -624,7 +637,7 @@ def _prepare(episodes: Sequence[Episode], n_tasks: int, max_objects: int) -> _Da
     for i, ep in enumerate(episodes):
         _check_episode(i, ep, n_tasks)
         try:
-            f = state_features(ep.obs, int(ep.task_id), n_tasks, max_objects=max_objects)
+            f = state_features(ep.obs, int(ep.task_id), n_tasks, max_objects=max_objects, joint_velocity=joint_velocity)
         except InputError as exc:
             raise InputError(f"episodes[{i}]: {exc}") from exc
         if width is not None and f.shape[1] != width:
@@ -692,7 +705,7 @@ def train_critic(
     cfg.validate()
     if isinstance(n_tasks, bool) or not isinstance(n_tasks, (int, np.integer)) or n_tasks < 1:
         raise InputError(f"n_tasks: expected a positive int, got {n_tasks!r}")
-    data = _prepare(episodes, int(n_tasks), cfg.max_objects)
+    data = _prepare(episodes, int(n_tasks), cfg.max_objects, cfg.joint_velocity)
     d = data.features.shape[1]
     n_joints = (d - feature_dim(0, n_tasks, cfg.max_objects)) // 2
 

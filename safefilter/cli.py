@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     label.add_argument("--tau-a", type=float, default=-0.21, help="τ_A, the label threshold on Ã (paper: -0.21)")
     label.add_argument("--critic-rounds", type=int, default=8, help="PPO value rounds (returns recomputed)")
     label.add_argument("--critic-epochs", type=int, default=4, help="passes over the data per round")
+    label.add_argument("--critic-no-velocity", action="store_true", help="the critic ignores joint velocities")
     train = commands.add_parser("train", help="train, calibrate and evaluate the learned verifier on labelled rollouts")
     train.add_argument("rollouts", nargs="+", help="labelled HDF5 rollout files")
     train.add_argument("--out", required=True, help="run folder (train_full/, train_raw_bce/, verifier/, eval/)")
@@ -164,7 +165,12 @@ def main(argv: list[str] | None = None) -> int:
             critic = Critic.load(args.critic)
         else:
             episodes = list(dataset.iter_episodes(path))
-            critic_config = CriticConfig(seed=args.seed, rounds=args.critic_rounds, epochs=args.critic_epochs)
+            critic_config = CriticConfig(
+                seed=args.seed,
+                rounds=args.critic_rounds,
+                epochs=args.critic_epochs,
+                joint_velocity=not args.critic_no_velocity,
+            )
             critic = train_critic(episodes, n_tasks=len(FAMILY_NAMES), config=critic_config)
             critic.save(path.parent / "critic")
         from safefilter.data.labels import LabelConfig

@@ -240,3 +240,23 @@ def test_save_load_round_trip_and_schema_refusal(tmp_path: Path) -> None:
         Critic.load(out)
     with pytest.raises(InputError):
         Critic.load(tmp_path / "missing")
+
+
+def test_critic_without_joint_velocities_zeroes_only_that_block(tmp_path: Path) -> None:
+    episodes = _episodes(6)
+    obs = episodes[0].obs
+    full = state_features(obs, 0, 4)
+    quiet = state_features(obs, 0, 4, joint_velocity=False)
+    joints = obs["joint_pos"].shape[1]
+    assert full.shape == quiet.shape
+    np.testing.assert_array_equal(quiet[:, joints : 2 * joints], 0.0)
+    np.testing.assert_array_equal(
+        np.delete(quiet, np.s_[joints : 2 * joints], axis=1), np.delete(full, np.s_[joints : 2 * joints], axis=1)
+    )
+    critic = train_critic(episodes, n_tasks=4, config=CriticConfig(rounds=1, epochs=1, joint_velocity=False))
+    critic.save(tmp_path / "critic")
+    loaded = Critic.load(tmp_path / "critic")
+    assert loaded.config.joint_velocity is False
+    moved = {key: np.array(value[:3], copy=True) for key, value in obs.items()}
+    moved["joint_vel"] = moved["joint_vel"] + 1.0  # the critic must not see velocities
+    np.testing.assert_allclose(loaded(moved, task_id=0), loaded({k: v[:3] for k, v in obs.items()}, task_id=0))
