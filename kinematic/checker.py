@@ -57,6 +57,9 @@ class KinematicChecker:
         self_margin: Clearance to keep between robot parts [m].
         sweep: Certify the motion between waypoints.
         sweep_resolution_m: Smallest motion bound worth bisecting [m]; below it an unresolved pair is rejected.
+        attached_margin: Clearance of an attached (grasped) object from scene objects [m]; default ``margin``. A
+            grasped object touches its support when it is picked up and put down, so a gripper application may
+            want 0 here while the arm keeps ``margin``.
     """
 
     def __init__(
@@ -68,11 +71,13 @@ class KinematicChecker:
         self_margin: float = 0.0,
         sweep: bool = True,
         sweep_resolution_m: float = 1e-4,
+        attached_margin: float | None = None,
     ) -> None:
         for name, value in (
             ("margin", margin),
             ("self_margin", self_margin),
             ("sweep_resolution_m", sweep_resolution_m),
+            ("attached_margin", margin if attached_margin is None else attached_margin),
         ):
             if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
                 raise InputError(f"{name}: expected a finite value >= 0 [m], got {value!r}")
@@ -83,6 +88,7 @@ class KinematicChecker:
         self.action_space = action_space if action_space is not None else JointPosition()
         self.margin = float(margin)
         self.self_margin = float(self_margin)
+        self.attached_margin = float(margin if attached_margin is None else attached_margin)
         self.sweep = bool(sweep)
         self.sweep_resolution_m = float(sweep_resolution_m)
         dt = self.action_space.dt
@@ -100,7 +106,9 @@ class KinematicChecker:
     def collision(self) -> CollisionModel:
         """The compiled collision model; rebuilt only when the scene's structure changed."""
         if self._collision is None or self._structure_version != self.scene.structure_version:
-            self._collision = CollisionModel(self.robot, self.scene, self.margin, self.self_margin)
+            self._collision = CollisionModel(
+                self.robot, self.scene, self.margin, self.self_margin, self.attached_margin
+            )
             self._structure_version = self.scene.structure_version
             self._start = None
         self._collision.sync_poses()

@@ -45,7 +45,9 @@ class CollisionModel:
         geometry_model: Robot geometries followed by the scene objects.
         pair_a: First geometry of each pair, shape (P,).
         pair_b: Second geometry of each pair, shape (P,).
-        pair_margin: Clearance each pair must keep [m], shape (P,).
+        pair_margin: Clearance each pair must keep [m], shape (P,): ``margin`` for robot against scene,
+            ``attached_margin`` (default ``margin``) for an attached object against the scene, ``self_margin``
+            between robot parts and for an attached object against the robot.
         pair_kind: ``self_collision`` or ``scene_collision`` per pair.
         pair_names: ``(name_a, name_b)`` per pair, robot geometries named by their link.
         sphere_center: Bounding-sphere centres in each geometry's parent-joint frame [m], shape (G, 3).
@@ -53,7 +55,9 @@ class CollisionModel:
         parent_joint: Parent joint of each geometry, shape (G,).
     """
 
-    def __init__(self, robot: Robot, scene: Scene, margin: float, self_margin: float) -> None:
+    def __init__(
+        self, robot: Robot, scene: Scene, margin: float, self_margin: float, attached_margin: float | None = None
+    ) -> None:
         self.robot = robot
         self.scene = scene
         model = robot.model
@@ -97,8 +101,9 @@ class CollisionModel:
         for g in range(n_robot):
             if self.parent_joint[g] != 0:
                 pairs.extend((g, o, ViolationKind.SCENE_COLLISION, margin) for o in static)
+        held_margin = margin if attached_margin is None else attached_margin
         for gid, link, touch in attached:
-            pairs.extend((gid, o, ViolationKind.SCENE_COLLISION, margin) for o in static)
+            pairs.extend((gid, o, ViolationKind.SCENE_COLLISION, held_margin) for o in static)
             allowed = {link, *touch, *robot.touch_links}
             for g in range(n_robot):
                 if robot.geometry_links[g] not in allowed:

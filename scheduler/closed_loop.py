@@ -53,6 +53,8 @@ class ClosedLoopConfig:
         warmup: :math:`T_w` [control steps]: the verifier is skipped while ``t < warmup``.
         checkpoint: Folder of the pretrained filter (:meth:`safefilter.SafetyFilter.from_pretrained` layout).
         margin_m: Clearance the layered and kinematic filters keep from the scene [m].
+        attached_margin_m: Clearance of a grasped object from the scene [m] (it rests on the table when picked up
+            and put down; the checker's 2 mm inset of grasped objects covers that contact).
         seed_offset: First layout seed; episode e of every family uses ``seed_offset + e``.
         workers: Processes.
         batched: Score the N candidates in one verifier pass (the scheduler's batched mode).
@@ -66,6 +68,7 @@ class ClosedLoopConfig:
     warmup: int = 20
     checkpoint: str = ""
     margin_m: float = 0.01
+    attached_margin_m: float = 0.0
     seed_offset: int = EVAL_SEED_OFFSET
     workers: int = 2
     batched: bool = False
@@ -146,12 +149,16 @@ class _Method:
         self.scheduler: Scheduler | None = None
         if name in ("layered", "kinematic"):
             checker = KinematicChecker(
-                env.robot, env.checker.scene, env.world.action_space, margin=config.margin_m, sweep=True
+                env.robot,
+                env.checker.scene,
+                env.world.action_space,
+                margin=config.margin_m,
+                attached_margin=config.attached_margin_m,
+                sweep=True,
             )
             layered = name == "layered"
-            safety = SafetyFilter(
-                checker, verifier=verifier if layered else None, repair=Repair(checker) if layered else None
-            )
+            repair = Repair(checker) if layered else None
+            safety = SafetyFilter(checker, verifier=verifier if layered else None, repair=repair)
             self.scheduler = Scheduler(
                 safety, n_max=config.n_max, warmup=config.warmup, batched=config.batched, rng_seed=0
             )

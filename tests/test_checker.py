@@ -171,3 +171,21 @@ def test_a_nan_distance_rejects(
     verdict = table_checker.check(panda.home[None], sf.State(panda.home))
     assert not verdict.passed
     assert any(v.amount == -np.inf for v in verdict.reasons)
+
+
+def test_attached_margin_applies_to_a_held_object_only(panda: sf.Robot) -> None:
+    q = panda.home.copy()
+    tcp = panda.frame_pose(q)
+    # A 4 cm box held at the TCP, its bottom 4 mm above a table top: clear at 0 mm, inside a 10 mm margin.
+    top = tcp[2, 3] - 0.02 - 0.004
+    scene = sf.Scene().add_box("table", (1.0, 1.0, 0.05), ((0.4, 0.0, top - 0.025), (0, 0, 0, 1)))
+    scene.add_box("cube", (0.04, 0.04, 0.04), np.eye(4))
+    scene.attach("cube", panda.ee_frame, np.eye(4), touch_links=panda.touch_links)
+    hold = np.tile(q, (2, 1))
+    strict = sf.KinematicChecker(panda, scene, margin=0.01)
+    gentle = sf.KinematicChecker(panda, scene, margin=0.01, attached_margin=0.0)
+    assert any(r.pair == ("cube", "table") for r in strict.check(hold, sf.State(q)).reasons)
+    verdict = gentle.check(hold, sf.State(q))
+    assert not any(r.pair == ("cube", "table") for r in verdict.reasons)
+    with pytest.raises(sf.InputError, match="attached_margin"):
+        sf.KinematicChecker(panda, scene, attached_margin=-1.0)
