@@ -114,6 +114,9 @@ def imagine_episode(
                 return
             chunk = decision.chunk
         imagined = world_model.predict(imagined, chunk)
+        # The simulator clamps joint targets to the limits; a prediction a hair outside them (the fingers sit at
+        # their limits) is the model's error, and would otherwise make every later candidate fail the precheck.
+        imagined.q = np.clip(imagined.q, env.robot.lower, env.robot.upper)
         stats.calls += 1
         stats.steps += 1
         done = False
