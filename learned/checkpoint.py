@@ -45,7 +45,8 @@ WEIGHTS_FILE = "verifier.safetensors"
 CONFIG_FILE = "verifier.json"
 
 
-def _atomic_write(path: Path, payload: bytes) -> None:
+def atomic_write_bytes(path: Path, payload: bytes) -> None:
+    """Write ``payload`` to ``path`` through a fsynced temporary file in the same folder and ``os.replace``."""
     temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
     try:
         with open(temporary, "wb") as stream:
@@ -106,8 +107,8 @@ def save_checkpoint(
     except (TypeError, ValueError) as error:
         raise InputError(f"meta: expected JSON-able values: {error}") from None
     directory.mkdir(parents=True, exist_ok=True)
-    _atomic_write(directory / WEIGHTS_FILE, payload)
-    _atomic_write(directory / CONFIG_FILE, text.encode("utf-8"))
+    atomic_write_bytes(directory / WEIGHTS_FILE, payload)
+    atomic_write_bytes(directory / CONFIG_FILE, text.encode("utf-8"))
     return directory / CONFIG_FILE
 
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +40,7 @@ from tqdm import tqdm
 
 from safefilter.core import InputError
 from safefilter.learned.calibrate import Calibration
+from safefilter.learned.checkpoint import atomic_write_bytes
 from safefilter.learned.metrics import expected_calibration_error, reliability_bins, roc_auc, verification_metrics
 from safefilter.learned.model import VerifierModel
 from safefilter.learned.sampler import ChunkTable
@@ -72,16 +72,7 @@ def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
-    try:
-        with open(tmp, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def predict(

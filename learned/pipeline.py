@@ -84,15 +84,7 @@ def _rank() -> int:
 def _split_from_meta(table: ChunkTable, split: dict[str, Any]) -> EpisodeSplit:
     episode = table.episode
     ids = {name: np.asarray(split[f"{name}_episodes"], dtype=np.int64) for name in ("train", "val", "test")}
-    rows = {name: np.flatnonzero(np.isin(episode, value)) for name, value in ids.items()}
-    return EpisodeSplit(
-        train=rows["train"],
-        val=rows["val"],
-        test=rows["test"],
-        train_episodes=ids["train"],
-        val_episodes=ids["val"],
-        test_episodes=ids["test"],
-    )
+    return EpisodeSplit.from_episode_ids(episode, ids)
 
 
 def _entries(

@@ -355,6 +355,19 @@ class EpisodeSplit:
     val_episodes: np.ndarray
     test_episodes: np.ndarray
 
+    @classmethod
+    def from_episode_ids(cls, episode: np.ndarray, ids: dict[str, np.ndarray]) -> EpisodeSplit:
+        """The split whose ``train`` / ``val`` / ``test`` episodes are ``ids[...]``; ``episode`` is per chunk."""
+        rows = {name: np.flatnonzero(np.isin(episode, ids[name])) for name in ("train", "val", "test")}
+        return cls(
+            train=rows["train"],
+            val=rows["val"],
+            test=rows["test"],
+            train_episodes=ids["train"],
+            val_episodes=ids["val"],
+            test_episodes=ids["test"],
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """Episode ids per split (JSON-able), to record which episodes were held out."""
         return {
@@ -410,15 +423,7 @@ def split_by_episode(table: ChunkTable, test_frac: float = 0.08, val_frac: float
         chosen["val"].append(val)
         chosen["train"].append(train)
     ids = {name: np.sort(np.concatenate(parts)).astype(np.int64) for name, parts in chosen.items()}
-    rows = {name: np.flatnonzero(np.isin(episode, value)) for name, value in ids.items()}
-    return EpisodeSplit(
-        train=rows["train"],
-        val=rows["val"],
-        test=rows["test"],
-        train_episodes=ids["train"],
-        val_episodes=ids["val"],
-        test_episodes=ids["test"],
-    )
+    return EpisodeSplit.from_episode_ids(episode, ids)
 
 
 # ----------------------------------------------------------------------------------------------------- samplers
