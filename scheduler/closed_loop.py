@@ -293,8 +293,13 @@ def load_verifier(checkpoint: str) -> Any:
     verifier = LearnedVerifier.from_checkpoint(checkpoint)
     config = Path(checkpoint) / "filter.json"
     if config.is_file():
-        tau_p = json.loads(config.read_text()).get("tau_p")
+        try:
+            tau_p = json.loads(config.read_text()).get("tau_p")
+        except (json.JSONDecodeError, AttributeError) as error:
+            raise InputError(f"{config}: expected a filter.json object with tau_p: {error}") from None
         if tau_p is not None:
+            if isinstance(tau_p, bool) or not isinstance(tau_p, (int, float)) or not 0.0 <= tau_p <= 1.0:
+                raise InputError(f"{config}: tau_p: expected a probability in [0, 1], got {tau_p!r}")
             verifier.tau_p = float(tau_p)
     return verifier
 

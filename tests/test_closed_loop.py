@@ -102,3 +102,21 @@ def test_cli_closed_loop_without_verifier(tmp_path: Path, capsys: pytest.Capture
     assert code == 0
     assert "| random |" in capsys.readouterr().out
     assert (tmp_path / "closed_loop.md").is_file()
+
+
+def test_load_verifier_takes_the_deployed_tau_p_and_refuses_a_bad_one(tmp_path: Path) -> None:
+    import shutil
+
+    from safefilter.paths import DEFAULT_FILTER
+    from safefilter.scheduler.closed_loop import load_verifier
+
+    for name in ("verifier.json", "verifier.safetensors"):
+        shutil.copyfile(DEFAULT_FILTER / name, tmp_path / name)
+    (tmp_path / "filter.json").write_text(json.dumps({"tau_p": 0.42}))
+    assert load_verifier(str(tmp_path)).tau_p == 0.42
+    (tmp_path / "filter.json").write_text(json.dumps({"tau_p": float("nan")}))
+    with pytest.raises(InputError, match="tau_p"):
+        load_verifier(str(tmp_path))
+    (tmp_path / "filter.json").write_text("{not json")
+    with pytest.raises(InputError, match="filter.json"):
+        load_verifier(str(tmp_path))

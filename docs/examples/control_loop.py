@@ -48,12 +48,14 @@ class LoopReport:
 
 def build_filter(env: TaskEnv, checkpoint: str | None) -> sf.SafetyFilter:
     """The layered filter on the environment's robot and (synced) scene."""
-    checker = sf.KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.01)
+    checker = sf.KinematicChecker(
+        env.robot, env.checker.scene, env.world.action_space, margin=0.01, attached_margin=0.0
+    )
     verifier = None
     if checkpoint:
-        from safefilter.learned.verifier import LearnedVerifier
+        from safefilter.scheduler.closed_loop import load_verifier
 
-        verifier = LearnedVerifier.from_checkpoint(checkpoint)
+        verifier = load_verifier(checkpoint)  # with the deployed τ_p of the folder's filter.json
     return sf.SafetyFilter(checker, verifier=verifier, repair=sf.Repair(checker))
 
 
