@@ -172,7 +172,7 @@ class State:
         dq: Joint velocities [rad/s] or [m/s], shape (nq,), or None when unknown.
         image: Camera image (H, W, 3) uint8, for the learned layer; None when absent.
         instruction: Language instruction, for the learned layer.
-        t: Planning step index (the scheduler's warm-up counts it).
+        t: Time step of the episode [control steps] (the scheduler's warm-up T_w counts it, as in the paper).
         obs: Further named observations for the learned layer (e.g. ``ee_pose`` (7,), ``object_poses`` [m, xyzw],
             ``goal`` [m]), each a flat numeric array; empty when absent. Keys follow the rollout files' ``obs``.
     """
