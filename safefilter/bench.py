@@ -481,7 +481,13 @@ def bench_verifier(checkpoint: str, quick: bool = False, n_calls: int = 2000) ->
             f"- N={n} candidates in one pass, {n_calls} calls, 1 torch thread: {_ms(array)};"
             f" throughput {n / np.median(array):.0f} chunks/s"
         )
+    _close(recorded)
     return "\n".join(lines)
+
+
+def _close(recorded: list[tuple[sf.State, dict[str, np.ndarray], object]]) -> None:
+    for env in dict.fromkeys(e for _, _, e in recorded):
+        env.close()  # type: ignore[attr-defined]
 
 
 def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -> str:
@@ -524,6 +530,7 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
             f"- {mode:10s}: decision p50 {p50:.2f} ms (sampling excluded), verifier calls / step {calls:.2f},"
             f" attempts / step {attempts:.2f}"
         )
+    _close(recorded)
     same = np.mean([r["same_decisions"] for r in results])
     lines.append(f"- same decisions in both modes: {100 * same:.1f} % of {len(recorded)} states (T_w = 0, N = 5)")
     return "\n".join(lines)
