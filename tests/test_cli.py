@@ -69,3 +69,12 @@ def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> Non
     assert len(dataset.ChunkSampleReader([rollouts], with_images=False)) == sum(
         len(dataset.read_labels(rollouts, i)[0]["binary"]) for i in range(2)
     )
+
+
+def test_bench_verifier_and_scheduler_quick(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "verifier", "--quick"]) == 0
+    out = capsys.readouterr().out
+    assert "N=1 candidates" in out and "N=5 candidates" in out and "chunks/s" in out
+    assert main(["bench", "scheduler", "--quick"]) == 0
+    out = capsys.readouterr().out
+    assert "sequential" in out and "batched" in out and "same decisions in both modes: 100.0 %" in out
