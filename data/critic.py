@@ -221,7 +221,7 @@ class ValueNetwork(nn.Module):
     feat_mean: torch.Tensor
     feat_std: torch.Tensor
 
-    def __init__(self, in_dim: int, hidden: Sequence[int] = (128, 128), activation: str = "tanh") -> None:
+    def __init__(self, in_dim: int, hidden: Sequence[int] = (256, 256), activation: str = "relu") -> None:
         super().__init__()
         if in_dim < 1:
             raise InputError(f"in_dim: expected a positive int, got {in_dim}")
@@ -283,13 +283,13 @@ class CriticConfig:
     lr: float = 3e-4
     epochs: int = 20
     batch_size: int = 256
-    hidden: tuple[int, ...] = (128, 128)
+    hidden: tuple[int, ...] = (256, 256)
     seed: int = 0
     max_grad_norm: float = 0.5
     rounds: int = 10
-    activation: str = "tanh"
+    activation: str = "relu"
     max_objects: int = MAX_OBJECTS
-    joint_velocity: bool = True
+    joint_velocity: bool = False
 
     def validate(self) -> None:
         """Raise :class:`InputError` naming the first invalid field."""
@@ -576,6 +576,7 @@ class Critic:
         try:
             raw_cfg = dict(meta["config"])
             raw_cfg["hidden"] = tuple(int(h) for h in raw_cfg["hidden"])
+            raw_cfg.setdefault("joint_velocity", True)  # critics saved before the option existed saw velocities
             config = CriticConfig(**raw_cfg)
             config.validate()
             n_tasks, n_joints = int(meta["n_tasks"]), int(meta["n_joints"])

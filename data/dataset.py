@@ -523,6 +523,32 @@ def _read_demo(handle: h5py.File, demo: h5py.Group) -> Episode:
     )
 
 
+def rollout_profile(path: PathLike | h5py.File) -> str | None:
+    """The base-policy profile a file's rollouts were made with (:data:`~safefilter.data.policy.PROFILES`).
+
+    Read from ``env_args``: ``rollout.profile``; ``"fast"`` (:data:`~safefilter.data.policy.LEGACY_PROFILE`) for
+    ``safefilter rollout`` files that predate profiles; None for files that ``safefilter rollout`` did not make
+    (robomimic, LIBERO) or that merge several profiles.
+    """
+    from safefilter.data.policy import LEGACY_PROFILE
+
+    with _opened(path) as handle:
+        raw = handle.attrs.get("env_args", handle["data"].attrs.get("env_args", "{}") if "data" in handle else "{}")
+    try:
+        env_args = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw) or "{}")
+    except json.JSONDecodeError:
+        return None
+    parts = env_args.get("merged", [env_args]) if isinstance(env_args, dict) else []
+    profiles = {
+        part["rollout"].get("profile", LEGACY_PROFILE)
+        for part in parts
+        if isinstance(part, dict) and isinstance(part.get("rollout"), dict)
+    }
+    if len(profiles) != 1 or len(parts) != sum(isinstance(p, dict) and "rollout" in p for p in parts):
+        return None
+    return str(profiles.pop())
+
+
 def episode_count(path: PathLike | h5py.File) -> int:
     """Number of ``data/demo_<n>`` groups."""
     with _opened(path) as handle:

@@ -85,9 +85,10 @@ def shard_path(out_dir: Path, index: int) -> Path:
 
 def run_shard(index: int, episodes: list[tuple[str, int]], rollout: RolloutConfig, out_dir: str) -> ShardResult:
     """Roll out one shard and write it atomically. Runs in a worker process (or a Ray task)."""
-    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.policy import ScriptedPolicy, get_profile
     from safefilter.data.sim.env import TaskEnv
 
+    profile = get_profile(rollout.profile)
     envs: dict[str, TaskEnv] = {}
     agreement = FlagAgreement()
     records = []
@@ -96,9 +97,14 @@ def run_shard(index: int, episodes: list[tuple[str, int]], rollout: RolloutConfi
     for family, seed in episodes:
         if family not in envs:
             envs[family] = TaskEnv(
-                family, image_size=rollout.image_size, render_images=rollout.render_images, image_every=rollout.K
+                family,
+                image_size=rollout.image_size,
+                render_images=rollout.render_images,
+                image_every=rollout.K,
+                max_steps=profile.max_steps(family),
             )
-        episode = rollout_episode(envs[family], ScriptedPolicy(family, K=rollout.K), seed, rollout, agreement)
+        policy = ScriptedPolicy(family, K=rollout.K, profile=profile)
+        episode = rollout_episode(envs[family], policy, seed, rollout, agreement)
         records.append(episode)
         counts[family] = counts.get(family, 0) + 1
         successes[family] = successes.get(family, 0) + int(episode.success)

@@ -14,13 +14,17 @@ to tell apart.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from safefilter.core import InputError
 from safefilter.data.sim.tasks import FAMILIES, TaskFamily
 
-MAX_STEP_M = 0.02  # largest TCP translation per action [m] (0.4 m/s at 20 Hz)
+if TYPE_CHECKING:
+    from safefilter.data.sim.env import TaskEnv
+
 FINGER_STEP_M = 0.01  # finger travel per action [m]
 
 
@@ -41,13 +45,66 @@ class NoiseConfig:
     early_release: float = 0.06
 
 
-#: Per-family noise, tuned so that the base policy succeeds 30-60 % of the time (see docs/data.md).
+#: Per-family noise of the ``fast`` profile, tuned so that the base policy succeeds 30-60 % of the time.
 FAMILY_NOISE = {
     "reach": NoiseConfig(sigma_m=0.012, overshoot=0.45, wrong_direction=0.45, early_release=0.0),
     "pick_place": NoiseConfig(sigma_m=0.003, overshoot=0.06, wrong_direction=0.05, early_release=0.08),
     "push": NoiseConfig(sigma_m=0.005, overshoot=0.15, wrong_direction=0.10, early_release=0.0),
     "two_stage": NoiseConfig(sigma_m=0.003, overshoot=0.04, wrong_direction=0.03, early_release=0.05),
 }
+
+#: Per-family noise of the ``slow`` profile (same failure modes, re-tuned for 30-60 % success at its pace).
+SLOW_FAMILY_NOISE = {
+    "reach": NoiseConfig(sigma_m=0.02, overshoot=0.15, wrong_direction=0.15, early_release=0.0),
+    "pick_place": NoiseConfig(sigma_m=0.003, overshoot=0.036, wrong_direction=0.03, early_release=0.048),
+    "push": NoiseConfig(sigma_m=0.005, overshoot=0.15, wrong_direction=0.10, early_release=0.0),
+    "two_stage": NoiseConfig(sigma_m=0.003, overshoot=0.04, wrong_direction=0.03, early_release=0.05),
+}
+
+
+@dataclass(frozen=True)
+class PolicyProfile:
+    """The base policy's pace: how far its expert moves per action, how long episodes may last, and its noise.
+
+    Attributes:
+        name: Profile name (recorded in rollout files and verifier checkpoints).
+        max_step_m: Largest TCP translation per action [m] (at 20 Hz: 0.02 m is 0.4 m/s).
+        time_scale: Multiplies every task family's ``max_steps`` (a slower expert needs proportionally longer).
+        noise: Task family -> noise injection ξ.
+    """
+
+    name: str
+    max_step_m: float
+    time_scale: float
+    noise: dict[str, NoiseConfig] = field(default_factory=dict)
+
+    def max_steps(self, family: str | TaskFamily) -> int:
+        """The episode step limit of ``family`` at this pace."""
+        cls = FAMILIES[family] if isinstance(family, str) else type(family)
+        return round(cls.max_steps * self.time_scale)
+
+
+#: ``fast``: 0.4 m/s, the pace of the first dataset (v1), on which the shipped verifier was trained.
+#: ``slow``: 0.133 m/s with three times the step limits: episodes of 50-180 steps, like LIBERO's, so that the
+#: failure windows (W = 20 steps) cover a small part of each episode (docs/data.md).
+PROFILES: dict[str, PolicyProfile] = {
+    "fast": PolicyProfile("fast", 0.02, 1.0, FAMILY_NOISE),
+    "slow": PolicyProfile("slow", 0.02 / 3.0, 3.0, SLOW_FAMILY_NOISE),
+}
+#: The profile of new rollouts.
+DEFAULT_PROFILE = "slow"
+#: The profile of files and checkpoints that record none (they predate profiles).
+LEGACY_PROFILE = "fast"
+
+
+def get_profile(profile: str | PolicyProfile | None) -> PolicyProfile:
+    """A profile by name (None: :data:`DEFAULT_PROFILE`); raises :class:`InputError` on an unknown name."""
+    if isinstance(profile, PolicyProfile):
+        return profile
+    name = DEFAULT_PROFILE if profile is None else profile
+    if name not in PROFILES:
+        raise InputError(f"profile: unknown policy profile {name!r}; expected one of {sorted(PROFILES)}")
+    return PROFILES[name]
 
 
 class ScriptedPolicy:
@@ -56,13 +113,23 @@ class ScriptedPolicy:
     Args:
         family: Task family name or instance.
         K: Chunk length.
-        noise: Noise injection ξ; defaults to the family's tuned values; ``NoiseConfig(0, 0, 0, 0)`` is the expert.
+        noise: Noise injection ξ; defaults to the profile's values for the family; ``NoiseConfig(0, 0, 0, 0)`` is
+            the expert.
+        profile: The pace (:data:`PROFILES` name or a :class:`PolicyProfile`); None: :data:`DEFAULT_PROFILE`.
     """
 
-    def __init__(self, family: str | TaskFamily, K: int = 5, noise: NoiseConfig | None = None) -> None:
+    def __init__(
+        self,
+        family: str | TaskFamily,
+        K: int = 5,
+        noise: NoiseConfig | None = None,
+        profile: str | PolicyProfile | None = None,
+    ) -> None:
         self.family = FAMILIES[family]() if isinstance(family, str) else family
         self.K = int(K)
-        self.noise = noise if noise is not None else FAMILY_NOISE.get(self.family.name, NoiseConfig())
+        self.profile = get_profile(profile)
+        self.max_step_m = self.profile.max_step_m
+        self.noise = noise if noise is not None else self.profile.noise.get(self.family.name, NoiseConfig())
 
     def expert_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """The noise-free chunk: K steps toward the expert's successive targets."""
@@ -72,8 +139,8 @@ class ScriptedPolicy:
             target, gripper = self.family.phase_targets(predicted, predicted["goal"])
             delta = np.asarray(target, dtype=np.float64) - predicted["ee_pose"][:3]
             length = np.linalg.norm(delta)
-            if length > MAX_STEP_M:
-                delta *= MAX_STEP_M / length
+            if length > self.max_step_m:
+                delta *= self.max_step_m / length
             chunk[k, :3] = delta
             chunk[k, 6] = gripper
             holding = _carrying(predicted)
@@ -113,3 +180,21 @@ def _near(obs: dict[str, np.ndarray]) -> bool:
 
 def _carrying(obs: dict[str, np.ndarray]) -> bool:
     return bool(obs["joint_pos"][7] < 0.03 and _near(obs))
+
+
+def env_and_policy(
+    family: str, profile: str | PolicyProfile | None = None, K: int = 5, **env_kwargs: Any
+) -> tuple[TaskEnv, ScriptedPolicy]:
+    """A task environment and the base policy at one profile's pace (its step limit and its noise).
+
+    Args:
+        family: Task family name.
+        profile: :data:`PROFILES` name or a :class:`PolicyProfile`; None: :data:`DEFAULT_PROFILE`.
+        K: Chunk length.
+        **env_kwargs: Passed to :class:`~safefilter.data.sim.env.TaskEnv` (``render_images``, ``image_size``, ...).
+    """
+    from safefilter.data.sim.env import TaskEnv
+
+    pace = get_profile(profile)
+    env = TaskEnv(family, max_steps=pace.max_steps(family), **env_kwargs)
+    return env, ScriptedPolicy(family, K=K, profile=pace)

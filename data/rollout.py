@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safefilter.data.episode import OBS_KEYS, CandidateGroup, Episode
-from safefilter.data.policy import ScriptedPolicy
+from safefilter.data.policy import DEFAULT_PROFILE, ScriptedPolicy, get_profile
 from safefilter.data.sim.env import TaskEnv
 
 
@@ -27,6 +27,8 @@ class RolloutConfig:
         counterfactual: Execute and label every candidate, not only the executed one.
         render_images: Render the camera at planning steps (held between them).
         image_size: Camera image side [px].
+        profile: The base policy's pace (:data:`~safefilter.data.policy.PROFILES` name): its step length, the
+            episode step limits and the noise ξ.
     """
 
     K: int = 5
@@ -34,6 +36,10 @@ class RolloutConfig:
     counterfactual: bool = True
     render_images: bool = True
     image_size: int = 64
+    profile: str = DEFAULT_PROFILE
+
+    def __post_init__(self) -> None:
+        get_profile(self.profile)
 
 
 @dataclass

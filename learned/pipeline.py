@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from safefilter.core import InputError
+from safefilter.data.dataset import rollout_profile
 from safefilter.learned.calibrate import Calibration, choose_tau_p, conformal_tau_p, fit_calibration
 from safefilter.learned.checkpoint import load_checkpoint, save_checkpoint
 from safefilter.learned.evaluate import AblationEntry, ablation_table, atomic_write_text, json_safe, predict
@@ -235,7 +236,13 @@ def run_training_pipeline(
             f"{summary_data['negative_share']:.3f}, tasks {summary_data['tasks']}"
         )
         log(f"split by episode: train {split.train.size}, val {split.val.size}, test {split.test.size} chunks")
-    data_meta = {"paths": [str(Path(p).resolve()) for p in table.sources], "max_episodes": max_episodes}
+    profiles = {rollout_profile(p) for p in table.sources}
+    data_meta = {
+        "paths": [str(Path(p).resolve()) for p in table.sources],
+        "max_episodes": max_episodes,
+        # The base-policy pace of the data: the closed-loop evaluation runs the policy the verifier was trained on.
+        "profile": profiles.pop() if len(profiles) == 1 else None,
+    }
     common = {"split": split_doc, "data": data_meta}
 
     def fit(name: str, config: TrainConfig) -> Any:

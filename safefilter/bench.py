@@ -413,11 +413,12 @@ def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False
 
 
 # ------------------------------------------------------------------------------------------------- learned layer
-def _recorded_states(n_states: int, seed: int = 0) -> list[tuple[sf.State, dict[str, np.ndarray], object]]:
+def _recorded_states(
+    n_states: int, seed: int = 0, profile: str | None = None
+) -> list[tuple[sf.State, dict[str, np.ndarray], object]]:
     """(state, obs, env) at the planning steps of base-policy episodes: the verifier's and scheduler's real input."""
-    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.policy import env_and_policy
     from safefilter.data.rollout import candidate_seed
-    from safefilter.data.sim.env import TaskEnv
     from safefilter.scheduler.closed_loop import state_from_env
 
     out: list[tuple[sf.State, dict[str, np.ndarray], object]] = []
@@ -425,8 +426,7 @@ def _recorded_states(n_states: int, seed: int = 0) -> list[tuple[sf.State, dict[
     episode = 0
     while len(out) < n_states:
         family = families[episode % len(families)]
-        env = TaskEnv(family, render_images=False)
-        policy = ScriptedPolicy(family)
+        env, policy = env_and_policy(family, profile, render_images=False)
         obs, _ = env.reset(seed=2_000_000 + seed + episode)
         done, gripper, q_previous = False, -1.0, env.world.q.copy()
         while not done and len(out) < n_states:
@@ -458,12 +458,19 @@ def _verifier(checkpoint: str) -> tuple[object, str]:
     return LearnedVerifier(build_model(config), spec), "untrained default architecture (no checkpoint found)"
 
 
+def _profile(checkpoint: str) -> str | None:
+    """The base-policy profile the checkpoint's verifier was trained on (None without a checkpoint: the default)."""
+    from safefilter.scheduler.closed_loop import checkpoint_profile
+
+    return checkpoint_profile(checkpoint) if (Path(checkpoint) / "verifier.json").is_file() else None
+
+
 def bench_verifier(checkpoint: str, quick: bool = False, n_calls: int = 2000) -> str:
     """Single-chunk and N=5 forward latency of the learned verifier on CPU (one torch thread)."""
     if quick:
         n_calls = 100
     verifier, source = _verifier(checkpoint)
-    recorded = _recorded_states(20)
+    recorded = _recorded_states(20, profile=_profile(checkpoint))
     rng = np.random.default_rng(0)
     chunks = rng.normal(0.0, 0.01, (n_calls, 5, 5, 7))
     for state, _, _ in recorded[:5]:
@@ -502,13 +509,14 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
     if quick:
         n_states = 20
     verifier, source = _verifier(checkpoint)
-    recorded = _recorded_states(n_states)
+    profile = _profile(checkpoint)
+    recorded = _recorded_states(n_states, profile=profile)
     lines = [f"# safefilter bench scheduler ({time.strftime('%Y-%m-%d')}, {machine_description()})", "", f"- {source}"]
     results = []
     for env in dict.fromkeys(e for _, _, e in recorded):
         states = [(s, o) for s, o, e in recorded if e is env]
         obs_of = {id(s): o for s, o in states}
-        policy = ScriptedPolicy(env.family.name)  # type: ignore[attr-defined]
+        policy = ScriptedPolicy(env.family.name, profile=profile)  # type: ignore[attr-defined]
         checker = KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.01)  # type: ignore[attr-defined]
 
         def sample(state: sf.State, i: int, obs_of: dict = obs_of, policy: ScriptedPolicy = policy) -> np.ndarray:

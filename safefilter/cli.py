@@ -12,6 +12,9 @@ from safefilter.paths import DEFAULT_DYNAMICS, DEFAULT_FILTER
 
 # The suite's families, by name (kept here so that `safefilter --help` does not start PyBullet).
 FAMILY_NAMES = ("pick_place", "push", "reach", "two_stage")
+# The base policy's profiles (safefilter.data.policy.PROFILES) and the default one, likewise.
+PROFILE_NAMES = ("fast", "slow")
+DEFAULT_PROFILE = "slow"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,6 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     rollout.add_argument("--no-counterfactual", action="store_true", help="label only the executed chunks")
     rollout.add_argument("--no-images", action="store_true", help="skip camera rendering (zeros)")
     rollout.add_argument("--image-size", type=int, default=64)
+    rollout.add_argument(
+        "--profile",
+        default=DEFAULT_PROFILE,
+        choices=PROFILE_NAMES,
+        help="the base policy's pace (slow: 0.13 m/s; fast: 0.4 m/s, the v1 dataset the shipped verifier saw)",
+    )
     rollout.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
     rollout.add_argument("--ray", default=None, metavar="auto|ADDRESS|local", help="run the shards on Ray")
     label = commands.add_parser("label", help="fit a critic (or load one) and label a rollouts file in place")
@@ -50,9 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     label.add_argument("--stride", type=int, default=1, help="label a chunk every STRIDE steps (K: planning steps)")
     label.add_argument("--seed", type=int, default=0)
     label.add_argument("--tau-a", type=float, default=-0.21, help="τ_A, the label threshold on Ã (paper: -0.21)")
-    label.add_argument("--critic-rounds", type=int, default=8, help="PPO value rounds (returns recomputed)")
-    label.add_argument("--critic-epochs", type=int, default=4, help="passes over the data per round")
-    label.add_argument("--critic-no-velocity", action="store_true", help="the critic ignores joint velocities")
+    label.add_argument("--critic-rounds", type=int, default=10, help="PPO value rounds (returns recomputed)")
+    label.add_argument("--critic-epochs", type=int, default=20, help="passes over the data per round")
+    label.add_argument("--critic-hidden", default="256,256", help="hidden layer widths of the critic MLP")
+    label.add_argument("--critic-activation", default="relu", choices=("relu", "tanh"))
+    label.add_argument(
+        "--critic-velocity", action="store_true", help="feed the joint velocities to the critic (v1 labels did)"
+    )
     train = commands.add_parser("train", help="train, calibrate and evaluate the learned verifier on labelled rollouts")
     train.add_argument("rollouts", nargs="+", help="labelled HDF5 rollout files")
     train.add_argument("--out", required=True, help="run folder (train_full/, train_raw_bce/, verifier/, eval/)")
@@ -115,13 +128,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "evaluate-closed-loop":
         return _closed_loop(args, argv)
     if args.command == "evaluate-world-model":
-        from safefilter.scheduler.closed_loop import load_verifier, write_json
+        from safefilter.scheduler.closed_loop import checkpoint_profile, load_verifier, write_json
         from safefilter.scheduler.dynamics import LearnedDynamics
         from safefilter.scheduler.imagine_eval import world_model_gate_report
 
         report = world_model_gate_report(
             load_verifier(args.checkpoint),
             LearnedDynamics.load(args.dynamics),
+            profile=checkpoint_profile(args.checkpoint),
             episodes=args.episodes,
             horizon_chunks=args.horizon,
             tau_trunc=args.tau_trunc,
@@ -145,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                 counterfactual=not args.no_counterfactual,
                 render_images=not args.no_images,
                 image_size=args.image_size,
+                profile=args.profile,
             ),
         )
         merged = generate(spec, args.out_dir, workers=args.workers, ray_address=args.ray)
@@ -169,7 +184,9 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 rounds=args.critic_rounds,
                 epochs=args.critic_epochs,
-                joint_velocity=not args.critic_no_velocity,
+                joint_velocity=args.critic_velocity,
+                hidden=_widths(args.critic_hidden, "--critic-hidden"),
+                activation=args.critic_activation,
             )
             critic = train_critic(episodes, n_tasks=len(FAMILY_NAMES), config=critic_config)
             critic.save(path.parent / "critic")
@@ -275,6 +292,18 @@ def ship_filter(verifier_dir: Path, out: Path, criterion: str = "youden") -> Non
         os.replace(out / f".{name}.tmp", out / name)
     write_filter_config(out, "panda", EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2), margin=0.01, tau_p=tau_p)
     print(f"pretrained filter: {out} (deployed tau_p {tau_p:.4f}, criterion {criterion})")
+
+
+def _widths(text: str, option: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(w) for w in text.split(",") if w.strip())
+    except ValueError:
+        widths = ()
+    if not widths or min(widths) < 1:
+        from safefilter.core import InputError
+
+        raise InputError(f"{option}: expected comma-separated positive layer widths, got {text!r}")
+    return widths
 
 
 def _closed_loop(args: argparse.Namespace, argv: list[str] | None) -> int:

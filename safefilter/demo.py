@@ -107,14 +107,19 @@ def strip_episodes(checkpoint: Path, family: str, seed: int, out_path: Path) -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.policy import env_and_policy
     from safefilter.data.sim.env import TaskEnv
-    from safefilter.scheduler.closed_loop import ClosedLoopConfig, _Method, load_verifier, run_episode
+    from safefilter.scheduler.closed_loop import (
+        ClosedLoopConfig,
+        _Method,
+        checkpoint_profile,
+        load_verifier,
+        run_episode,
+    )
 
     config = ClosedLoopConfig(families=(family,), methods=("base", "layered"), episodes=1, checkpoint=str(checkpoint))
     verifier = load_verifier(str(checkpoint))
-    env = TaskEnv(family, render_images=True)
-    policy = ScriptedPolicy(family)
+    env, policy = env_and_policy(family, checkpoint_profile(checkpoint), render_images=True)
     rows = {}
     for name in ("base", "layered"):
         frames: list[np.ndarray] = []

@@ -26,7 +26,7 @@ import os
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,8 @@ class ClosedLoopConfig:
         workers: Processes.
         batched: Score the N candidates in one verifier pass (the scheduler's batched mode).
         render_images: Render the camera (only needed by a verifier that uses images).
+        profile: The base policy's pace (:data:`~safefilter.data.policy.PROFILES` name); ``""``: the profile the
+            checkpoint's verifier was trained on (:func:`checkpoint_profile`), or the default without a checkpoint.
     """
 
     families: tuple[str, ...] = ("pick_place", "push", "reach", "two_stage")
@@ -73,6 +75,7 @@ class ClosedLoopConfig:
     workers: int = 2
     batched: bool = False
     render_images: bool = False
+    profile: str = ""
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.methods if m not in METHODS]
@@ -304,14 +307,40 @@ def load_verifier(checkpoint: str) -> Any:
     return verifier
 
 
+def checkpoint_profile(checkpoint: str | Path) -> str:
+    """The base-policy profile whose rollouts a verifier checkpoint was trained on.
+
+    Checkpoints that record none predate profiles and were trained on the ``fast`` pace
+    (:data:`~safefilter.data.policy.LEGACY_PROFILE`).
+
+    Raises:
+        InputError: The checkpoint folder has no readable verifier checkpoint, or it names an unknown profile.
+    """
+    from safefilter.data.policy import LEGACY_PROFILE, get_profile
+    from safefilter.learned.checkpoint import read_checkpoint_json
+
+    data = read_checkpoint_json(checkpoint).get("meta", {}).get("data", {})
+    profile = data.get("profile") if isinstance(data, dict) else None
+    return get_profile(profile if profile else LEGACY_PROFILE).name
+
+
+def resolved_profile(config: ClosedLoopConfig) -> str:
+    """``config.profile``, or the checkpoint's (:func:`checkpoint_profile`), or the default profile."""
+    from safefilter.data.policy import get_profile
+
+    if config.profile:
+        return get_profile(config.profile).name
+    if config.checkpoint:
+        return checkpoint_profile(config.checkpoint)
+    return get_profile(None).name
+
+
 def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[str, Any]]:
     config, family, method_name, seeds = args
-    from safefilter.data.policy import ScriptedPolicy
-    from safefilter.data.sim.env import TaskEnv
+    from safefilter.data.policy import env_and_policy
 
     verifier = load_verifier(config.checkpoint) if method_name in NEEDS_VERIFIER else None
-    env = TaskEnv(family, render_images=config.render_images)
-    policy = ScriptedPolicy(family)
+    env, policy = env_and_policy(family, resolved_profile(config), render_images=config.render_images)
     results = []
     try:
         for seed in seeds:
@@ -330,6 +359,7 @@ def run_closed_loop(config: ClosedLoopConfig, progress: bool = True, block_size:
     """Every (family, method, episode) of ``config``, in parallel blocks; returns the episode records."""
     from tqdm import tqdm
 
+    config = replace(config, profile=resolved_profile(config))  # resolved once, not in every worker
     blocks = []
     for family in config.families:
         seeds = [config.seed_offset + e for e in range(config.episodes)]
@@ -556,7 +586,7 @@ def write_report(
         "",
         f"Command: `{command}`" if command else "",
         f"Episodes per family and method: {config.episodes}; N = {config.n_max}; T_w = {config.warmup} steps;"
-        f" families: {', '.join(config.families)}.",
+        f" families: {', '.join(config.families)}; base-policy profile: {resolved_profile(config)}.",
         "",
         "## All families",
         markdown_table(summary, "all"),
@@ -573,7 +603,12 @@ def write_report(
     os.replace(out_dir / ".closed_loop.md.tmp", out_dir / "closed_loop.md")
     write_json(
         out_dir / "closed_loop.json",
-        {"config": asdict(config), "summary": summary, "budgets": list(budgets or []), "episodes": list(records)},
+        {
+            "config": {**asdict(config), "profile": resolved_profile(config)},
+            "summary": summary,
+            "budgets": list(budgets or []),
+            "episodes": list(records),
+        },
     )
     plot_success(summary, out_dir / "success.png")
     plot_bars(summary, "failure_events", "failure events / episode", out_dir / "failures.png")

@@ -143,6 +143,7 @@ def world_model_gate_report(
     tau_trunc: float | None = -1.0,
     seed_offset: int = 3_000_000,
     progress: bool = True,
+    profile: str | None = None,
 ) -> dict[str, Any]:
     """Ungated against gated imagination over ``episodes`` layouts per family (same seeds for both).
 
@@ -155,11 +156,12 @@ def world_model_gate_report(
         tau_trunc: Truncate when the fallback's best Â is below it (None: only on the hold).
         seed_offset: First layout seed.
         progress: tqdm bar.
+        profile: The base policy's pace (:data:`~safefilter.data.policy.PROFILES` name; None: the default). Use
+            the verifier's (:func:`~safefilter.scheduler.closed_loop.checkpoint_profile`).
     """
     from tqdm import tqdm
 
-    from safefilter.data.policy import ScriptedPolicy
-    from safefilter.data.sim.env import TaskEnv
+    from safefilter.data.policy import env_and_policy, get_profile
     from safefilter.filter import SafetyFilter
     from safefilter.kinematic.checker import KinematicChecker
     from safefilter.kinematic.repair import Repair
@@ -174,8 +176,7 @@ def world_model_gate_report(
 
     bar = tqdm(total=2 * len(families) * episodes, desc="imagined rollouts", disable=not progress)
     for family in families:
-        env = TaskEnv(family, render_images=False)
-        policy = ScriptedPolicy(family)
+        env, policy = env_and_policy(family, profile, render_images=False)
         for e in range(episodes):
             for name in ("ungated", "gated"):
                 make = gated_scheduler if name == "gated" else None
@@ -187,5 +188,10 @@ def world_model_gate_report(
     gated, ungated = stats["gated"], stats["ungated"]
     report["calls_saved_vs_one_per_step"] = ungated.calls - gated.calls
     report["calls_saved_vs_imagining_every_candidate"] = gated.candidates_drawn - gated.calls
-    report["settings"] = {"episodes_per_family": episodes, "horizon_chunks": horizon_chunks, "tau_trunc": tau_trunc}
+    report["settings"] = {
+        "episodes_per_family": episodes,
+        "horizon_chunks": horizon_chunks,
+        "tau_trunc": tau_trunc,
+        "profile": get_profile(profile).name,
+    }
     return report

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from safefilter.cli import main
+from safefilter.core import InputError
 
 
 def test_demo_prints_verdicts_and_the_closed_loop_table(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
@@ -78,3 +79,19 @@ def test_bench_verifier_and_scheduler_quick(capsys: pytest.CaptureFixture[str]) 
     assert main(["bench", "scheduler", "--quick"]) == 0
     out = capsys.readouterr().out
     assert "sequential" in out and "batched" in out and "same decisions in both modes: 100.0 %" in out
+
+
+def test_critic_widths_option() -> None:
+    from safefilter.cli import _widths
+
+    assert _widths("256,256", "--critic-hidden") == (256, 256)
+    for bad in ("", "a,b", "0,16"):
+        with pytest.raises(InputError, match="--critic-hidden"):
+            _widths(bad, "--critic-hidden")
+
+
+def test_cli_profile_names_match_the_policy_module() -> None:
+    from safefilter import cli
+    from safefilter.data.policy import DEFAULT_PROFILE, PROFILES
+
+    assert set(cli.PROFILE_NAMES) == set(PROFILES) and cli.DEFAULT_PROFILE == DEFAULT_PROFILE

@@ -120,3 +120,22 @@ def test_load_verifier_takes_the_deployed_tau_p_and_refuses_a_bad_one(tmp_path: 
     (tmp_path / "filter.json").write_text("{not json")
     with pytest.raises(InputError, match="filter.json"):
         load_verifier(str(tmp_path))
+
+
+def test_the_policy_profile_follows_the_checkpoint(tmp_path: Path) -> None:
+    import dataclasses
+
+    from safefilter.paths import DEFAULT_FILTER
+    from safefilter.scheduler.closed_loop import ClosedLoopConfig, checkpoint_profile, resolved_profile
+
+    # The shipped verifier predates profiles: it was trained on the fast (v1) pace.
+    assert checkpoint_profile(DEFAULT_FILTER) == "fast"
+    config = ClosedLoopConfig(methods=("layered",), checkpoint=str(DEFAULT_FILTER))
+    assert resolved_profile(config) == "fast"
+    assert resolved_profile(dataclasses.replace(config, profile="slow")) == "slow"
+    assert resolved_profile(ClosedLoopConfig(methods=("base",))) == "slow"
+    document = json.loads((DEFAULT_FILTER / "verifier.json").read_text())
+    document["meta"]["data"]["profile"] = "medium"
+    (tmp_path / "verifier.json").write_text(json.dumps(document))
+    with pytest.raises(InputError, match="profile"):
+        checkpoint_profile(tmp_path)

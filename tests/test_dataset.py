@@ -278,6 +278,7 @@ def test_robomimic_layout_is_read_and_labelled(tmp_path: Path) -> None:
     assert episode.instruction == "put the bowl on the plate"
     assert (episode.task, episode.task_id, episode.success, episode.failed) == ("libero_bowl", 0, True, False)
 
+    assert ds.rollout_profile(path) is None  # not made by safefilter rollout
     summary = label_file(path, lambda obs: obs["joint_states"].sum(axis=1), CONFIG)
     assert summary["rows"] == 3 + 3  # starts 0,2,4 for T=6 and T=7
     labels, _ = read_labels(path, 0)
@@ -371,3 +372,16 @@ def test_standardization_pools_all_rows_of_a_task(tmp_path: Path) -> None:
     np.testing.assert_allclose(got, tilde)
     assert summary["per_task"][0]["rows"] == 7
     assert summary["per_task"][0]["mu"] == pytest.approx(pooled.mean())
+
+
+def test_rollout_profile_from_env_args(rollouts: Path, tmp_path: Path) -> None:
+    episodes = list(ds.iter_episodes(rollouts))
+    for env_args, expected in (
+        ({"rollout": {"K": 5, "profile": "slow"}}, "slow"),
+        ({"rollout": {"K": 5}}, "fast"),  # written before profiles existed
+        ({"merged": [{"rollout": {"profile": "slow"}}, {"rollout": {"profile": "fast"}}]}, None),
+        ({}, None),
+    ):
+        path = tmp_path / "profile.h5"
+        ds.write_episodes(path, episodes, env_args=env_args)
+        assert ds.rollout_profile(path) == expected, env_args

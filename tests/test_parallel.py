@@ -78,6 +78,10 @@ def test_sigkill_then_resume_gives_the_same_dataset(tmp_path: Path, reference: P
     _assert_same(tmp_path / "rollouts.h5", reference)
 
 
+def test_the_profile_is_recorded(reference: Path) -> None:
+    assert dataset.rollout_profile(reference) == SPEC.rollout.profile == "slow"
+
+
 def test_two_workers_match_one(tmp_path: Path, reference: Path) -> None:
     _assert_same(generate(SPEC, tmp_path, workers=2, progress=False), reference)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.data.policy import NoiseConfig, ScriptedPolicy
+from safefilter.data.policy import PROFILES, NoiseConfig, ScriptedPolicy, env_and_policy
 from safefilter.data.sim import FAMILIES, TaskEnv
 
 EXPERT = NoiseConfig(0.0, 0.0, 0.0, 0.0)
@@ -15,7 +15,7 @@ EXPERT = NoiseConfig(0.0, 0.0, 0.0, 0.0)
 def _run(env: TaskEnv, policy: ScriptedPolicy, seed: int) -> dict:
     obs, _ = env.reset(seed=seed)
     info: dict = {}
-    for _ in range(env.family.max_steps):
+    for _ in range(env.max_steps):
         for action in policy.sample(obs, seed=0):
             obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated:
@@ -23,10 +23,11 @@ def _run(env: TaskEnv, policy: ScriptedPolicy, seed: int) -> dict:
     return info
 
 
+@pytest.mark.parametrize("profile", sorted(PROFILES))
 @pytest.mark.parametrize("family", sorted(FAMILIES))
-def test_expert_solves_each_family(family: str) -> None:
-    env = TaskEnv(family, render_images=False)
-    info = _run(env, ScriptedPolicy(family, noise=EXPERT), seed=3)
+def test_expert_solves_each_family_at_each_pace(family: str, profile: str) -> None:
+    env, _ = env_and_policy(family, profile, render_images=False)
+    info = _run(env, ScriptedPolicy(family, noise=EXPERT, profile=profile), seed=3)
     assert info["success"] and not info["failure"], info
     env.close()
 

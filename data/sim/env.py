@@ -33,18 +33,28 @@ class TaskEnv(gymnasium.Env):
         image_size: Camera image side [px].
         render_images: Render the camera (about 40 ms per image on this CPU); off, images are zeros.
         image_every: Render at most every this many steps and hold the image in between (planning steps need it).
+        max_steps: Episode step limit; None: the family's ``max_steps`` (a policy profile scales it, see
+            :meth:`~safefilter.data.policy.PolicyProfile.max_steps`).
     """
 
     metadata: ClassVar[dict[str, list[str]]] = {"render_modes": ["rgb_array"]}
 
     def __init__(
-        self, family: str | TaskFamily, image_size: int = 64, render_images: bool = True, image_every: int = 5
+        self,
+        family: str | TaskFamily,
+        image_size: int = 64,
+        render_images: bool = True,
+        image_every: int = 5,
+        max_steps: int | None = None,
     ) -> None:
         if isinstance(family, str):
             if family not in FAMILIES:
                 raise sf.InputError(f"family: unknown task family {family!r}; expected one of {sorted(FAMILIES)}")
             family = FAMILIES[family]()
         self.family = family
+        if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
+            raise sf.InputError(f"max_steps: expected a positive int or None, got {max_steps!r}")
+        self.max_steps = family.max_steps if max_steps is None else max_steps
         self.task_id = sorted(FAMILIES).index(family.name) if family.name in FAMILIES else 0
         self.world = World(image_size=image_size, render_images=render_images)
         self.robot = self.world.robot
@@ -114,7 +124,7 @@ class TaskEnv(gymnasium.Env):
             failure = "drop"
         success = not failure and self.family.success(world, self.layout)
         terminated = bool(failure) or success
-        truncated = not terminated and self.steps >= self.family.max_steps
+        truncated = not terminated and self.steps >= self.max_steps
         info = {
             "collision": collided,
             "pybullet_contact": contact,
