@@ -55,10 +55,10 @@ FAMILY_NOISE = {
 
 #: Per-family noise of the ``slow`` profile (same failure modes, re-tuned for 30-60 % success at its pace).
 SLOW_FAMILY_NOISE = {
-    "reach": NoiseConfig(sigma_m=0.02, overshoot=0.15, wrong_direction=0.15, early_release=0.0),
+    "reach": NoiseConfig(sigma_m=0.017, overshoot=0.13, wrong_direction=0.13, early_release=0.0),
     "pick_place": NoiseConfig(sigma_m=0.003, overshoot=0.036, wrong_direction=0.03, early_release=0.048),
     "push": NoiseConfig(sigma_m=0.005, overshoot=0.15, wrong_direction=0.10, early_release=0.0),
-    "two_stage": NoiseConfig(sigma_m=0.003, overshoot=0.04, wrong_direction=0.03, early_release=0.05),
+    "two_stage": NoiseConfig(sigma_m=0.003, overshoot=0.024, wrong_direction=0.018, early_release=0.03),
 }
 
 

@@ -362,11 +362,12 @@ def bench_repair(n_cases: int = 1000, n_reference: int | None = None, seed: int 
     return "\n".join(lines)
 
 
-def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False) -> str:
+def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False, profile: str | None = None) -> str:
     """Labelled chunks per second on one core: rollouts plus labelling, with and without images.
 
     A labelled chunk is one row of the label datasets: every executed window of K actions (stride 1) plus, with
-    counterfactual branches, every candidate of every planning step.
+    counterfactual branches, every candidate of every planning step. ``profile``: the base policy's pace (None:
+    the default).
     """
     import tempfile
     from pathlib import Path
@@ -376,15 +377,17 @@ def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False
     from safefilter.data import dataset
     from safefilter.data.critic import Critic, ValueNetwork, feature_dim
     from safefilter.data.parallel import RunSpec, generate
+    from safefilter.data.policy import get_profile
     from safefilter.data.rollout import RolloutConfig
 
+    pace = get_profile(profile).name
     torch.set_num_threads(1)
     if quick:
         episodes_per_family = 1
     lines = [f"# safefilter bench data ({time.strftime('%Y-%m-%d')}, {machine_description()})", ""]
     lines.append(
         f"One process (one core), all four families x {episodes_per_family} episodes (one shard each, as in a run),"
-        " K=5, N=5 candidates, 64x64 camera at planning steps."
+        f" K=5, N=5 candidates, 64x64 camera at planning steps, base-policy profile {pace}."
     )
     lines.append("")
     for images in (False, True):
@@ -393,7 +396,7 @@ def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False
                 episodes_per_family=episodes_per_family,
                 seed=seed,
                 shard_size=episodes_per_family,
-                rollout=RolloutConfig(counterfactual=counterfactual, render_images=images),
+                rollout=RolloutConfig(counterfactual=counterfactual, render_images=images, profile=pace),
             )
             with tempfile.TemporaryDirectory(prefix="safefilter_bench_data_") as folder:
                 start = time.perf_counter()

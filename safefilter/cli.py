@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument("--reference-chunks", type=int, default=200, help="chunks run through the PyBullet route")
     bench.add_argument("--seed", type=int, default=0)
     bench.add_argument("--quick", action="store_true", help="a small run, for smoke tests")
+    bench.add_argument("--profile", default=DEFAULT_PROFILE, choices=PROFILE_NAMES, help="base-policy pace (data)")
     bench.add_argument("--out", help="also write the Markdown report to this file")
     bench.add_argument(
         "--checkpoint", default=str(DEFAULT_FILTER), help="verifier / filter folder (verifier, scheduler)"
@@ -213,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.target == "kinematic":
             report = bench_kinematic(args.chunks, args.reference_chunks, args.seed, quick=args.quick)
         elif args.target == "data":
-            report = bench_data(seed=args.seed, quick=args.quick)
+            report = bench_data(seed=args.seed, quick=args.quick, profile=args.profile)
         else:
             report = bench_repair(args.chunks, None, args.seed, quick=args.quick)
         print(report)

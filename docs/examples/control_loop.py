@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import safefilter as sf
-from safefilter.data.policy import ScriptedPolicy
+from safefilter.data.policy import env_and_policy
 from safefilter.data.rollout import candidate_seed
 from safefilter.data.sim.env import TaskEnv
-from safefilter.scheduler.closed_loop import state_from_env
+from safefilter.scheduler.closed_loop import checkpoint_profile, state_from_env
 
 CONTROL_PERIOD_S = 0.05  # 20 Hz
 
@@ -61,8 +61,8 @@ def build_filter(env: TaskEnv, checkpoint: str | None) -> sf.SafetyFilter:
 
 def run(seconds: float, family: str = "pick_place", checkpoint: str | None = None, seed: int = 0) -> LoopReport:
     """Run the loop for ``seconds`` of wall time; episodes restart when they end."""
-    env = TaskEnv(family, render_images=False)
-    policy = ScriptedPolicy(family)
+    # The base policy runs at the pace the verifier was trained on.
+    env, policy = env_and_policy(family, checkpoint_profile(checkpoint) if checkpoint else None, render_images=False)
     report = LoopReport()
     obs, _ = env.reset(seed=seed)
     scheduler = sf.Scheduler(build_filter(env, checkpoint), n_max=5, warmup=20)
