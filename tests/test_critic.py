@@ -260,3 +260,28 @@ def test_critic_without_joint_velocities_zeroes_only_that_block(tmp_path: Path) 
     moved = {key: np.array(value[:3], copy=True) for key, value in obs.items()}
     moved["joint_vel"] = moved["joint_vel"] + 1.0  # the critic must not see velocities
     np.testing.assert_allclose(loaded(moved, task_id=0), loaded({k: v[:3] for k, v in obs.items()}, task_id=0))
+
+
+def test_critics_saved_before_the_velocity_option_load_with_velocities(tmp_path: Path) -> None:
+    critic = train_critic(_episodes(4), n_tasks=4, config=CriticConfig(rounds=1, epochs=1, joint_velocity=True))
+    critic.save(tmp_path / "old")
+    document = json.loads((tmp_path / "old" / "critic.json").read_text())
+    del document["config"]["joint_velocity"]  # the v1 critic's file has no such field
+    (tmp_path / "old" / "critic.json").write_text(json.dumps(document))
+    assert Critic.load(tmp_path / "old").config.joint_velocity is True
+
+
+def test_the_shipped_critic_is_the_default_architecture() -> None:
+    from safefilter.paths import DEFAULT_CRITIC
+
+    shipped = Critic.load(DEFAULT_CRITIC)
+    defaults = CriticConfig()
+    assert (shipped.config.hidden, shipped.config.activation) == (defaults.hidden, defaults.activation)
+    assert shipped.config.joint_velocity is False
+    from safefilter.data.sim import TaskEnv
+
+    env = TaskEnv("reach", render_images=False)
+    obs, _ = env.reset(seed=0)
+    env.close()
+    values = shipped({key: value[None] for key, value in obs.items()}, task_id=env.task_id)
+    assert values.shape == (1,) and np.all(np.isfinite(values))
