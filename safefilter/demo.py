@@ -179,7 +179,13 @@ def run_closed_loop_demo(
     checkpoint: Path = DEFAULT_FILTER, episodes: int = 5, out_dir: Path = Path("demo_out"), workers: int = 2
 ) -> str:
     """The main job of ``make demo``: base against the layered filter, a few episodes per family, plus a strip."""
-    from safefilter.scheduler.closed_loop import ClosedLoopConfig, markdown_table, run_closed_loop, summarize
+    from safefilter.scheduler.closed_loop import (
+        ClosedLoopConfig,
+        markdown_table,
+        resolved_profile,
+        run_closed_loop,
+        summarize,
+    )
 
     if not (checkpoint / "verifier.json").is_file():
         raise sf.InputError(f"checkpoint: {checkpoint} holds no verifier checkpoint (see docs/verifier.md)")
@@ -189,7 +195,10 @@ def run_closed_loop_demo(
     )
     summary = summarize(run_closed_loop(config))
     table = markdown_table(summary, "all")
-    print(f"\nClosed loop, {episodes} episodes per family (same seeds for both methods):\n{table}\n")
+    print(
+        f"\nClosed loop, {episodes} episodes per family (same seeds for both methods; base policy at the"
+        f" {resolved_profile(config)!r} pace its verifier was trained on):\n{table}\n"
+    )
     for family in config.families:
         print(f"{family}:\n{markdown_table(summary, family)}\n")
     # The strip shows a layout on which the unfiltered policy fails (the first of a few), where filtering shows.
