@@ -523,6 +523,12 @@ def _read_demo(handle: h5py.File, demo: h5py.Group) -> Episode:
     )
 
 
+def _env_args_text(handle: h5py.File) -> str:
+    """The file's ``env_args`` JSON text (root attribute, or robomimic's on ``data``; ``"{}"`` when absent)."""
+    raw = handle.attrs.get("env_args", handle["data"].attrs.get("env_args", "{}") if "data" in handle else "{}")
+    return raw.decode() if isinstance(raw, bytes) else str(raw)
+
+
 def rollout_profile(path: PathLike | h5py.File) -> str | None:
     """The base-policy profile a file's rollouts were made with (:data:`~safefilter.data.policy.PROFILES`).
 
@@ -533,20 +539,17 @@ def rollout_profile(path: PathLike | h5py.File) -> str | None:
     from safefilter.data.policy import LEGACY_PROFILE
 
     with _opened(path) as handle:
-        raw = handle.attrs.get("env_args", handle["data"].attrs.get("env_args", "{}") if "data" in handle else "{}")
+        text = _env_args_text(handle)
     try:
-        env_args = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw) or "{}")
+        env_args = json.loads(text or "{}")
     except json.JSONDecodeError:
         return None
     parts = env_args.get("merged", [env_args]) if isinstance(env_args, dict) else []
-    profiles = {
-        part["rollout"].get("profile", LEGACY_PROFILE)
-        for part in parts
-        if isinstance(part, dict) and isinstance(part.get("rollout"), dict)
-    }
-    if len(profiles) != 1 or len(parts) != sum(isinstance(p, dict) and "rollout" in p for p in parts):
+    rollouts = [part.get("rollout") if isinstance(part, dict) else None for part in parts]
+    if not rollouts or not all(isinstance(r, dict) for r in rollouts):
         return None
-    return str(profiles.pop())
+    profiles = {str(r.get("profile", LEGACY_PROFILE)) for r in rollouts}
+    return profiles.pop() if len(profiles) == 1 else None
 
 
 def episode_count(path: PathLike | h5py.File) -> int:
@@ -690,8 +693,7 @@ def merge_shards(
     env: list[str] = []
     for p in paths:
         with h5py.File(p, "r") as handle:
-            raw = handle.attrs.get("env_args", handle["data"].attrs.get("env_args", "{}") if "data" in handle else "{}")
-            env.append(raw.decode() if isinstance(raw, bytes) else str(raw))
+            env.append(_env_args_text(handle))
     env_json = env[0] if len(set(env)) == 1 else json.dumps({"merged": [json.loads(e or "{}") for e in env]})
     count = total = 0
     with _atomic_h5(out_path) as out:

@@ -85,30 +85,30 @@ def shard_path(out_dir: Path, index: int) -> Path:
 
 def run_shard(index: int, episodes: list[tuple[str, int]], rollout: RolloutConfig, out_dir: str) -> ShardResult:
     """Roll out one shard and write it atomically. Runs in a worker process (or a Ray task)."""
-    from safefilter.data.policy import ScriptedPolicy, get_profile
+    from safefilter.data.policy import ScriptedPolicy, env_and_policy
     from safefilter.data.sim.env import TaskEnv
 
-    profile = get_profile(rollout.profile)
-    envs: dict[str, TaskEnv] = {}
+    pairs: dict[str, tuple[TaskEnv, ScriptedPolicy]] = {}
     agreement = FlagAgreement()
     records = []
     successes: dict[str, int] = {}
     counts: dict[str, int] = {}
     for family, seed in episodes:
-        if family not in envs:
-            envs[family] = TaskEnv(
+        if family not in pairs:
+            pairs[family] = env_and_policy(
                 family,
+                rollout.profile,
+                K=rollout.K,
                 image_size=rollout.image_size,
                 render_images=rollout.render_images,
                 image_every=rollout.K,
-                max_steps=profile.max_steps(family),
             )
-        policy = ScriptedPolicy(family, K=rollout.K, profile=profile)
-        episode = rollout_episode(envs[family], policy, seed, rollout, agreement)
+        env, policy = pairs[family]
+        episode = rollout_episode(env, policy, seed, rollout, agreement)
         records.append(episode)
         counts[family] = counts.get(family, 0) + 1
         successes[family] = successes.get(family, 0) + int(episode.success)
-    for env in envs.values():
+    for env, _ in pairs.values():
         env.close()
     path = shard_path(Path(out_dir), index)
     # The sidecar first: a shard counts as done only once its HDF5 file exists, and that is renamed in last.

@@ -85,8 +85,9 @@ class PolicyProfile:
 
 
 #: ``fast``: 0.4 m/s, the pace of the first dataset (v1), on which the shipped verifier was trained.
-#: ``slow``: 0.133 m/s with three times the step limits: episodes of 50-180 steps, like LIBERO's, so that the
-#: failure windows (W = 20 steps) cover a small part of each episode (docs/data.md).
+#: ``slow``: 0.133 m/s with three times the step limits: episodes three times as long (the default dataset: 104-176
+#: steps on average per family, like LIBERO's), so that a failure's lead-up (the window W = 20 steps) is a small part
+#: of each episode and the negative share drops to about 5 % (docs/data.md).
 PROFILES: dict[str, PolicyProfile] = {
     "fast": PolicyProfile("fast", 0.02, 1.0, FAMILY_NOISE),
     "slow": PolicyProfile("slow", 0.02 / 3.0, 3.0, SLOW_FAMILY_NOISE),
@@ -128,7 +129,6 @@ class ScriptedPolicy:
         self.family = FAMILIES[family]() if isinstance(family, str) else family
         self.K = int(K)
         self.profile = get_profile(profile)
-        self.max_step_m = self.profile.max_step_m
         self.noise = noise if noise is not None else self.profile.noise.get(self.family.name, NoiseConfig())
 
     def expert_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -139,8 +139,8 @@ class ScriptedPolicy:
             target, gripper = self.family.phase_targets(predicted, predicted["goal"])
             delta = np.asarray(target, dtype=np.float64) - predicted["ee_pose"][:3]
             length = np.linalg.norm(delta)
-            if length > self.max_step_m:
-                delta *= self.max_step_m / length
+            if length > self.profile.max_step_m:
+                delta *= self.profile.max_step_m / length
             chunk[k, :3] = delta
             chunk[k, 6] = gripper
             holding = _carrying(predicted)
