@@ -86,6 +86,6 @@ def test_pipeline_end_to_end(tmp_path: Path) -> None:
     verifier = LearnedVerifier.from_checkpoint(run / "verifier", robot_hash="abc123")
     assert verifier.tau_p == pytest.approx(summary["tau_p"])
     assert verifier.meta["tasks"] == ["reach", "push"] and verifier.meta["action_space"] == {"kind": "ee_delta"}
-    assert "profile" in verifier.meta["data"]  # the base-policy pace of the data (None: not safefilter rollouts)
+    assert verifier.meta["data"]["profile"] is None  # tiny_rollouts are not `safefilter rollout` files
     again = evaluate_run(run, out_dir=tmp_path / "eval2", progress=False, log=lambda _: None)
     assert [row["all"] for row in again["rows"][:3]] == [row["all"] for row in summary["rows"][:3]]
