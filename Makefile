@@ -5,14 +5,14 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint bench clean
 
-# PyPI has no CPU-only torch: torch pulls ~3 GB of CUDA wheels and the environment is ~7.6 GB. pip unpacks from
-# downloaded copies (peak 11.4 GB on disk, 140 s); uv hard-links the unpacked wheels from a cache on the same disk
-# (peak 7.6 GB, 30 s), which is what lets a small CI disk hold the install. The cache lives in .venv so that it is on
+# PyPI has no CPU-only torch: torch pulls ~3 GB of CUDA wheels. pip unpacks from downloaded copies (peak 11.4 GB on
+# disk, 140 s); uv hard-links the unpacked wheels from a cache on the same disk and leaves out triton (peak 6.6 GB,
+# 30 s), which is what lets a small CI disk hold the install. The cache lives in .venv so that it is on
 # the same file system (a copy, not a link, otherwise) and goes with `make clean`.
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml install-overrides.txt
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q uv==0.13.8
-	UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --python $(PY) -e ".[dev]"
+	UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --python $(PY) --override install-overrides.txt -e ".[dev]"
 	touch $(STAMP)
 
 demo: $(STAMP)
