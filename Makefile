@@ -8,11 +8,12 @@ STAMP := $(VENV)/.installed
 # PyPI has no CPU-only torch: torch pulls ~3 GB of CUDA wheels. pip unpacks from downloaded copies (peak 11.4 GB on
 # disk, 140 s); uv hard-links the unpacked wheels from a cache on the same disk and leaves out triton (peak 6.6 GB,
 # 30 s), which is what lets a small CI disk hold the install. The cache lives in .venv so that it is on
-# the same file system (a copy, not a link, otherwise) and goes with `make clean`.
+# the same file system (a copy, not a link, otherwise) and goes with `make clean`. --system-certs: uv's built-in CA
+# roots reject a TLS-inspecting proxy (as here) that pip, through the system bundle, accepts.
 $(STAMP): pyproject.toml install-overrides.txt
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q uv==0.13.8
-	UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --python $(PY) --override install-overrides.txt -e ".[dev]"
+	UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --system-certs --python $(PY) --override install-overrides.txt -e ".[dev]"
 	touch $(STAMP)
 
 demo: $(STAMP)
