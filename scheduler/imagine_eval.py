@@ -23,6 +23,21 @@ import numpy as np
 from safefilter.core import State
 
 IMAGINED_KEYS = ("ee_pose", "object_poses", "goal")
+#: How far outside a joint limit an imagined position is taken for the world model's error and moved back [rad] or
+#: [m]. The shipped model's overshoot is at most 1.0 mm (fingers at their limits, 342 predictions); a larger one
+#: stays, so that the precheck rejects every candidate from it, as it must.
+LIMIT_ERROR_TOLERANCE = 5e-3
+
+
+def clamp_model_error(q: np.ndarray, lower: np.ndarray, upper: np.ndarray, tolerance: float) -> np.ndarray:
+    """``q`` with each entry at most ``tolerance`` outside ``[lower, upper]`` moved onto the limit; others kept.
+
+    The simulator clamps joint targets to the limits, so a prediction a hair outside them is model error, and left
+    there it would make every later candidate fail the precheck. A prediction far outside is left for the precheck
+    to reject: clamping it would turn a bad prediction into a pass.
+    """
+    clamped = np.clip(q, lower, upper)
+    return np.where(np.abs(clamped - q) <= tolerance, clamped, q)
 
 
 @dataclass
@@ -114,9 +129,7 @@ def imagine_episode(
                 return
             chunk = decision.chunk
         imagined = world_model.predict(imagined, chunk)
-        # The simulator clamps joint targets to the limits; a prediction a hair outside them (the fingers sit at
-        # their limits) is the model's error, and would otherwise make every later candidate fail the precheck.
-        imagined.q = np.clip(imagined.q, env.robot.lower, env.robot.upper)
+        imagined.q = clamp_model_error(imagined.q, env.robot.lower, env.robot.upper, LIMIT_ERROR_TOLERANCE)
         stats.calls += 1
         stats.steps += 1
         done = False

@@ -11,7 +11,7 @@ from safefilter.learned.model import VerifierConfig, build_model
 from safefilter.learned.verifier import LearnedVerifier
 from safefilter.paths import DEFAULT_DYNAMICS
 from safefilter.scheduler.dynamics import LearnedDynamics
-from safefilter.scheduler.imagine_eval import world_model_gate_report
+from safefilter.scheduler.imagine_eval import clamp_model_error, world_model_gate_report
 
 
 class CountingModel:
@@ -40,3 +40,12 @@ def test_gated_imagination_calls_the_model_only_on_chosen_chunks() -> None:
     # Every drawn candidate that was not imagined is a saved call.
     assert report["calls_saved_vs_imagining_every_candidate"] == gated["candidates_drawn"] - gated["world_model_calls"]
     assert all(np.isfinite(e) and e >= 0 for e in ungated["ee_error_mm_mean"])
+
+
+def test_clamp_model_error_moves_only_small_overshoots_onto_the_limits() -> None:
+    lower, upper = np.array([-1.0, -1.0, 0.0, 0.0]), np.array([1.0, 1.0, 0.04, 0.04])
+    q = np.array([1.004, -1.2, 0.5, 0.02])  # a hair over, far under, far over, inside
+    clamped = clamp_model_error(q, lower, upper, tolerance=5e-3)
+    np.testing.assert_array_equal(clamped, [1.0, -1.2, 0.5, 0.02])
+    # Exactly at the tolerance still counts as model error.
+    np.testing.assert_array_equal(clamp_model_error(np.array([1.25]), lower[:1], upper[:1], 0.25), [1.0])
