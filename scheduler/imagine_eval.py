@@ -24,8 +24,9 @@ from safefilter.core import State
 
 IMAGINED_KEYS = ("ee_pose", "object_poses", "goal")
 #: How far outside a joint limit an imagined position is taken for the world model's error and moved back [rad] or
-#: [m]. The shipped model's overshoot is at most 1.0 mm (fingers at their limits, 342 predictions); a larger one
-#: stays, so that the precheck rejects every candidate from it, as it must.
+#: [m]. The shipped model overshoots by up to 4.3 mm (``max_limit_overshoot_mm_or_mrad`` of the ungated rollouts in
+#: ``safefilter evaluate-world-model --episodes 20``); a larger overshoot stays, so that the precheck rejects every
+#: candidate from it, as it must.
 LIMIT_ERROR_TOLERANCE = 5e-3
 
 
@@ -51,6 +52,7 @@ class ImagineStats:
     truncated: int = 0
     rollouts: int = 0
     steps: int = 0
+    max_limit_overshoot: float = 0.0  # largest predicted joint position outside its limit, before clamping [rad|m]
 
     def add(self, h: int, ee: float, obj: float) -> None:
         while len(self.ee_error_m) <= h:
@@ -66,6 +68,7 @@ class ImagineStats:
             "world_model_calls": self.calls,
             "candidates_drawn": self.candidates_drawn,
             "truncated_rollouts": self.truncated,
+            "max_limit_overshoot_mm_or_mrad": 1e3 * self.max_limit_overshoot,
             "ee_error_mm_mean": [1e3 * float(np.mean(e)) for e in self.ee_error_m],
             "object_error_mm_mean": [1e3 * float(np.mean(e)) for e in self.object_error_m],
             "reached": [len(e) for e in self.ee_error_m],
@@ -129,6 +132,8 @@ def imagine_episode(
                 return
             chunk = decision.chunk
         imagined = world_model.predict(imagined, chunk)
+        overshoot = np.max(np.maximum(imagined.q - env.robot.upper, env.robot.lower - imagined.q))
+        stats.max_limit_overshoot = max(stats.max_limit_overshoot, float(overshoot))
         imagined.q = clamp_model_error(imagined.q, env.robot.lower, env.robot.upper, LIMIT_ERROR_TOLERANCE)
         stats.calls += 1
         stats.steps += 1

@@ -40,6 +40,7 @@ def test_gated_imagination_calls_the_model_only_on_chosen_chunks() -> None:
     # Every drawn candidate that was not imagined is a saved call.
     assert report["calls_saved_vs_imagining_every_candidate"] == gated["candidates_drawn"] - gated["world_model_calls"]
     assert all(np.isfinite(e) and e >= 0 for e in ungated["ee_error_mm_mean"])
+    assert all(np.isfinite(m["max_limit_overshoot_mm_or_mrad"]) for m in (ungated, gated))
 
 
 def test_clamp_model_error_moves_only_small_overshoots_onto_the_limits() -> None:
