@@ -33,8 +33,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from safefilter.core import InputError
-
-from .episode import Episode
+from safefilter.data.episode import Episode
 
 __all__ = [
     "FEATURE_KEYS",

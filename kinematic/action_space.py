@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from safefilter.core import InputError, as_float_array
+from safefilter.core import InputError, State, as_float_array
 from safefilter.kinematic.robot import Robot
 
 
@@ -188,3 +188,71 @@ class EEDelta(ActionSpace):
                 v_fingers = (q[idx] - q_prev[idx]) / self.dt
             out[k] = q
         return out
+
+
+_ACTION_SPACES: dict[str, type[ActionSpace]] = {
+    "JointPosition": JointPosition,
+    "JointDelta": JointDelta,
+    "EEDelta": EEDelta,
+}
+
+
+def action_space_from_config(config: object) -> ActionSpace:
+    """Rebuild an action space from :meth:`ActionSpace.to_config`'s dictionary."""
+    if not isinstance(config, dict) or config.get("type") not in _ACTION_SPACES:
+        raise InputError(f"action_space: expected a mapping with type in {sorted(_ACTION_SPACES)}, got {config!r}")
+    fields = {k: v for k, v in config.items() if k != "type"}
+    try:
+        return _ACTION_SPACES[config["type"]](**fields)
+    except TypeError as error:
+        raise InputError(f"action_space: {error}") from None
+
+
+def hold_chunk(action_space: ActionSpace, robot: Robot, state: State, n_steps: int) -> np.ndarray:
+    """The safe hold: stay at the current joints with the gripper unchanged, as a chunk in ``action_space``.
+
+    - :class:`~safefilter.JointPosition`: :math:`q_0` repeated, :math:`a_k = (q_0 - \\text{offset}) / \\text{scale}`;
+    - :class:`~safefilter.JointDelta`: zero increments;
+    - :class:`~safefilter.EEDelta`: zero translation and rotation (the DLS step on a zero error is zero), and the
+      gripper command whose finger target is the current opening,
+
+      .. math::
+
+          g = 2 \\frac{\\bar q_f - q_\\text{open}}{q_\\text{closed} - q_\\text{open}} - 1 ,
+
+      with :math:`\\bar q_f` the mean finger position (0 for a robot without a gripper), or, when
+      ``state.obs`` has ``gripper_command``, that last command repeated.
+
+    Holding is the conservative choice, not always an admissible one: a robot moving fast cannot stop within one
+    control period (the acceleration check says so), and a robot already inside a margin stays there.
+
+    Args:
+        action_space: The filter's action space.
+        robot: The robot.
+        state: The current state.
+        n_steps: K, the chunk length.
+
+    Raises:
+        InputError: for an action space this function does not know.
+    """
+    if n_steps < 1:
+        raise InputError(f"n_steps: expected >= 1, got {n_steps}")
+    q0 = state.q
+    if isinstance(action_space, JointPosition):
+        action = (q0 - action_space.offset) / action_space.scale
+        return np.tile(action, (n_steps, 1))
+    if isinstance(action_space, JointDelta):
+        return np.zeros((n_steps, robot.nq))
+    if isinstance(action_space, EEDelta):
+        chunk = np.zeros((n_steps, 7))
+        spec = robot.gripper
+        if "gripper_command" in state.obs:
+            # A controller whose grasp follows the command (e.g. a magnetic or binary gripper) is held by
+            # repeating the last command, which the finger opening cannot tell.
+            chunk[:, 6] = float(state.obs["gripper_command"][0])
+        elif spec is not None and spec.closed_position != spec.open_position:
+            opening = float(np.mean(q0[robot.gripper_indices]))
+            command = 2.0 * (opening - spec.open_position) / (spec.closed_position - spec.open_position) - 1.0
+            chunk[:, 6] = float(np.clip(command, -1.0, 1.0))
+        return chunk
+    raise InputError(f"action_space: no safe hold is defined for {type(action_space).__name__}")

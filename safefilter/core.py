@@ -1,4 +1,4 @@
-"""Core records shared by every layer: input errors, the robot state, verdicts and their violations.
+"""Core records shared by every layer: input errors, the robot state, verdicts, violations and small validators.
 
 This module is a leaf: every layer imports it and it imports no layer.
 """
@@ -16,6 +16,79 @@ import numpy as np
 
 class InputError(ValueError):
     """Malformed input. The message names the field and what was expected."""
+
+
+class CheckpointError(InputError):
+    """A saved model folder (verifier, critic, dynamics, filter) that is missing, corrupt, tampered or of a format
+    this version cannot read. The message names the file and the field."""
+
+
+class DatasetError(InputError):
+    """A rollouts or labels file (HDF5) that is missing, malformed or inconsistent. The message names the file, the
+    episode and the field."""
+
+
+def _is_int(value: Any) -> bool:
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, np.integer))
+
+
+def check_int(value: Any, name: str, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as an ``int`` (bools refused), within ``[minimum, maximum]`` where given.
+
+    Raises:
+        InputError: naming ``name`` and the expected range.
+    """
+    if minimum is not None and maximum is not None:
+        expected = f"an int in [{minimum}, {maximum}]"
+    elif minimum is not None:
+        expected = f"an int >= {minimum}"
+    elif maximum is not None:
+        expected = f"an int <= {maximum}"
+    else:
+        expected = "an int"
+    if not _is_int(value):
+        raise InputError(f"{name}: expected {expected}, got {value!r}")
+    if (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
+        raise InputError(f"{name}: expected {expected}, got {value!r}")
+    return int(value)
+
+
+def check_real(
+    value: Any,
+    name: str,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    *,
+    open_minimum: bool = False,
+    open_maximum: bool = False,
+) -> float:
+    """``value`` as a finite ``float`` (bools refused), within the given bounds (closed unless ``open_*``).
+
+    Raises:
+        InputError: naming ``name`` and the expected range, for a non-number, NaN, inf or a value out of range.
+    """
+    low = "" if minimum is None else f"{minimum} {'<' if open_minimum else '<='} "
+    high = "" if maximum is None else f" {'<' if open_maximum else '<='} {maximum}"
+    expected = f"a finite number{' with ' + low + name + high if low or high else ''}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputError(f"{name}: expected {expected}, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise InputError(f"{name}: expected {expected}, got {value!r}")
+    if minimum is not None and (number < minimum or (open_minimum and number == minimum)):
+        raise InputError(f"{name}: expected {expected}, got {value!r}")
+    if maximum is not None and (number > maximum or (open_maximum and number == maximum)):
+        raise InputError(f"{name}: expected {expected}, got {value!r}")
+    return number
+
+
+def check_probability(value: Any, name: str) -> float:
+    """``value`` as a finite probability in [0, 1].
+
+    Raises:
+        InputError: naming ``name``.
+    """
+    return check_real(value, name, 0.0, 1.0)
 
 
 class Status(str, enum.Enum):
@@ -195,9 +268,7 @@ class State:
             self.image = image
         if self.instruction is not None and not isinstance(self.instruction, str):
             raise InputError(f"state.instruction: expected str, got {type(self.instruction).__name__}")
-        if isinstance(self.t, bool) or not isinstance(self.t, (int, np.integer)) or self.t < 0:
-            raise InputError(f"state.t: expected an int >= 0, got {self.t!r}")
-        self.t = int(self.t)
+        self.t = check_int(self.t, "state.t", minimum=0)
         if not isinstance(self.obs, Mapping):
             raise InputError(f"state.obs: expected a mapping of name -> array, got {type(self.obs).__name__}")
         self.obs = {

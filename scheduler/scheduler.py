@@ -17,7 +17,7 @@ At planning step t, with warm-up horizon :math:`T_w`, budget N and threshold :ma
    over the set :math:`\\mathcal{A}` of kinematically admissible candidates with a valid score, repaired ones
    included. During warm-up (no scores) it takes the first admissible repair.
 4. **Safe hold.** When :math:`\\mathcal{A}` is empty: stay at the current joints, gripper unchanged
-   (:func:`safefilter.filter.hold_chunk`).
+   (:func:`safefilter.kinematic.action_space.hold_chunk`).
 5. **Imagine mode.** The chosen chunk, and only it, goes to ``world_model.predict``; when the fallback's best
    :math:`\\hat A` is below ``tau_trunc``, or when the scheduler holds, the imagined rollout is truncated instead.
 
@@ -32,18 +32,46 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from safefilter.core import InputError, State, Verdict
-from safefilter.filter import SafetyFilter
 from safefilter.scheduler.world_model import GateCounter, WorldModel, gated_predict
 
 Sampler = Callable[[State, int], np.ndarray]
 BatchSampler = Callable[[State, int], np.ndarray]
 MODES = ("execute", "imagine")
 TIMING_KEYS = ("sample", "kinematic", "verifier", "repair", "world_model")
+
+
+@runtime_checkable
+class LayeredFilter(Protocol):
+    """What the scheduler needs of the layered filter; :class:`safefilter.SafetyFilter` is the implementation.
+
+    The scheduler depends on this protocol, not on the face: ``SafetyFilter`` composes the kinematic, learned and
+    repair layers (and loads checkpoints), so it sits above the scheduler in the face, and the scheduler imports no
+    layer above ``core``.
+
+    Attributes:
+        checker: The kinematic checker (``checker.check(chunk, state)`` checks the hold).
+        verifier: The learned verifier, or None.
+        verifier_calls: Calls made to the verifier so far.
+    """
+
+    checker: Any
+    verifier: Any
+    verifier_calls: int
+
+    def check(self, chunk: Any, state: State, use_verifier: bool = True, use_repair: bool = True) -> Verdict: ...
+
+    def check_many(
+        self, chunks: Any, state: State, use_verifier: bool = True, use_repair: bool = True
+    ) -> list[Verdict]: ...
+
+    def repair_rejected(self, verdicts: Any, state: State, use_verifier: bool = True) -> list[Verdict | None]: ...
+
+    def hold(self, state: State, n_steps: int) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -164,7 +192,7 @@ class Scheduler:
 
     def __init__(
         self,
-        filter: SafetyFilter,  # the name the API promises (shadows the builtin)
+        filter: LayeredFilter,  # the name the API promises (shadows the builtin)
         n_max: int = 5,
         warmup: int = 20,
         mode: str = "execute",
@@ -173,7 +201,7 @@ class Scheduler:
         batched: bool = False,
         rng_seed: int | None = None,
     ) -> None:
-        if not isinstance(filter, SafetyFilter):
+        if not isinstance(filter, LayeredFilter):
             raise InputError(f"filter: expected a SafetyFilter, got {type(filter).__name__}")
         if isinstance(n_max, bool) or not isinstance(n_max, (int, np.integer)) or n_max < 1:
             raise InputError(f"n_max: expected an int >= 1, got {n_max!r}")

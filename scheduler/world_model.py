@@ -1,6 +1,6 @@
 """The world-model protocol and the gate that keeps rejected chunks out of it.
 
-A world model (the bundled learned dynamics model in :mod:`safefilter.scheduler.dynamics`, or a user's video world
+A world model (the bundled learned dynamics model in :mod:`safefilter.learned.dynamics.model`, or a user's video world
 model) imagines the state after a chunk. In the scheduler's imagine mode, only the chunk the scheduler chose is ever
 imagined: a candidate the filter rejected, and a rollout the scheduler truncated, never reach the model, which is
 what saves its compute (the paper's "Preemptive Compute Filtering").

@@ -10,7 +10,7 @@ import pytest
 
 from safefilter.cli import main
 from safefilter.core import InputError
-from safefilter.scheduler.closed_loop import (
+from safefilter.eval.closed_loop import (
     ClosedLoopConfig,
     markdown_table,
     run_closed_loop,
@@ -107,8 +107,8 @@ def test_cli_closed_loop_without_verifier(tmp_path: Path, capsys: pytest.Capture
 def test_load_verifier_takes_the_deployed_tau_p_and_refuses_a_bad_one(tmp_path: Path) -> None:
     import shutil
 
+    from safefilter.eval.closed_loop import load_verifier
     from safefilter.paths import DEFAULT_FILTER
-    from safefilter.scheduler.closed_loop import load_verifier
 
     for name in ("verifier.json", "verifier.safetensors"):
         shutil.copyfile(DEFAULT_FILTER / name, tmp_path / name)
@@ -125,8 +125,8 @@ def test_load_verifier_takes_the_deployed_tau_p_and_refuses_a_bad_one(tmp_path: 
 def test_the_policy_profile_follows_the_checkpoint(tmp_path: Path) -> None:
     import dataclasses
 
+    from safefilter.eval.closed_loop import ClosedLoopConfig, checkpoint_profile, resolved_profile
     from safefilter.paths import DEFAULT_FILTER
-    from safefilter.scheduler.closed_loop import ClosedLoopConfig, checkpoint_profile, resolved_profile
 
     # The shipped verifier predates profiles: it was trained on the fast (v1) pace.
     assert checkpoint_profile(DEFAULT_FILTER) == "fast"

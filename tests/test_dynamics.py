@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 from safefilter.core import InputError, State
 from safefilter.data.dataset import write_episodes
 from safefilter.data.episode import CandidateGroup, Episode
-from safefilter.scheduler.dynamics import (
+from safefilter.learned.dynamics.model import (
     CONFIG_FILE,
     WEIGHTS_FILE,
     LearnedDynamics,

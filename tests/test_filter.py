@@ -13,7 +13,8 @@ import pytest
 import torch
 
 import safefilter as sf
-from safefilter.filter import SafetyFilter, action_space_from_config, hold_chunk, write_filter_config
+from safefilter.filter import SafetyFilter, write_filter_config
+from safefilter.kinematic.action_space import action_space_from_config, hold_chunk
 from safefilter.kinematic.repair import Repair
 
 torch.set_num_threads(1)

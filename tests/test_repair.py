@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.bench import near_miss_cases, near_miss_scene, place_obstacle
+from safefilter.eval.bench import near_miss_cases, near_miss_scene, place_obstacle
 from safefilter.kinematic.limits import BrakingLimit
 from safefilter.kinematic.repair import Repair
 

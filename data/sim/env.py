@@ -16,10 +16,11 @@ from typing import Any, ClassVar
 import gymnasium
 import numpy as np
 
-import safefilter as sf
-from safefilter.core import ViolationKind
+from safefilter.core import InputError, ViolationKind, as_float_array, check_int
 from safefilter.data.sim.tasks import FAMILIES, Layout, TaskFamily
 from safefilter.data.sim.world import TABLE_TOP_Z, World, _parked
+from safefilter.kinematic.action_space import JointPosition
+from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.scene import matrix_to_quat_xyzw
 
 MAX_TRACKED = 4  # object poses carried by the observation (padded with zeros)
@@ -49,12 +50,10 @@ class TaskEnv(gymnasium.Env):
     ) -> None:
         if isinstance(family, str):
             if family not in FAMILIES:
-                raise sf.InputError(f"family: unknown task family {family!r}; expected one of {sorted(FAMILIES)}")
+                raise InputError(f"family: unknown task family {family!r}; expected one of {sorted(FAMILIES)}")
             family = FAMILIES[family]()
         self.family = family
-        if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
-            raise sf.InputError(f"max_steps: expected a positive int or None, got {max_steps!r}")
-        self.max_steps = family.max_steps if max_steps is None else max_steps
+        self.max_steps = family.max_steps if max_steps is None else check_int(max_steps, "max_steps", minimum=1)
         self.task_id = sorted(FAMILIES).index(family.name) if family.name in FAMILIES else 0
         self.world = World(image_size=image_size, render_images=render_images)
         self.robot = self.world.robot
@@ -72,7 +71,7 @@ class TaskEnv(gymnasium.Env):
             }
         )
         self.layout: Layout | None = None
-        self.checker: sf.KinematicChecker | None = None
+        self.checker: KinematicChecker | None = None
         self.steps = 0
         self._image = np.zeros((image_size, image_size, 3), dtype=np.uint8)
         self._image_step = -(10**9)
@@ -97,14 +96,14 @@ class TaskEnv(gymnasium.Env):
             import pybullet
 
             pybullet.stepSimulation(physicsClientId=world.client)
-        self.checker = sf.KinematicChecker(self.robot, world.checker_scene(), sf.JointPosition(dt=0.05), margin=0.0)
+        self.checker = KinematicChecker(self.robot, world.checker_scene(), JointPosition(dt=0.05), margin=0.0)
         self.steps = 0
         self._image_step = -(10**9)
         return self._observation(), {"task": self.family.name, "instruction": self.instruction}
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         assert self.layout is not None and self.checker is not None
-        action = sf.core.as_float_array(action, "action", (7,))
+        action = as_float_array(action, "action", (7,))
         world = self.world
         q_before = world.q.copy()
         holding_before = world.grasped

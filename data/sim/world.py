@@ -17,8 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pybullet
 
-import safefilter as sf
-from safefilter.kinematic.scene import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from safefilter.kinematic.action_space import EEDelta
+from safefilter.kinematic.robot import Robot
+from safefilter.kinematic.scene import Scene, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
 #: Physics rate [Hz] and control rate [Hz]: 12 physics steps per control period.
 PHYSICS_HZ = 240
@@ -80,8 +81,8 @@ class World:
         # PyBullet's position controller tracks any 20 Hz target sequence within the velocity limits (240 Hz, stiff
         # gains), so the simulated arm has no acceleration limit; the datasheet values of the preset describe the
         # real arm, whose noisy 20 Hz chunks would need smoothing first (docs/results.md).
-        self.robot = sf.Robot.from_preset("panda", acceleration_limit=float("inf"))
-        self.action_space = sf.EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2)
+        self.robot = Robot.from_preset("panda", acceleration_limit=float("inf"))
+        self.action_space = EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2)
         self.image_size = int(image_size)
         self.render_images = bool(render_images)
         self.client = pybullet.connect(pybullet.DIRECT)
@@ -159,9 +160,9 @@ class World:
             pybullet.removeBody(prop.body, physicsClientId=self.client)
         self.props.clear()
 
-    def checker_scene(self) -> sf.Scene:
+    def checker_scene(self) -> Scene:
         """The kinematic checker's scene: table, obstacles, and each movable prop parked on the hand until grasped."""
-        scene = sf.Scene().add_box("table", (1.6, 1.6, 0.05), ((0.3, 0.0, TABLE_TOP_Z - 0.025), (0, 0, 0, 1)))
+        scene = Scene().add_box("table", (1.6, 1.6, 0.05), ((0.3, 0.0, TABLE_TOP_Z - 0.025), (0, 0, 0, 1)))
         for prop in self.props.values():
             if prop.visual_only:
                 continue

@@ -21,7 +21,7 @@ import safefilter as sf
 from safefilter.data.policy import env_and_policy
 from safefilter.data.rollout import candidate_seed
 from safefilter.data.sim.env import TaskEnv
-from safefilter.scheduler.closed_loop import checkpoint_profile, state_from_env
+from safefilter.eval.closed_loop import checkpoint_profile, state_from_env
 
 CONTROL_PERIOD_S = 0.05  # 20 Hz
 
@@ -53,7 +53,7 @@ def build_filter(env: TaskEnv, checkpoint: str | None) -> sf.SafetyFilter:
     )
     verifier = None
     if checkpoint:
-        from safefilter.scheduler.closed_loop import load_verifier
+        from safefilter.eval.closed_loop import load_verifier
 
         verifier = load_verifier(checkpoint)  # with the deployed τ_p of the folder's filter.json
     return sf.SafetyFilter(checker, verifier=verifier, repair=sf.Repair(checker))

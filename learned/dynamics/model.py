@@ -34,8 +34,8 @@ can be measured; :class:`StaticWorldModel` (nothing moves) is the reference a le
 Files: ``dynamics.safetensors`` (weights and normalisation statistics) and ``dynamics.json`` (architecture, training
 record), both written atomically. Command line::
 
-    python -m safefilter.scheduler.dynamics train --data rollouts.h5 --out DIR [--epochs N] [--seed S]
-    python -m safefilter.scheduler.dynamics evaluate --model DIR --data rollouts.h5 [--horizon 10] [--all-episodes]
+    python -m safefilter.learned.dynamics.model train --data rollouts.h5 --out DIR [--epochs N] [--seed S]
+    python -m safefilter.learned.dynamics.model evaluate --model DIR --data rollouts.h5 [--horizon 10] [--all-episodes]
 """
 
 from __future__ import annotations
@@ -1121,7 +1121,9 @@ def _write_json(path: Path, document: Mapping[str, Any]) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``train``: train, save and measure on the validation episodes; ``evaluate``: measure a saved model."""
-    parser = argparse.ArgumentParser(prog="python -m safefilter.scheduler.dynamics", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m safefilter.learned.dynamics.model", description=__doc__.split("\n")[0]
+    )
     commands = parser.add_subparsers(dest="command", required=True)
     train = commands.add_parser("train", help="train a dynamics model and measure its rollout error")
     train.add_argument("--data", required=True, nargs="+", help="rollout files")

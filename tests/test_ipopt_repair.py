@@ -7,9 +7,9 @@ import pinocchio as pin
 import pytest
 
 import safefilter as sf
-from safefilter.bench import near_miss_cases, near_miss_scene, place_obstacle
+from safefilter.eval.bench import near_miss_cases, near_miss_scene, place_obstacle
+from safefilter.kinematic.reference.ipopt_repair import CasadiKinematics, IpoptReference
 from safefilter.kinematic.repair import Repair
-from safefilter.kinematic.repair_reference import CasadiKinematics, IpoptReference
 
 
 @pytest.mark.parametrize("name", ["panda", "ur5"])

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 import safefilter as sf
-from safefilter.bench import policy_like_cases
+from safefilter.eval.bench import policy_like_cases
 from safefilter.paths import DEFAULT_FILTER
 
 
@@ -109,7 +109,7 @@ def strip_episodes(checkpoint: Path, family: str, seed: int, out_path: Path) -> 
 
     from safefilter.data.policy import env_and_policy
     from safefilter.data.sim.env import TaskEnv
-    from safefilter.scheduler.closed_loop import (
+    from safefilter.eval.closed_loop import (
         ClosedLoopConfig,
         _Method,
         checkpoint_profile,
@@ -179,7 +179,7 @@ def run_closed_loop_demo(
     checkpoint: Path = DEFAULT_FILTER, episodes: int = 5, out_dir: Path = Path("demo_out"), workers: int = 2
 ) -> str:
     """The main job of ``make demo``: base against the layered filter, a few episodes per family, plus a strip."""
-    from safefilter.scheduler.closed_loop import (
+    from safefilter.eval.closed_loop import (
         ClosedLoopConfig,
         markdown_table,
         resolved_profile,

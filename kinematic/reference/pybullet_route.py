@@ -29,8 +29,9 @@ import numpy as np
 import pinocchio as pin
 import pybullet
 
-import safefilter as sf
-from safefilter.core import COLLISION_KINDS
+from safefilter.core import COLLISION_KINDS, State
+from safefilter.kinematic.action_space import JointPosition
+from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene, SceneObject, matrix_to_quat_xyzw
 
@@ -451,7 +452,7 @@ def _random_chunk(rng: np.random.Generator, robot: Robot, q0: np.ndarray, k: int
     return np.clip(q0 + np.cumsum(steps, axis=0), robot.lower, robot.upper)
 
 
-def _collision_free(checker: sf.KinematicChecker, q: np.ndarray) -> bool:
+def _collision_free(checker: KinematicChecker, q: np.ndarray) -> bool:
     verdict = checker.check_path(np.vstack([q, q]))
     return not any(v.kind in COLLISION_KINDS for v in verdict.reasons)
 
@@ -513,21 +514,21 @@ def crosscheck(
         The report; ``unsafe_cases`` and ``missed_cases`` hold what it takes to replay each disagreement.
     """
     rng = np.random.default_rng(seed)
-    robot = sf.Robot.from_preset(robot_name, velocity_limit=1e6, acceleration_limit=1e6)
+    robot = Robot.from_preset(robot_name, velocity_limit=1e6, acceleration_limit=1e6)
     per_scene = chunks_per_scene or max(5, math.ceil(n_chunks / 20))
     frames = sorted({g.parentFrame for g in robot.collision_model.geometryObjects if g.parentJoint != 0})
     report = CrossCheckReport(robot=robot_name, n_chunks=0, tolerance_m=tolerance_m)
     steps_agree = steps_total = 0
     sf_time = ref_time = samples = 0.0
     while report.n_chunks < n_chunks:
-        scene = sf.Scene.table_with_boxes(n_boxes, seed=int(rng.integers(2**31)))
+        scene = Scene.table_with_boxes(n_boxes, seed=int(rng.integers(2**31)))
         obstacles = [f"obstacle{i}" for i in range(n_obstacles)]
         for name in obstacles:
             size = rng.uniform(0.05, 0.30, size=3)
             size[rng.integers(3)] = rng.uniform(0.005, 0.02)
             # Parked far away until a chunk needs it: structure (not pose) changes would rebuild both engines.
             scene.add_box(name, size, ((10.0, 10.0, 10.0), (0, 0, 0, 1)))
-        checker = sf.KinematicChecker(robot, scene, sf.JointPosition(dt=0.05), margin=0.0, self_margin=0.0)
+        checker = KinematicChecker(robot, scene, JointPosition(dt=0.05), margin=0.0, self_margin=0.0)
         with PyBulletReference(robot, scene, margin=0.0, self_margin=0.0) as reference:
             for _ in range(min(per_scene, n_chunks - report.n_chunks)):
                 while True:
@@ -537,7 +538,7 @@ def crosscheck(
                     if _collision_free(checker, q0):
                         break
                 t = time.perf_counter()
-                verdict = checker.check(path[1:], sf.State(q=q0))
+                verdict = checker.check(path[1:], State(q=q0))
                 sf_time += time.perf_counter() - t
                 truth = reference.check_path(path, resolution_m=resolution_m)
                 ref_time += truth.elapsed_s

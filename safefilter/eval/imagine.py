@@ -98,7 +98,7 @@ def imagine_episode(
     ``make_scheduler(env)`` builds the gating scheduler on the reset scene (None: ungated).
     """
     from safefilter.data.rollout import candidate_seed
-    from safefilter.scheduler.closed_loop import state_from_env
+    from safefilter.eval.closed_loop import state_from_env
 
     obs, _ = env.reset(seed=seed)
     scheduler = make_scheduler(env) if make_scheduler is not None else None
@@ -175,7 +175,7 @@ def world_model_gate_report(
         seed_offset: First layout seed.
         progress: tqdm bar.
         profile: The base policy's pace (:data:`~safefilter.data.policy.PROFILES` name; None: the default). Use
-            the verifier's (:func:`~safefilter.scheduler.closed_loop.checkpoint_profile`).
+            the verifier's (:func:`~safefilter.eval.closed_loop.checkpoint_profile`).
     """
     from tqdm import tqdm
 

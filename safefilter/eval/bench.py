@@ -96,7 +96,7 @@ def bench_kinematic(n_chunks: int = 1000, n_reference: int = 200, seed: int = 0,
     Returns:
         A Markdown report (also printed by the CLI).
     """
-    from safefilter.pybullet_reference import PyBulletReference
+    from safefilter.kinematic.reference.pybullet_route import PyBulletReference
 
     if quick:
         n_chunks, n_reference = 100, 20
@@ -282,8 +282,8 @@ def bench_repair(n_cases: int = 1000, n_reference: int | None = None, seed: int 
     """Repair success, deviation and latency on generated near-misses, against the IPOPT reference, in one run."""
     from collections import Counter
 
+    from safefilter.kinematic.reference.ipopt_repair import IpoptReference
     from safefilter.kinematic.repair import Repair
-    from safefilter.kinematic.repair_reference import IpoptReference
 
     if quick:
         n_cases = 40
@@ -422,7 +422,7 @@ def _recorded_states(
     """(state, obs, env) at the planning steps of base-policy episodes: the verifier's and scheduler's real input."""
     from safefilter.data.policy import env_and_policy
     from safefilter.data.rollout import candidate_seed
-    from safefilter.scheduler.closed_loop import state_from_env
+    from safefilter.eval.closed_loop import state_from_env
 
     out: list[tuple[sf.State, dict[str, np.ndarray], object]] = []
     families = ("pick_place", "push", "reach", "two_stage")
@@ -463,7 +463,7 @@ def _verifier(checkpoint: str) -> tuple[object, str]:
 
 def _profile(checkpoint: str) -> str | None:
     """The base-policy profile the checkpoint's verifier was trained on (None without a checkpoint: the default)."""
-    from safefilter.scheduler.closed_loop import checkpoint_profile
+    from safefilter.eval.closed_loop import checkpoint_profile
 
     return checkpoint_profile(checkpoint) if (Path(checkpoint) / "verifier.json").is_file() else None
 

@@ -6,12 +6,12 @@ import numpy as np
 import torch
 
 from safefilter.core import State
+from safefilter.eval.imagine import clamp_model_error, world_model_gate_report
 from safefilter.learned.batch import StateSpec
+from safefilter.learned.dynamics.model import LearnedDynamics
 from safefilter.learned.model import VerifierConfig, build_model
 from safefilter.learned.verifier import LearnedVerifier
 from safefilter.paths import DEFAULT_DYNAMICS
-from safefilter.scheduler.dynamics import LearnedDynamics
-from safefilter.scheduler.imagine_eval import clamp_model_error, world_model_gate_report
 
 
 class CountingModel:

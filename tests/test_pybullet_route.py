@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.pybullet_reference import PyBulletReference, crosscheck
+from safefilter.kinematic.reference.pybullet_route import PyBulletReference, crosscheck
 
 # The two engines see the same convex hulls, but PyBullet pads each hull by a 1 mm collision margin (and rounds box
 # edges by it), so their distances differ by up to ~1 mm: that is the tolerance of the distance comparison below.

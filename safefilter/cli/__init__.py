@@ -129,9 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "evaluate-closed-loop":
         return _closed_loop(args, argv)
     if args.command == "evaluate-world-model":
-        from safefilter.scheduler.closed_loop import checkpoint_profile, load_verifier, write_json
-        from safefilter.scheduler.dynamics import LearnedDynamics
-        from safefilter.scheduler.imagine_eval import world_model_gate_report
+        from safefilter.eval.closed_loop import checkpoint_profile, load_verifier, write_json
+        from safefilter.eval.imagine import world_model_gate_report
+        from safefilter.learned.dynamics.model import LearnedDynamics
 
         report = world_model_gate_report(
             load_verifier(args.checkpoint),
@@ -199,13 +199,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     if args.command == "demo":
-        from safefilter.demo import run_closed_loop_demo, run_demo
+        from safefilter.eval.demo import run_closed_loop_demo, run_demo
 
         run_demo()
         run_closed_loop_demo(Path(args.checkpoint), args.episodes, Path(args.out), args.workers)
         return 0
     if args.command == "bench":
-        from safefilter.bench import bench_data, bench_kinematic, bench_repair, bench_scheduler, bench_verifier
+        from safefilter.eval.bench import bench_data, bench_kinematic, bench_repair, bench_scheduler, bench_verifier
 
         if args.target == "verifier":
             report = bench_verifier(args.checkpoint, quick=args.quick)
@@ -308,7 +308,7 @@ def _widths(text: str, option: str) -> tuple[int, ...]:
 
 
 def _closed_loop(args: argparse.Namespace, argv: list[str] | None) -> int:
-    from safefilter.scheduler.closed_loop import ClosedLoopConfig, budget_sweep, run_closed_loop, write_report
+    from safefilter.eval.closed_loop import ClosedLoopConfig, budget_sweep, run_closed_loop, write_report
 
     config = ClosedLoopConfig(
         families=tuple(f for f in args.families.split(",") if f),
