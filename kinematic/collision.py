@@ -149,7 +149,7 @@ class CollisionModel:
         self._pose_version = -1
         self._object_versions: dict[int, int] = {}
         self.sync_poses()
-        # Load the compiled kernels now (about 0.4 s once per process), not inside the first control-loop check.
+        # Load the compiled kernels now (once per process), not inside the first control-loop check.
         path = np.vstack([robot.home, robot.home])
         _, centers, origins = self.broadphase(path)
         self.segment_motion_bounds(path, centers, origins)

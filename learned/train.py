@@ -48,9 +48,10 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from safefilter.core import InputError
+from safefilter.core import InputError, check_int, check_probability, check_real
+from safefilter.io import write_text
 from safefilter.learned.checkpoint import save_checkpoint
-from safefilter.learned.evaluate import atomic_write_text, predict
+from safefilter.learned.evaluate import predict
 from safefilter.learned.losses import ranking_loss, total_loss
 from safefilter.learned.metrics import roc_auc, verification_metrics
 from safefilter.learned.model import VerifierConfig, VerifierModel, build_model
@@ -128,15 +129,10 @@ class TrainConfig:
         if self.rank_on not in ("logit", "a_hat"):
             raise InputError(f"TrainConfig.rank_on: expected 'logit' or 'a_hat', got {self.rank_on!r}")
         for name in ("epochs", "batch_size", "rank_groups_per_batch", "eval_batch_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InputError(f"TrainConfig.{name}: expected an int >= 1, got {value!r}")
+            check_int(getattr(self, name), f"TrainConfig.{name}", minimum=1)
         for name in ("lr", "weight_decay", "lambda_soft", "lambda_reg", "lambda_rank", "focal_gamma"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise InputError(f"TrainConfig.{name}: expected a finite value >= 0, got {value!r}")
-        if not 0.0 <= self.negative_share <= 1.0:
-            raise InputError(f"TrainConfig.negative_share: expected a value in [0, 1], got {self.negative_share!r}")
+            check_real(getattr(self, name), f"TrainConfig.{name}", minimum=0.0)
+        check_probability(self.negative_share, "TrainConfig.negative_share")
         if self.loss == "bce" and self.lambda_rank > 0:
             raise InputError("TrainConfig.lambda_rank: the ranking term belongs to loss='full'")
 
@@ -426,7 +422,7 @@ def train(
             if val_subset is not None:
                 record.update(_validate(model, table, val_subset, train_config, uses_image))
             history.append(record)
-            atomic_write_text(log_path, "".join(_json_line(r) + "\n" for r in history))
+            write_text(log_path, "".join(_json_line(r) + "\n" for r in history))
         if world > 1:
             dist.barrier()
     model.eval()

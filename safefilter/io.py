@@ -28,7 +28,7 @@ import hashlib
 import json
 import math
 import os
-import tempfile
+import uuid
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,13 +64,14 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
         path: The file to (re)write.
 
     Yields:
-        The temporary path, unique per call, in the same folder as ``path``.
+        The temporary path, unique per call, in the same folder as ``path``; the caller creates the file. Nothing
+        written there (no file) raises ``FileNotFoundError`` and leaves ``path`` as it was.
     """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    handle, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    os.close(handle)
-    temporary = Path(name)
+    # The writer creates the file (so it gets the usual permissions, where mkstemp would make it private); the
+    # random part keeps concurrent writers of one target apart.
+    temporary = target.with_name(f".{target.name}.{uuid.uuid4().hex}.tmp")
     try:
         yield temporary
         _fsync(temporary)
@@ -110,22 +111,35 @@ def check_json_finite(value: Any, where: str) -> None:
             check_json_finite(item, f"{where}[{index}]")
 
 
-def json_text(document: Any, where: str = "document", indent: int = 2, sort_keys: bool = False) -> str:
-    """``document`` as JSON text (newline-terminated), refusing NaN, inf and values JSON cannot hold.
+def json_text(
+    document: Any, where: str = "document", indent: int = 2, sort_keys: bool = False, finite: bool = True
+) -> str:
+    """``document`` as JSON text (newline-terminated), refusing values JSON cannot hold.
+
+    Args:
+        document: The JSON-able value.
+        where: Its name, for error messages.
+        indent: Indentation.
+        sort_keys: Sort the keys of every mapping.
+        finite: Refuse NaN and inf (saved models, thresholds). A measurement report may pass False: its NaN means
+            "not measured" and is written as ``NaN``, as Python's json module reads it back.
 
     Raises:
         InputError: naming ``where``.
     """
-    check_json_finite(document, where)
+    if finite:
+        check_json_finite(document, where)
     try:
-        return json.dumps(document, indent=indent, sort_keys=sort_keys, allow_nan=False) + "\n"
+        return json.dumps(document, indent=indent, sort_keys=sort_keys, allow_nan=not finite) + "\n"
     except (TypeError, ValueError) as error:
         raise InputError(f"{where}: expected JSON-able values: {error}") from None
 
 
-def write_json(path: PathLike, document: Any, indent: int = 2, sort_keys: bool = False) -> Path:
-    """Write ``document`` as JSON to ``path`` atomically (finite numbers only). Returns the path."""
-    return write_text(path, json_text(document, where=Path(path).name, indent=indent, sort_keys=sort_keys))
+def write_json(path: PathLike, document: Any, indent: int = 2, sort_keys: bool = False, finite: bool = True) -> Path:
+    """Write ``document`` as JSON to ``path`` atomically (see :func:`json_text`). Returns the path."""
+    return write_text(
+        path, json_text(document, where=Path(path).name, indent=indent, sort_keys=sort_keys, finite=finite)
+    )
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from safefilter.core import InputError, State, Verdict
+from safefilter.core import InputError, State, Verdict, check_int, check_real
 from safefilter.scheduler.world_model import GateCounter, WorldModel, gated_predict
 
 Sampler = Callable[[State, int], np.ndarray]
@@ -203,16 +203,14 @@ class Scheduler:
     ) -> None:
         if not isinstance(filter, LayeredFilter):
             raise InputError(f"filter: expected a SafetyFilter, got {type(filter).__name__}")
-        if isinstance(n_max, bool) or not isinstance(n_max, (int, np.integer)) or n_max < 1:
-            raise InputError(f"n_max: expected an int >= 1, got {n_max!r}")
-        if isinstance(warmup, bool) or not isinstance(warmup, (int, np.integer)) or warmup < 0:
-            raise InputError(f"warmup: expected an int >= 0, got {warmup!r}")
+        n_max = check_int(n_max, "n_max", minimum=1)
+        warmup = check_int(warmup, "warmup", minimum=0)
         if mode not in MODES:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
         if world_model is not None and not callable(getattr(world_model, "predict", None)):
             raise InputError(f"world_model: expected an object with predict(state, chunk), got {type(world_model)}")
-        if tau_trunc is not None and not np.isfinite(tau_trunc):
-            raise InputError(f"tau_trunc: expected a finite value or None, got {tau_trunc!r}")
+        if tau_trunc is not None:
+            tau_trunc = check_real(tau_trunc, "tau_trunc")
         self.filter = filter
         self.n_max = int(n_max)
         self.warmup = int(warmup)

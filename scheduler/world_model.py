@@ -1,9 +1,9 @@
 """The world-model protocol and the gate that keeps rejected chunks out of it.
 
-A world model (the bundled learned dynamics model in :mod:`safefilter.learned.dynamics.model`, or a user's video world
-model) imagines the state after a chunk. In the scheduler's imagine mode, only the chunk the scheduler chose is ever
-imagined: a candidate the filter rejected, and a rollout the scheduler truncated, never reach the model, which is
-what saves its compute (the paper's "Preemptive Compute Filtering").
+A world model (the bundled learned dynamics model in :mod:`safefilter.learned.dynamics.model`, or a user's
+video world model) imagines the state after a chunk. In the scheduler's imagine mode, only the chunk the
+scheduler chose is ever imagined: a candidate the filter rejected, and a rollout the scheduler truncated, never
+reach the model, which is what saves its compute (the paper's "Preemptive Compute Filtering").
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from safefilter.core import InputError, State
+from safefilter.core import InputError, State, as_float_array, check_int
 
 
 @runtime_checkable
@@ -86,3 +86,22 @@ def gated_predict(
     if not isinstance(predicted, State):
         raise InputError(f"world_model.predict: expected a safefilter.State, got {type(predicted).__name__}")
     return predicted
+
+
+class StaticWorldModel:
+    """The reference world model: nothing moves (x_{t+K} = x_t). A learned model must beat it.
+
+    Args:
+        K: Chunk length (t advances by K).
+        action_dim: Width of a chunk's actions (7 for the EEDelta chunks of the task suite).
+    """
+
+    def __init__(self, K: int = 5, action_dim: int = 7) -> None:
+        self.K = check_int(K, "K", minimum=1)
+        self.action_dim = check_int(action_dim, "action_dim", minimum=1)
+
+    def predict(self, state: State, chunk: np.ndarray) -> State:
+        as_float_array(chunk, "chunk", (self.K, self.action_dim))
+        return State(
+            q=state.q.copy(), image=state.image, instruction=state.instruction, t=state.t + self.K, obs=dict(state.obs)
+        )

@@ -21,18 +21,27 @@ starts in; a chunk that fails it counts as an executed chunk with a kinematic vi
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from safefilter.core import InputError, State
+from safefilter.data.policy import LEGACY_PROFILE, env_and_policy, get_profile
+from safefilter.data.rollout import candidate_seed
+from safefilter.filter import SafetyFilter
+from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.repair import Repair
+from safefilter.learned.checkpoint import read_checkpoint_json
+from safefilter.learned.verifier import LearnedVerifier
+from safefilter.scheduler.scheduler import Scheduler
 
 METHODS = ("base", "random", "best_of_n", "verifier", "layered", "kinematic")
 #: Methods that need the learned verifier.
@@ -143,11 +152,6 @@ class _Method:
     """Chooses the chunk to execute at one planning step; times itself without the policy's sampling."""
 
     def __init__(self, name: str, config: ClosedLoopConfig, env: Any, verifier: Any, rng: np.random.Generator):
-        from safefilter.filter import SafetyFilter
-        from safefilter.kinematic.checker import KinematicChecker
-        from safefilter.kinematic.repair import Repair
-        from safefilter.scheduler.scheduler import Scheduler
-
         self.name, self.config, self.env, self.verifier, self.rng = name, config, env, verifier, rng
         self.scheduler: Scheduler | None = None
         if name in ("layered", "kinematic"):
@@ -224,8 +228,6 @@ def run_episode(
     ``frames`` collects a camera frame per planning step; ``observer(state, chunk)`` (e.g. a shadow filter on an
     unfiltered run) labels each executed chunk, in :attr:`EpisodeResult.marks`.
     """
-    from safefilter.data.rollout import candidate_seed
-
     obs, _ = env.reset(seed=seed)
     method = make_method(env)
     audit_checker = _audit_checker(env)
@@ -275,8 +277,6 @@ def run_episode(
 
 
 def _audit_checker(env: Any) -> Any:
-    from safefilter.kinematic.checker import KinematicChecker
-
     return KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.0, sweep=True)
 
 
@@ -288,10 +288,6 @@ def load_verifier(checkpoint: str) -> Any:
 
     A ``filter.json`` beside the checkpoint sets the deployed τ_p (as :meth:`SafetyFilter.from_pretrained` does).
     """
-    import torch
-
-    from safefilter.learned.verifier import LearnedVerifier
-
     torch.set_num_threads(1)
     verifier = LearnedVerifier.from_checkpoint(checkpoint)
     config = Path(checkpoint) / "filter.json"
@@ -316,9 +312,6 @@ def checkpoint_profile(checkpoint: str | Path) -> str:
     Raises:
         InputError: The checkpoint folder has no readable verifier checkpoint, or it names an unknown profile.
     """
-    from safefilter.data.policy import LEGACY_PROFILE, get_profile
-    from safefilter.learned.checkpoint import read_checkpoint_json
-
     data = read_checkpoint_json(checkpoint).get("meta", {}).get("data", {})
     profile = data.get("profile") if isinstance(data, dict) else None
     return get_profile(profile if profile else LEGACY_PROFILE).name
@@ -326,8 +319,6 @@ def checkpoint_profile(checkpoint: str | Path) -> str:
 
 def resolved_profile(config: ClosedLoopConfig) -> str:
     """``config.profile``, or the checkpoint's (:func:`checkpoint_profile`), or the default profile."""
-    from safefilter.data.policy import get_profile
-
     if config.profile:
         return get_profile(config.profile).name
     if config.checkpoint:
@@ -337,8 +328,6 @@ def resolved_profile(config: ClosedLoopConfig) -> str:
 
 def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[str, Any]]:
     config, family, method_name, seeds = args
-    from safefilter.data.policy import env_and_policy
-
     verifier = load_verifier(config.checkpoint) if method_name in NEEDS_VERIFIER else None
     env, policy = env_and_policy(family, resolved_profile(config), render_images=config.render_images)
     results = []
@@ -357,8 +346,6 @@ def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[
 
 def run_closed_loop(config: ClosedLoopConfig, progress: bool = True, block_size: int = 10) -> list[dict[str, Any]]:
     """Every (family, method, episode) of ``config``, in parallel blocks; returns the episode records."""
-    from tqdm import tqdm
-
     config = replace(config, profile=resolved_profile(config))  # resolved once, not in every worker
     blocks = []
     for family in config.families:
@@ -382,235 +369,3 @@ def run_closed_loop(config: ClosedLoopConfig, progress: bool = True, block_size:
                 bar.update(len(block[3]))
     bar.close()
     return records
-
-
-# ------------------------------------------------------------------------------------------------ summaries
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (95 % for z = 1.96).
-
-    .. math::
-
-        \\frac{\\hat p + \\frac{z^2}{2n} \\pm z \\sqrt{\\frac{\\hat p (1 - \\hat p)}{n} + \\frac{z^2}{4n^2}}}
-        {1 + \\frac{z^2}{n}}
-    """
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denominator = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denominator
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def summarize(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
-    """Per method, per family (and ``all``): success with its 95 % interval, steps, time, attempts, events."""
-    summary: dict[str, dict[str, dict[str, float]]] = {}
-    methods = sorted({r["method"] for r in records}, key=lambda m: METHODS.index(m) if m in METHODS else 99)
-    families = sorted({r["family"] for r in records})
-    for method in methods:
-        summary[method] = {}
-        for family in [*families, "all"]:
-            rows = [r for r in records if r["method"] == method and (family == "all" or r["family"] == family)]
-            if not rows:
-                continue
-            n, wins = len(rows), sum(r["success"] for r in rows)
-            low, high = wilson_interval(wins, n)
-            decision = np.concatenate([r["decision_time_s"] for r in rows])
-            sampling = np.concatenate([r["sampling_time_s"] for r in rows])
-            attempts = np.concatenate([r["attempts"] for r in rows])
-            steps_total = sum(r["steps"] for r in rows)
-            summary[method][family] = {
-                "episodes": n,
-                "success": wins / n,
-                "success_low": low,
-                "success_high": high,
-                "steps": float(np.mean([r["steps"] for r in rows])),
-                "decision_ms_p50": float(np.median(decision) * 1e3),
-                "decision_ms_mean": float(np.mean(decision) * 1e3),
-                "decision_with_sampling_ms_p50": float(np.median(decision + sampling) * 1e3),
-                "decision_ms_per_step": float((decision.sum()) / max(steps_total, 1) * 1e3),
-                "attempts": float(np.mean(attempts)),
-                "failure_events": float(np.mean([bool(r["failure"]) for r in rows])),
-                "violating_chunks": float(sum(r["violations"] for r in rows)),
-                "holds_per_episode": float(np.mean([r["holds"] for r in rows])),
-                "fallbacks_per_episode": float(np.mean([r["fallbacks"] for r in rows])),
-            }
-    return summary
-
-
-def markdown_table(summary: dict[str, dict[str, dict[str, float]]], family: str = "all") -> str:
-    """The headline table for one family (or ``all``)."""
-    header = (
-        "| method | success [95 % CI] | steps | decision p50 [ms] | with sampling p50 [ms] | attempts / step |"
-        " failures / episode | violating chunks |\n|---|---|---|---|---|---|---|---|"
-    )
-    lines = [header]
-    for method, per_family in summary.items():
-        row = per_family.get(family)
-        if row is None:
-            continue
-        lines.append(
-            f"| {method} | {100 * row['success']:.1f} % [{100 * row['success_low']:.1f}, "
-            f"{100 * row['success_high']:.1f}] | {row['steps']:.1f} | {row['decision_ms_p50']:.2f} | "
-            f"{row['decision_with_sampling_ms_p50']:.2f} | {row['attempts']:.2f} | {row['failure_events']:.3f} | "
-            f"{int(row['violating_chunks'])} |"
-        )
-    return "\n".join(lines)
-
-
-def plot_success(summary: dict[str, dict[str, dict[str, float]]], path: Path) -> None:
-    """Bar chart of success per family and method, with 95 % intervals (the paper's Figure style)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    methods = list(summary)
-    families = [f for f in next(iter(summary.values())) if f != "all"] + ["all"]
-    width = 0.8 / max(len(methods), 1)
-    figure, axis = plt.subplots(figsize=(2.2 * len(families) + 2, 3.6))
-    for i, method in enumerate(methods):
-        values = [100 * summary[method].get(f, {}).get("success", 0.0) for f in families]
-        low = [100 * summary[method].get(f, {}).get("success_low", 0.0) for f in families]
-        high = [100 * summary[method].get(f, {}).get("success_high", 0.0) for f in families]
-        x = np.arange(len(families)) + (i - (len(methods) - 1) / 2) * width
-        axis.bar(x, values, width, label=method, yerr=[np.subtract(values, low), np.subtract(high, values)], capsize=2)
-    axis.set_xticks(np.arange(len(families)), families)
-    axis.set_ylabel("success rate [%]")
-    axis.set_ylim(0, 100)
-    axis.legend(ncol=3, fontsize=7)
-    axis.set_title("closed-loop success per task family (95 % Wilson intervals)")
-    figure.tight_layout()
-    _atomic_save(figure, path)
-    plt.close(figure)
-
-
-def _atomic_save(figure: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    figure.savefig(tmp, dpi=120)
-    os.replace(tmp, path)
-
-
-def write_json(path: Path, payload: Any) -> None:
-    """Write JSON atomically."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    os.replace(tmp, path)
-
-
-def case_study(summary: dict[str, dict[str, dict[str, float]]], top: int = 2) -> str:
-    """Base against the layered filter on the families where base already does best (the paper's case study)."""
-    if "base" not in summary or "layered" not in summary:
-        return ""
-    families = sorted((f for f in summary["base"] if f != "all"), key=lambda f: -summary["base"][f]["success"])
-    lines = [
-        "| family | base success | layered success | gain [points] | base steps | layered steps |",
-        "|---|---|---|---|---|---|",
-    ]
-    for family in families[:top]:
-        base, layered = summary["base"][family], summary["layered"].get(family)
-        if layered is None:
-            continue
-        lines.append(
-            f"| {family} | {100 * base['success']:.1f} % | {100 * layered['success']:.1f} % | "
-            f"{100 * (layered['success'] - base['success']):+.1f} | {base['steps']:.1f} | {layered['steps']:.1f} |"
-        )
-    return "\n".join(lines)
-
-
-def budget_sweep(
-    config: ClosedLoopConfig, budgets: Sequence[int] = (1, 3, 5, 10), episodes: int = 25, progress: bool = True
-) -> list[dict[str, float]]:
-    """The layered filter's decision time and success against the budget N (fewer episodes per family)."""
-    from dataclasses import replace
-
-    rows = []
-    for n_max in budgets:
-        sweep = replace(config, methods=("layered",), n_max=int(n_max), episodes=episodes)
-        summary = summarize(run_closed_loop(sweep, progress=progress))["layered"]["all"]
-        rows.append(
-            {
-                "n_max": int(n_max),
-                "success": summary["success"],
-                "decision_ms_p50": summary["decision_ms_p50"],
-                "decision_ms_mean": summary["decision_ms_mean"],
-                "attempts": summary["attempts"],
-                "episodes": summary["episodes"],
-            }
-        )
-    return rows
-
-
-def budget_table(rows: Sequence[dict[str, float]]) -> str:
-    lines = ["| N | success | decision p50 [ms] | decision mean [ms] | attempts / step |", "|---|---|---|---|---|"]
-    for row in rows:
-        lines.append(
-            f"| {row['n_max']} | {100 * row['success']:.1f} % | {row['decision_ms_p50']:.2f} | "
-            f"{row['decision_ms_mean']:.2f} | {row['attempts']:.2f} |"
-        )
-    return "\n".join(lines)
-
-
-def plot_bars(summary: dict[str, dict[str, dict[str, float]]], key: str, label: str, path: Path) -> None:
-    """One bar per method (all families together) of ``key``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    methods = [m for m in summary if "all" in summary[m]]
-    values = [summary[m]["all"][key] for m in methods]
-    figure, axis = plt.subplots(figsize=(6, 3))
-    axis.bar(methods, values, color="tab:gray")
-    axis.set_ylabel(label)
-    axis.tick_params(axis="x", labelrotation=20)
-    figure.tight_layout()
-    _atomic_save(figure, path)
-    plt.close(figure)
-
-
-def write_report(
-    records: Sequence[dict[str, Any]],
-    out_dir: Path,
-    config: ClosedLoopConfig,
-    budgets: Sequence[dict[str, float]] | None = None,
-    command: str = "",
-) -> str:
-    """The Markdown report, ``closed_loop.json`` and the PNG charts under ``out_dir``; returns the Markdown."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    summary = summarize(records)
-    parts = [
-        f"# Closed-loop comparison ({time.strftime('%Y-%m-%d')})",
-        "",
-        f"Command: `{command}`" if command else "",
-        f"Episodes per family and method: {config.episodes}; N = {config.n_max}; T_w = {config.warmup} steps;"
-        f" families: {', '.join(config.families)}; base-policy profile: {resolved_profile(config)}.",
-        "",
-        "## All families",
-        markdown_table(summary, "all"),
-    ]
-    for family in config.families:
-        parts += ["", f"## {family}", markdown_table(summary, family)]
-    study = case_study(summary)
-    if study:
-        parts += ["", "## Case study: the families where base does best", study]
-    if budgets:
-        parts += ["", "## Decision time against the budget N (layered filter)", budget_table(budgets)]
-    markdown = "\n".join(parts) + "\n"
-    (out_dir / ".closed_loop.md.tmp").write_text(markdown)
-    os.replace(out_dir / ".closed_loop.md.tmp", out_dir / "closed_loop.md")
-    write_json(
-        out_dir / "closed_loop.json",
-        {
-            "config": {**asdict(config), "profile": resolved_profile(config)},
-            "summary": summary,
-            "budgets": list(budgets or []),
-            "episodes": list(records),
-        },
-    )
-    plot_success(summary, out_dir / "success.png")
-    plot_bars(summary, "failure_events", "failure events / episode", out_dir / "failures.png")
-    plot_bars(summary, "decision_ms_p50", "decision p50 [ms] (no sampling)", out_dir / "decision_time.png")
-    return markdown

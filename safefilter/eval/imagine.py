@@ -19,8 +19,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from safefilter.core import State
+from safefilter.data.policy import env_and_policy, get_profile
+from safefilter.data.rollout import candidate_seed
+from safefilter.eval.closed_loop import state_from_env
+from safefilter.filter import SafetyFilter
+from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.repair import Repair
+from safefilter.scheduler.scheduler import Scheduler
 
 IMAGINED_KEYS = ("ee_pose", "object_poses", "goal")
 #: How far outside a joint limit an imagined position is taken for the world model's error and moved back [rad] or
@@ -97,9 +105,6 @@ def imagine_episode(
 
     ``make_scheduler(env)`` builds the gating scheduler on the reset scene (None: ungated).
     """
-    from safefilter.data.rollout import candidate_seed
-    from safefilter.eval.closed_loop import state_from_env
-
     obs, _ = env.reset(seed=seed)
     scheduler = make_scheduler(env) if make_scheduler is not None else None
     real = state_from_env(env, obs, False, -1.0, env.world.q.copy())
@@ -177,14 +182,6 @@ def world_model_gate_report(
         profile: The base policy's pace (:data:`~safefilter.data.policy.PROFILES` name; None: the default). Use
             the verifier's (:func:`~safefilter.eval.closed_loop.checkpoint_profile`).
     """
-    from tqdm import tqdm
-
-    from safefilter.data.policy import env_and_policy, get_profile
-    from safefilter.filter import SafetyFilter
-    from safefilter.kinematic.checker import KinematicChecker
-    from safefilter.kinematic.repair import Repair
-    from safefilter.scheduler.scheduler import Scheduler
-
     stats = {"ungated": ImagineStats(), "gated": ImagineStats()}
 
     def gated_scheduler(env: Any) -> Scheduler:
