@@ -261,17 +261,7 @@ def run_training_pipeline(
     full = fit("train_full", train_config)
     raw = None
     if train_ablation:
-        raw_config = TrainConfig.raw_bce(
-            epochs=train_config.epochs,
-            batch_size=train_config.batch_size,
-            lr=train_config.lr,
-            weight_decay=train_config.weight_decay,
-            seed=train_config.seed,
-            num_threads=train_config.num_threads,
-            max_batches_per_epoch=train_config.max_batches_per_epoch,
-            grad_clip=train_config.grad_clip,
-        )
-        raw = fit("train_raw_bce", raw_config)
+        raw = fit("train_raw_bce", train_config.raw_bce_ablation())
     ranking_result = None
     if lambda_rank_compare is not None:
         rank_config = TrainConfig.from_dict({**train_config.to_dict(), "lambda_rank": float(lambda_rank_compare)})

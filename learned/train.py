@@ -65,6 +65,17 @@ from safefilter.learned.sampler import (
 __all__ = ["TrainConfig", "TrainResult", "train", "weights_digest"]
 
 LOSSES = ("full", "bce")
+#: The fields an ablation run shares with the run it ablates.
+_OPTIMISATION_FIELDS = (
+    "epochs",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "seed",
+    "num_threads",
+    "max_batches_per_epoch",
+    "grad_clip",
+)
 SAMPLINGS = ("balanced", "natural")
 
 
@@ -140,6 +151,10 @@ class TrainConfig:
     def raw_bce(cls, **overrides: Any) -> TrainConfig:
         """The raw-score ablation: plain BCE on the natural class mix (no focal, soft, reg or balancing)."""
         return cls(**{"loss": "bce", "sampling": "natural", **overrides})
+
+    def raw_bce_ablation(self) -> TrainConfig:
+        """:meth:`raw_bce` with this run's optimisation settings (epochs, batches, optimiser, seed, threads)."""
+        return TrainConfig.raw_bce(**{name: getattr(self, name) for name in _OPTIMISATION_FIELDS})
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

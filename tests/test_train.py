@@ -115,3 +115,11 @@ def test_torchrun_two_process_gloo(tmp_path: Path) -> None:
     positives = int(np.sum(synthetic_table(contexts=60).binary == 1))
     assert int(rank0[2]) == math.ceil(math.ceil(positives / 11) / 2)
     assert (out / "metrics.jsonl").is_file() and (out / "verifier.json").is_file()
+
+
+def test_the_raw_bce_ablation_shares_only_the_optimisation_settings() -> None:
+    full = TrainConfig(epochs=3, batch_size=64, lr=1e-3, seed=5, grad_clip=2.0, lambda_soft=0.7, negative_share=0.4)
+    raw = full.raw_bce_ablation()
+    assert (raw.loss, raw.sampling) == ("bce", "natural")
+    assert (raw.epochs, raw.batch_size, raw.lr, raw.seed, raw.grad_clip) == (3, 64, 1e-3, 5, 2.0)
+    assert raw.lambda_soft == TrainConfig().lambda_soft and raw.negative_share == TrainConfig().negative_share
