@@ -18,7 +18,7 @@ import numpy as np
 
 from safefilter.core import InputError, ViolationKind, as_float_array, check_int
 from safefilter.data.sim.tasks import FAMILIES, Layout, TaskFamily
-from safefilter.data.sim.world import TABLE_TOP_Z, World, _parked
+from safefilter.data.sim.world import TABLE_TOP_Z, World, parked_pose
 from safefilter.kinematic.action_space import JointPosition
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.scene import matrix_to_quat_xyzw
@@ -171,8 +171,8 @@ class TaskEnv(gymnasium.Env):
                 offset = world.grasp_offset() if world.grasped == prop.name else None
                 if offset is not None:
                     scene.set_pose(prop.name, offset)
-                elif scene[prop.name].pose[2, 3] != _parked()[2, 3]:
-                    scene.set_pose(prop.name, _parked())
+                elif scene[prop.name].pose[2, 3] != parked_pose()[2, 3]:
+                    scene.set_pose(prop.name, parked_pose())
 
     def _dropped(self, holding_before: str | None) -> bool:
         world = self.world

@@ -172,7 +172,7 @@ class World:
                 # Attached from the start, parked far from the hand: grasping then only moves it (no rebuild).
                 # A 2 mm inset keeps its resting contact with the table at grasp and release from counting.
                 scene.add_box(prop.name, tuple(s - 2 * GRASP_INSET_M for s in prop.size), np.eye(4))
-                scene.attach(prop.name, "panda_hand_tcp", _parked(), touch_links=self.robot.touch_links)
+                scene.attach(prop.name, "panda_hand_tcp", parked_pose(), touch_links=self.robot.touch_links)
         return scene
 
     # ------------------------------------------------------------------------------------------- state
@@ -329,7 +329,11 @@ class World:
             pass
 
 
-def _parked() -> np.ndarray:
+def parked_pose() -> np.ndarray:
+    """The pose in the hand's frame at which the collision scene parks a movable prop that is not held.
+
+    10 m [m] from the TCP, far from every link, so the parked prop never collides. A fresh 4x4 array per call.
+    """
     pose = np.eye(4)
     pose[2, 3] = 10.0
     return pose
