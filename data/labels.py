@@ -8,7 +8,7 @@ The pipeline, in the paper's order:
 
 1. :func:`chunk_advantage` — the K-step chunk advantage A_t^K with the collision mask H_{t,K};
    :func:`candidate_advantage` is the same formula for the N counterfactual branches drawn at one state.
-2. :func:`failure_penalty` — the delayed failure penalty F_{t,K}.
+2. :func:`failure_penalty` — the delayed failure penalty F_{t,K} (:func:`failure_penalty_at` for any chunk end).
 3. :func:`safety_aware_advantage` — Ā_t^K = A_t^K − λ_fail F_{t,K}.
 4. :func:`standardize_by_task` — Ã_t^K, standardized within each task.
 5. :func:`binary_and_soft_labels` — y^binary = 1[Ã ≥ τ_A] and the soft label σ((Ã − τ_A)/τ_temp).
@@ -19,13 +19,12 @@ expected shape.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
 
-from safefilter.core import InputError, as_float_array
+from safefilter.core import InputError, as_float_array, check_int, check_real
 
 __all__ = [
     "LabelConfig",
@@ -33,6 +32,7 @@ __all__ = [
     "candidate_advantage",
     "chunk_advantage",
     "failure_penalty",
+    "failure_penalty_at",
     "safety_aware_advantage",
     "standardize_by_task",
     "task_statistics",
@@ -64,15 +64,13 @@ class LabelConfig:
     tau_temp: float = 0.25
 
     def __post_init__(self) -> None:
-        _check_int(self.K, "K", minimum=1)
+        check_int(self.K, "K", minimum=1)
         _check_gamma(self.gamma)
-        _check_int(self.W, "W", minimum=0)
+        check_int(self.W, "W", minimum=0)
         _check_positive(self.kappa, "kappa")
-        _check_real(self.lambda_fail, "lambda_fail")
-        _check_real(self.eps, "eps")
-        if self.eps < 0:
-            raise InputError(f"eps: expected a float >= 0, got {self.eps!r}")
-        _check_real(self.tau_A, "tau_A")
+        check_real(self.lambda_fail, "lambda_fail")
+        check_real(self.eps, "eps", minimum=0.0)
+        check_real(self.tau_A, "tau_A")
         _check_positive(self.tau_temp, "tau_temp")
 
     def to_dict(self) -> dict[str, Any]:
@@ -94,43 +92,18 @@ class LabelConfig:
 # --------------------------------------------------------------------------------------------------- validation
 
 
-def _check_real(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise InputError(f"{name}: expected a real number, got {type(value).__name__}")
-    if not math.isfinite(float(value)):
-        raise InputError(f"{name}: expected a finite number, got {value!r}")
-    return float(value)
-
-
 def _check_positive(value: Any, name: str) -> float:
-    value = _check_real(value, name)
-    if value <= 0:
-        raise InputError(f"{name}: expected a number > 0, got {value!r}")
-    return value
+    return check_real(value, name, 0.0, open_minimum=True)
 
 
 def _check_gamma(value: Any) -> float:
-    value = _check_real(value, "gamma")
-    if not 0.0 < value <= 1.0:
-        raise InputError(f"gamma: expected 0 < gamma <= 1, got {value!r}")
-    return value
-
-
-def _check_int(value: Any, name: str, minimum: int | None = None, maximum: int | None = None) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise InputError(f"{name}: expected an int, got {type(value).__name__}")
-    value = int(value)
-    if minimum is not None and value < minimum:
-        raise InputError(f"{name}: expected an int >= {minimum}, got {value}")
-    if maximum is not None and value > maximum:
-        raise InputError(f"{name}: expected an int <= {maximum}, got {value}")
-    return value
+    return check_real(value, "gamma", 0.0, 1.0, open_minimum=True)
 
 
 def _check_k(K: Any, T: int) -> int:
     if T < 1:
         raise InputError(f"K: needs T >= 1 steps for a chunk, got T = {T}")
-    K = _check_int(K, "K")
+    K = check_int(K, "K")
     if not 1 <= K <= T:
         raise InputError(f"K: expected 1 <= K <= T = {T}, got {K}")
     return K
@@ -244,11 +217,29 @@ def candidate_advantage(rewards: Any, v_start: Any, v_end: Any, collisions: Any,
     return r @ discounts + gamma**K * mask * v1 - float(v0)
 
 
-def _penalty(chunk_end: np.ndarray, failed: bool, t_fail: int, W: int, kappa: float) -> np.ndarray:
-    """F for chunks ending at ``chunk_end`` (= t+K); inputs already validated."""
+def failure_penalty_at(chunk_end: Any, failed: bool, t_fail: int, W: int = 20, kappa: float = 3.0) -> np.ndarray:
+    """The failure penalty F of chunks that end at the given steps (the formula of :func:`failure_penalty`).
+
+    For chunks that need not start on the main trajectory's grid t = 0..T−K, e.g. a counterfactual group drawn at
+    t > T−K: F depends on the chunk only through its end t+K.
+
+    Args:
+        chunk_end: t+K of each chunk, shape (M,).
+        failed: Whether the episode failed.
+        t_fail: T_fail (ignored when ``failed`` is False).
+        W: Back-tracking window in steps, >= 0.
+        kappa: Decay constant in steps, > 0.
+
+    Returns:
+        F, shape (M,), in [0, 1].
+    """
+    end = _array(chunk_end, "chunk_end", (None,), "(M,)")
+    t_fail = check_int(t_fail, "t_fail")
+    W = check_int(W, "W", minimum=0)
+    kappa = _check_positive(kappa, "kappa")
     if not failed:
-        return np.zeros(chunk_end.shape, dtype=np.float64)
-    lag = t_fail - chunk_end.astype(np.float64)
+        return np.zeros(end.shape, dtype=np.float64)
+    lag = t_fail - end
     inside = (lag >= 0) & (lag <= W)
     return np.where(inside, np.exp(-np.where(inside, lag, 0.0) / kappa), 0.0)
 
@@ -279,16 +270,14 @@ def failure_penalty(
     Raises:
         InputError: On an invalid argument.
     """
-    T = _check_int(T, "T", minimum=1)
+    T = check_int(T, "T", minimum=1)
     K = _check_k(K, T)
     if not isinstance(failed, (bool, np.bool_)):
         raise InputError(f"failed: expected a bool, got {type(failed).__name__}")
-    t_fail = _check_int(t_fail, "t_fail")
+    t_fail = check_int(t_fail, "t_fail")
     if failed and not 0 <= t_fail <= T:
         raise InputError(f"t_fail: expected 0 <= t_fail <= T = {T} for a failed episode, got {t_fail}")
-    W = _check_int(W, "W", minimum=0)
-    kappa = _check_positive(kappa, "kappa")
-    return _penalty(np.arange(T - K + 1) + K, bool(failed), t_fail, W, kappa)
+    return failure_penalty_at(np.arange(T - K + 1) + K, bool(failed), t_fail, W, kappa)
 
 
 def safety_aware_advantage(advantage: Any, penalty: Any, lambda_fail: float = 1.0) -> np.ndarray:
@@ -308,7 +297,7 @@ def safety_aware_advantage(advantage: Any, penalty: Any, lambda_fail: float = 1.
     """
     a = _array(advantage, "advantage", (None,), "(M,)")
     f = _array(penalty, "penalty", (a.shape[0],), _sym("(M,)", a.shape))
-    return a - _check_real(lambda_fail, "lambda_fail") * f
+    return a - check_real(lambda_fail, "lambda_fail") * f
 
 
 def _task_ids(task_ids: Any, M: int) -> np.ndarray:
@@ -356,9 +345,7 @@ def standardize_by_task(advantages: Any, task_ids: Any, eps: float = 1e-4) -> np
     """
     a = _array(advantages, "advantages", (None,), "(M,)")
     ids = _task_ids(task_ids, a.shape[0])
-    eps = _check_real(eps, "eps")
-    if eps < 0:
-        raise InputError(f"eps: expected a float >= 0, got {eps!r}")
+    eps = check_real(eps, "eps", minimum=0.0)
     out = np.empty_like(a)
     for task in np.unique(ids):
         rows = ids == task
@@ -390,7 +377,7 @@ def binary_and_soft_labels(a_tilde: Any, tau_A: float = -0.21, tau_temp: float =
         y_binary = 1 and y_soft = 0.5.
     """
     a = _array(a_tilde, "a_tilde", (None,), "(M,)")
-    tau_A = _check_real(tau_A, "tau_A")
+    tau_A = check_real(tau_A, "tau_A")
     tau_temp = _check_positive(tau_temp, "tau_temp")
     binary = (a >= tau_A).astype(np.int8)
     z = (a - tau_A) / tau_temp

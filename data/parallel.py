@@ -1,9 +1,10 @@
 """Dataset generation at scale: shards of episodes, in parallel processes or on a Ray cluster, resumable.
 
 A run is a list of episode specs (family, seed) cut into fixed shards. Each shard is rolled out by one worker and
-written atomically (temp file, fsync, rename) as ``shards/shard_XXXXX.h5``. A restarted run — even after SIGKILL —
-skips the shards that exist, removes stray temp files, and redoes the rest with the same seeds, so it produces the
-same dataset as an uninterrupted run: no corrupt and no duplicated episodes. The shards are finally merged.
+written atomically (:func:`safefilter.io.atomic_path`) as ``shards/shard_XXXXX.h5``. A restarted run — even after
+SIGKILL — skips the shards that exist, removes stray temp files, and redoes the rest with the same seeds, so it
+produces the same dataset as an uninterrupted run: no corrupt and no duplicated episodes. The shards are finally
+merged.
 """
 
 from __future__ import annotations
@@ -18,10 +19,13 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from safefilter.core import InputError
-from safefilter.data import dataset
+from safefilter.core import InputError, check_int
 from safefilter.data.rollout import FlagAgreement, RolloutConfig, rollout_episode
+from safefilter.data.rollouts.merge import merge_shards
+from safefilter.data.rollouts.read import iter_episodes
+from safefilter.data.rollouts.write import write_episodes
 from safefilter.data.sim.tasks import FAMILIES
+from safefilter.io import write_json
 
 
 @dataclass(frozen=True)
@@ -46,8 +50,8 @@ class RunSpec:
         unknown = [f for f in self.families if f not in FAMILIES]
         if unknown:
             raise InputError(f"families: unknown {unknown}; expected some of {sorted(FAMILIES)}")
-        if self.episodes_per_family < 1 or self.shard_size < 1:
-            raise InputError("episodes_per_family and shard_size: expected >= 1")
+        check_int(self.episodes_per_family, "episodes_per_family", minimum=1)
+        check_int(self.shard_size, "shard_size", minimum=1)
 
     def episodes(self) -> list[tuple[str, int]]:
         """Every (family, seed), family by family."""
@@ -61,10 +65,11 @@ class RunSpec:
         episodes = self.episodes()
         return [episodes[i : i + self.shard_size] for i in range(0, len(episodes), self.shard_size)]
 
-    def to_json(self) -> str:
+    def to_dict(self) -> dict[str, object]:
+        """The spec as JSON-able values (the content of ``run.json``)."""
         content = asdict(self)
         content["families"] = list(self.families)
-        return json.dumps(content, sort_keys=True)
+        return content
 
 
 @dataclass
@@ -112,19 +117,10 @@ def run_shard(index: int, episodes: list[tuple[str, int]], rollout: RolloutConfi
         env.close()
     path = shard_path(Path(out_dir), index)
     # The sidecar first: a shard counts as done only once its HDF5 file exists, and that is renamed in last.
-    _write_json_atomically(path.with_suffix(".json"), {"flag_agreement": asdict(agreement), "counts": counts})
-    dataset.write_episodes(path, records, env_args={"rollout": asdict(rollout)})
+    write_json(path.with_suffix(".json"), {"flag_agreement": asdict(agreement), "counts": counts})
+    write_episodes(path, records, env_args={"rollout": asdict(rollout)})
     steps = int(sum(e.length for e in records))
     return ShardResult(index, len(records), steps, successes, counts, agreement)
-
-
-def _write_json_atomically(path: Path, content: dict[str, object]) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    with open(temporary, "w") as stream:
-        json.dump(content, stream)
-        stream.flush()
-        os.fsync(stream.fileno())
-    os.replace(temporary, path)
 
 
 def flag_agreement(out_dir: str | Path) -> FlagAgreement:
@@ -137,9 +133,17 @@ def flag_agreement(out_dir: str | Path) -> FlagAgreement:
     return total
 
 
+def _recorded_spec(manifest: Path) -> object:
+    """The spec a run folder's ``run.json`` records (None when it is not JSON: then it is no run of ours)."""
+    try:
+        return json.loads(manifest.read_text())
+    except json.JSONDecodeError:
+        return None
+
+
 def _clean(out_dir: Path) -> None:
-    """Remove temp files a killed run left behind (completed shards are always renamed into place)."""
-    for stray in (out_dir / "shards").glob("*.tmp*"):
+    """Remove temp files a killed run left behind (completed files are always renamed into place)."""
+    for stray in [*(out_dir / "shards").glob("*.tmp*"), *out_dir.glob(".*.tmp")]:
         stray.unlink()
 
 
@@ -168,9 +172,9 @@ def generate(
     out_dir = Path(out_dir)
     (out_dir / "shards").mkdir(parents=True, exist_ok=True)
     manifest = out_dir / "run.json"
-    if manifest.exists() and manifest.read_text() != spec.to_json():
+    if manifest.exists() and _recorded_spec(manifest) != spec.to_dict():
         raise InputError(f"out_dir: {out_dir} holds a different run ({manifest}); use another folder")
-    manifest.write_text(spec.to_json())
+    write_json(manifest, spec.to_dict(), sort_keys=True)
     _clean(out_dir)
     shards = spec.shards()
     todo = pending_shards(spec, out_dir)
@@ -181,7 +185,7 @@ def generate(
             on_shard(result)
     bar.close()
     merged = out_dir / "rollouts.h5"
-    dataset.merge_shards([shard_path(out_dir, i) for i in range(len(shards))], merged)
+    merge_shards([shard_path(out_dir, i) for i in range(len(shards))], merged)
     return merged
 
 
@@ -226,7 +230,7 @@ def _execute(
 def summarize_rollouts(path: str | Path) -> dict[str, object]:
     """Per-family episodes, base success rate and failure kinds of a rollouts file."""
     per_family: dict[str, dict[str, float]] = {}
-    for episode in dataset.iter_episodes(path):
+    for episode in iter_episodes(path):
         entry = per_family.setdefault(episode.task, {"episodes": 0, "successes": 0, "steps": 0})
         entry["episodes"] += 1
         entry["successes"] += int(episode.success)

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from safefilter.core import InputError
-from safefilter.data.dataset import rollout_profile
+from safefilter.data.rollouts.read import rollout_profile
 from safefilter.learned.calibrate import Calibration, choose_tau_p, conformal_tau_p, fit_calibration
 from safefilter.learned.checkpoint import load_checkpoint, save_checkpoint
 from safefilter.learned.evaluate import AblationEntry, ablation_table, atomic_write_text, json_safe, predict

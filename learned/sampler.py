@@ -1,9 +1,10 @@
 r"""Training data of the learned verifier: labelled chunks held in memory, episode splits and batch samplers.
 
 :class:`ChunkTable` reads every labelled chunk of one or more rollout files (layout in
-:mod:`safefilter.data.dataset`) into numpy arrays. Chunks that share a context x_t (the executed chunk at t and the
-counterfactual candidates drawn at t) share one *context row*: its state vector and image are stored once, and
-the context index doubles as the candidate-group id used by the ranking term.
+:mod:`safefilter.data.rollouts.format`, read through :mod:`safefilter.data.rollouts.read`) into numpy arrays: whole
+datasets are read and indexed in memory, one episode at a time. Chunks that share a context x_t (the executed chunk
+at t and the counterfactual candidates drawn at t) share one *context row*: its state vector and image are stored
+once, and the context index doubles as the candidate-group id used by the ranking term.
 
 :func:`split_by_episode` splits by episode (never by chunk, so no context leaks across splits).
 
@@ -15,6 +16,7 @@ DDP ranks: batch i of the epoch goes to rank i mod world_size, and every rank ge
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from collections.abc import Iterator, Sequence
@@ -22,13 +24,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from safefilter.core import InputError
-from safefilter.data.dataset import _demo_names, _meta, _obs_rows
+from safefilter.core import DatasetError, InputError, check_int, check_probability, check_real
+from safefilter.data.rollouts.read import (
+    Demo,
+    candidate_arrays,
+    demo_groups,
+    episode_actions,
+    episode_attr,
+    episode_labels,
+    episode_meta,
+    location,
+    obs_keys,
+    obs_rows,
+    open_rollouts,
+)
 from safefilter.learned.batch import ContextBatch, StateSpec
 
 __all__ = [
@@ -202,8 +215,9 @@ class ChunkTable:
             max_episodes: Read only the first this many episodes of all files (for quick runs).
 
         Raises:
-            InputError: On a missing file, no labelled chunk at all, a missing obs key, or K / A that differ
-                between episodes.
+            InputError: On no path or a missing obs key of the state.
+            DatasetError: On a missing or malformed file, no labelled chunk at all, or K / A / state pieces that
+                differ between episodes.
         """
         spec = state_spec if state_spec is not None else StateSpec()
         files = [Path(paths)] if isinstance(paths, (str, os.PathLike)) else [Path(p) for p in paths]
@@ -211,134 +225,136 @@ class ChunkTable:
             raise InputError("paths: expected at least one rollout file")
         for path in files:
             if not path.is_file():
-                raise InputError(f"paths: no such file {str(path)!r}")
-        parts: dict[str, list[np.ndarray]] = {
-            key: []
-            for key in (
-                "chunks",
-                "context",
-                "binary",
-                "soft",
-                "advantage_tilde",
-                "collision",
-                "candidate_index",
-                "context_states",
-                "context_images",
-                "context_episode",
-                "context_t",
-                "context_instruction",
-            )
-        }
-        instructions: dict[str, int] = {}
-        tasks: dict[int, str] = {}
-        success: list[bool] = []
-        failed: list[bool] = []
-        task_ids: list[int] = []
-        shape: tuple[int, int] | None = None
-        state_sizes: tuple[int, ...] = ()
-        n_contexts = 0
-        handles = [h5py.File(path, "r") for path in files]
-        try:
-            demos = [(handle, name) for handle in handles for name in _demo_names(handle)]
+                raise DatasetError(f"paths: no such file {str(path)!r}")
+        builder = _TableBuilder(spec, with_images)
+        with contextlib.ExitStack() as stack:
+            handles = [stack.enter_context(open_rollouts(path)) for path in files]
+            demos = [demo for handle in handles for demo in demo_groups(handle).values()]
             if max_episodes is not None:
                 demos = demos[: max(0, int(max_episodes))]
-            for handle, name in tqdm(demos, desc="loading chunks", unit="episode", disable=not progress):
-                episode_id = len(success)
-                demo = handle["data"][name]
-                meta = _meta(handle, demo)
-                success.append(bool(demo.attrs.get("success", False)))
-                failed.append(bool(demo.attrs.get("failed", False)))
-                task_ids.append(meta["task_id"])
-                if tasks.setdefault(meta["task_id"], meta["task"]) != meta["task"]:
-                    raise InputError(
-                        f"{demo.name}: task id {meta['task_id']} is {meta['task']!r} here and "
-                        f"{tasks[meta['task_id']]!r} elsewhere"
-                    )
-                if "labels" not in demo or demo["labels"]["chunk_start"].shape[0] == 0:
-                    continue
-                group = demo["labels"]
-                starts = group["chunk_start"][()].astype(np.int64)
-                cands = group["candidate_index"][()].astype(np.int64)
-                K = int(group.attrs["K"])
-                rows, context = np.unique(starts, return_inverse=True)
-                obs_rows = {key: _rows(demo, key, rows) for key in spec.keys if key in demo["obs"]}
-                states = spec.vector_from_obs(obs_rows, np.arange(rows.size))  # raises on a missing key
-                sizes = spec.sizes_from_obs(obs_rows)
-                if state_sizes and sizes != state_sizes:
-                    raise InputError(f"{demo.name}/obs: state pieces of sizes {sizes}, earlier ones {state_sizes}")
-                state_sizes = sizes
-                actions = demo["actions"][()]
-                cand_chunks = demo["candidates"]["chunks"][()] if np.any(cands >= 0) else None
-                cand_group = (
-                    {int(t): g for g, t in enumerate(demo["candidates"]["t"][()].tolist())}
-                    if cand_chunks is not None
-                    else {}
-                )
-                chunks = np.empty((starts.size, K, actions.shape[1]), dtype=np.float32)
-                for j, (t, n) in enumerate(zip(starts.tolist(), cands.tolist())):
-                    chunks[j] = actions[t : t + K] if n < 0 else cand_chunks[cand_group[t], n]
-                if shape is None:
-                    shape = (K, actions.shape[1])
-                elif shape != (K, actions.shape[1]):
-                    raise InputError(f"{demo.name}: chunks of shape {(K, actions.shape[1])}, earlier ones {shape}")
-                if with_images:
-                    key = next((k for k in IMAGE_KEYS if k in demo["obs"]), None)
-                    if key is None:
-                        raise InputError(f"{demo.name}/obs: no image key among {list(IMAGE_KEYS)}")
-                    parts["context_images"].append(np.asarray(_rows(demo, key, rows), dtype=np.uint8))
-                instruction = instructions.setdefault(meta["instruction"], len(instructions))
-                parts["chunks"].append(chunks)
-                parts["context"].append(context.astype(np.int64) + n_contexts)
-                parts["binary"].append(group["binary"][()].astype(np.int8))
-                parts["soft"].append(group["soft"][()].astype(np.float32))
-                parts["advantage_tilde"].append(group["advantage_tilde"][()].astype(np.float32))
-                parts["collision"].append(group["collision"][()].astype(np.int8))
-                parts["candidate_index"].append(cands)
-                parts["context_states"].append(states)
-                parts["context_episode"].append(np.full(rows.size, episode_id, dtype=np.int64))
-                parts["context_t"].append(rows.astype(np.int64))
-                parts["context_instruction"].append(np.full(rows.size, instruction, dtype=np.int64))
-                n_contexts += rows.size
-        finally:
-            for handle in handles:
-                handle.close()
-        if not parts["chunks"]:
-            raise InputError(f"paths: no labelled chunk in {[str(p) for p in files]} (run the labeller first)")
-        joined = {key: np.concatenate(value) for key, value in parts.items() if value}
-        return cls(
-            chunks=joined["chunks"],
-            context=joined["context"],
-            binary=joined["binary"],
-            soft=joined["soft"],
-            advantage_tilde=joined["advantage_tilde"],
-            collision=joined["collision"],
-            candidate_index=joined["candidate_index"],
-            context_states=joined["context_states"],
-            context_images=joined.get("context_images"),
-            context_episode=joined["context_episode"],
-            context_t=joined["context_t"],
-            context_instruction=joined["context_instruction"],
-            episode_success=np.asarray(success, dtype=bool),
-            episode_failed=np.asarray(failed, dtype=bool),
-            episode_task_id=np.asarray(task_ids, dtype=np.int64),
-            instructions=list(instructions),
-            tasks=tasks,
-            state_keys=tuple(spec.keys),
-            state_sizes=state_sizes,
-            sources=[str(p) for p in files],
+            for demo in tqdm(demos, desc="loading chunks", unit="episode", disable=not progress):
+                builder.add(demo)
+        if not builder.parts["chunks"]:
+            raise DatasetError(f"paths: no labelled chunk in {[str(p) for p in files]} (run the labeller first)")
+        return builder.table([str(p) for p in files])
+
+
+_COLUMNS = (
+    "chunks",
+    "context",
+    "binary",
+    "soft",
+    "advantage_tilde",
+    "collision",
+    "candidate_index",
+    "context_states",
+    "context_images",
+    "context_episode",
+    "context_t",
+    "context_instruction",
+)
+
+
+class _TableBuilder:
+    """The columns of a :class:`ChunkTable`, gathered episode by episode (through the rollouts reader)."""
+
+    def __init__(self, spec: StateSpec, with_images: bool) -> None:
+        self.spec = spec
+        self.with_images = with_images
+        self.parts: dict[str, list[np.ndarray]] = {key: [] for key in _COLUMNS}
+        self.instructions: dict[str, int] = {}
+        self.tasks: dict[int, str] = {}
+        self.success: list[bool] = []
+        self.failed: list[bool] = []
+        self.task_ids: list[int] = []
+        self.shape: tuple[int, int] | None = None
+        self.state_sizes: tuple[int, ...] = ()
+        self.n_contexts = 0
+
+    def add(self, demo: Demo) -> None:
+        """Record one episode (``demo``: its group from :func:`demo_groups`) and its labelled chunks, if any."""
+        episode_id = len(self.success)
+        meta = episode_meta(demo)
+        self.success.append(bool(episode_attr(demo, "success", False)))
+        self.failed.append(bool(episode_attr(demo, "failed", False)))
+        self.task_ids.append(meta["task_id"])
+        if self.tasks.setdefault(meta["task_id"], meta["task"]) != meta["task"]:
+            raise DatasetError(
+                f"{location(demo)}: task id {meta['task_id']} is {meta['task']!r} here and "
+                f"{self.tasks[meta['task_id']]!r} elsewhere"
+            )
+        labelled = episode_labels(demo)
+        if labelled is None or labelled[0]["chunk_start"].shape[0] == 0:
+            return
+        labels, config = labelled
+        starts = labels["chunk_start"].astype(np.int64)
+        cands = labels["candidate_index"].astype(np.int64)
+        rows, context = np.unique(starts, return_inverse=True)
+        self._add_contexts(demo, rows, episode_id, meta["instruction"])
+        self.parts["chunks"].append(self._chunks(demo, starts, cands, config.K))
+        self.parts["context"].append(context.astype(np.int64) + self.n_contexts)
+        self.parts["binary"].append(labels["binary"].astype(np.int8))
+        self.parts["soft"].append(labels["soft"].astype(np.float32))
+        self.parts["advantage_tilde"].append(labels["advantage_tilde"].astype(np.float32))
+        self.parts["collision"].append(labels["collision"].astype(np.int8))
+        self.parts["candidate_index"].append(cands)
+        self.n_contexts += rows.size
+
+    def _add_contexts(self, demo: Demo, rows: np.ndarray, episode_id: int, instruction: str) -> None:
+        """The state vector (and image) of every distinct chunk start ``rows`` of one episode."""
+        keys = obs_keys(demo)
+        obs = {key: obs_rows(demo, key, rows) for key in self.spec.keys if key in keys}
+        states = self.spec.vector_from_obs(obs, np.arange(rows.size))  # raises on a missing key
+        sizes = self.spec.sizes_from_obs(obs)
+        if self.state_sizes and sizes != self.state_sizes:
+            raise DatasetError(f"{location(demo)}/obs: state pieces of sizes {sizes}, earlier ones {self.state_sizes}")
+        self.state_sizes = sizes
+        if self.with_images:
+            key = next((k for k in IMAGE_KEYS if k in keys), None)
+            if key is None:
+                raise DatasetError(f"{location(demo)}/obs: no image key among {list(IMAGE_KEYS)}")
+            self.parts["context_images"].append(np.asarray(obs_rows(demo, key, rows), dtype=np.uint8))
+        number = self.instructions.setdefault(instruction, len(self.instructions))
+        self.parts["context_states"].append(states)
+        self.parts["context_episode"].append(np.full(rows.size, episode_id, dtype=np.int64))
+        self.parts["context_t"].append(rows.astype(np.int64))
+        self.parts["context_instruction"].append(np.full(rows.size, number, dtype=np.int64))
+
+    def _chunks(self, demo: Demo, starts: np.ndarray, cands: np.ndarray, K: int) -> np.ndarray:
+        """The action chunk of every label row: a_t..a_{t+K-1} of the episode, or candidate n of the group at t."""
+        actions = episode_actions(demo)
+        if self.shape is None:
+            self.shape = (K, actions.shape[1])
+        elif self.shape != (K, actions.shape[1]):
+            raise DatasetError(f"{location(demo)}: chunks of shape {(K, actions.shape[1])}, earlier ones {self.shape}")
+        groups: dict[int, int] = {}
+        cand_chunks: np.ndarray | None = None
+        if np.any(cands >= 0):
+            arrays, _ = candidate_arrays(demo, ("t", "chunks"), end_obs=())
+            if not arrays:
+                raise DatasetError(f"{location(demo)}/labels: candidate rows but no candidate groups")
+            cand_chunks = arrays["chunks"]
+            groups = {int(t): g for g, t in enumerate(arrays["t"].tolist())}
+        chunks = np.empty((starts.size, K, actions.shape[1]), dtype=np.float32)
+        for j, (t, n) in enumerate(zip(starts.tolist(), cands.tolist())):
+            chunks[j] = actions[t : t + K] if n < 0 else cand_chunks[groups[t], n]
+        return chunks
+
+    def table(self, sources: list[str]) -> ChunkTable:
+        """The :class:`ChunkTable` of everything added (at least one labelled chunk)."""
+        # every column holds rows once a chunk was added; context_images stays None when loaded without images
+        joined = {key: np.concatenate(value) if value else None for key, value in self.parts.items()}
+        return ChunkTable(
+            **joined,
+            episode_success=np.asarray(self.success, dtype=bool),
+            episode_failed=np.asarray(self.failed, dtype=bool),
+            episode_task_id=np.asarray(self.task_ids, dtype=np.int64),
+            instructions=list(self.instructions),
+            tasks=self.tasks,
+            state_keys=tuple(self.spec.keys),
+            state_sizes=self.state_sizes,
+            sources=sources,
         )
-
-
-def _rows(demo: h5py.Group, key: str, rows: np.ndarray) -> np.ndarray:
-    """Rows ``rows`` (sorted, unique) of ``obs/<key>``.
-
-    Reading the whole (small, compressed) dataset and indexing in memory is about 10x faster than h5py's fancy
-    indexing, which decompresses chunk by chunk per row; the robomimic layout falls back to the library reader.
-    """
-    dataset = demo["obs"][key]
-    if rows.size and rows[-1] < dataset.shape[0]:
-        return dataset[()][rows]
-    return _obs_rows(demo, key, rows)
 
 
 # ------------------------------------------------------------------------------------------------------ split
@@ -404,7 +420,9 @@ def split_by_episode(table: ChunkTable, test_frac: float = 0.08, val_frac: float
         val_frac: Minimum share of validation chunks, in [0, 1); ``test_frac + val_frac < 1``.
         seed: Seed of the shuffle.
     """
-    if not (0.0 <= test_frac < 1.0 and 0.0 <= val_frac < 1.0 and test_frac + val_frac < 1.0):
+    check_real(test_frac, "test_frac", 0.0, 1.0, open_maximum=True)
+    check_real(val_frac, "val_frac", 0.0, 1.0, open_maximum=True)
+    if test_frac + val_frac >= 1.0:
         raise InputError(f"test_frac / val_frac: expected fractions with a sum < 1, got {test_frac}, {val_frac}")
     rng = np.random.default_rng(seed)
     episode = table.episode
@@ -429,19 +447,13 @@ def split_by_episode(table: ChunkTable, test_frac: float = 0.08, val_frac: float
 # ----------------------------------------------------------------------------------------------------- samplers
 
 
-def _check_int(value: Any, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise InputError(f"{name}: expected an int >= {minimum}, got {value!r}")
-    return int(value)
-
-
 class _ShardedSampler:
     """Common part: seeds, epochs and the round-robin sharding of batches over DDP ranks."""
 
     def __init__(self, seed: int, rank: int, world_size: int) -> None:
         self.seed = int(seed)
-        self.world_size = _check_int(world_size, "world_size", 1)
-        self.rank = _check_int(rank, "rank", 0)
+        self.world_size = check_int(world_size, "world_size", minimum=1)
+        self.rank = check_int(rank, "rank", minimum=0)
         if self.rank >= self.world_size:
             raise InputError(f"rank: expected < world_size = {self.world_size}, got {self.rank}")
         self.epoch = 0
@@ -508,10 +520,8 @@ class BalancedBatchSampler(_ShardedSampler):
         y = np.asarray(labels)
         if y.ndim != 1 or not np.all(np.isin(y, (0, 1))):
             raise InputError("labels: expected a 1-D array of 0/1 labels")
-        self.batch_size = _check_int(batch_size, "batch_size", 1)
-        if not (0.0 <= float(negative_share) <= 1.0):
-            raise InputError(f"negative_share: expected a value in [0, 1], got {negative_share!r}")
-        self.negative_share = float(negative_share)
+        self.batch_size = check_int(batch_size, "batch_size", minimum=1)
+        self.negative_share = check_probability(negative_share, "negative_share")
         self.n_negative = math.floor(self.negative_share * self.batch_size + 0.5)
         self.n_positive = self.batch_size - self.n_negative
         self.positives = np.flatnonzero(y == 1)
@@ -521,7 +531,7 @@ class BalancedBatchSampler(_ShardedSampler):
         if self.n_positive and self.positives.size == 0:
             raise InputError("labels: a negative share < 1 needs at least one positive (label 1)")
         if batches_per_epoch is not None:
-            batches_per_epoch = _check_int(batches_per_epoch, "batches_per_epoch", 1)
+            batches_per_epoch = check_int(batches_per_epoch, "batches_per_epoch", minimum=1)
         self.batches_per_epoch = batches_per_epoch
 
     def _global_batches(self) -> int:
@@ -563,10 +573,10 @@ class UniformBatchSampler(_ShardedSampler):
         batches_per_epoch: int | None = None,
     ) -> None:
         super().__init__(seed, rank, world_size)
-        self.n = _check_int(n, "n", 1)
-        self.batch_size = _check_int(batch_size, "batch_size", 1)
+        self.n = check_int(n, "n", minimum=1)
+        self.batch_size = check_int(batch_size, "batch_size", minimum=1)
         if batches_per_epoch is not None:
-            batches_per_epoch = _check_int(batches_per_epoch, "batches_per_epoch", 1)
+            batches_per_epoch = check_int(batches_per_epoch, "batches_per_epoch", minimum=1)
         self.batches_per_epoch = batches_per_epoch
 
     def _global_batches(self) -> int:
@@ -607,8 +617,8 @@ class GroupBatchSampler(_ShardedSampler):
         ids = np.asarray(group_ids)
         if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
             raise InputError("group_ids: expected a 1-D integer array")
-        self.groups_per_batch = _check_int(groups_per_batch, "groups_per_batch", 1)
-        self.num_batches = _check_int(num_batches, "num_batches", 1)
+        self.groups_per_batch = check_int(groups_per_batch, "groups_per_batch", minimum=1)
+        self.num_batches = check_int(num_batches, "num_batches", minimum=1)
         order = np.argsort(ids, kind="stable")
         unique, starts, counts = np.unique(ids[order], return_index=True, return_counts=True)
         keep = counts >= 2

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safefilter.data import dataset
 from safefilter.data.parallel import RunSpec, generate, shard_path
 from safefilter.data.rollout import RolloutConfig
+from safefilter.data.rollouts.read import episode_count, iter_episodes, rollout_profile
 
 SPEC = RunSpec(
     families=("push", "reach"),
@@ -39,8 +41,8 @@ ARGS = [
 
 
 def _assert_same(a: Path, b: Path) -> None:
-    assert dataset.episode_count(a) == dataset.episode_count(b) == 4
-    for left, right in zip(dataset.iter_episodes(a), dataset.iter_episodes(b)):
+    assert episode_count(a) == episode_count(b) == 4
+    for left, right in zip(iter_episodes(a), iter_episodes(b)):
         assert (left.task, left.seed, left.success, left.failure) == (
             right.task,
             right.seed,
@@ -79,7 +81,7 @@ def test_sigkill_then_resume_gives_the_same_dataset(tmp_path: Path, reference: P
 
 
 def test_the_profile_is_recorded(reference: Path) -> None:
-    assert dataset.rollout_profile(reference) == SPEC.rollout.profile == "slow"
+    assert rollout_profile(reference) == SPEC.rollout.profile == "slow"
 
 
 def test_two_workers_match_one(tmp_path: Path, reference: Path) -> None:
@@ -92,6 +94,17 @@ def test_a_different_run_in_the_same_folder_is_refused(tmp_path: Path) -> None:
 
     with pytest.raises(InputError, match="different run"):
         generate(RunSpec(families=("push",), episodes_per_family=1, rollout=SPEC.rollout), tmp_path, progress=False)
+
+
+def test_run_json_and_a_resume_of_a_finished_run(tmp_path: Path, reference: Path) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(reference.parent, run)
+    assert json.loads((run / "run.json").read_text()) == SPEC.to_dict()
+    # run.json as written before it went through safefilter.io (compact JSON) names the same run
+    (run / "run.json").write_text(json.dumps(SPEC.to_dict(), sort_keys=True))
+    (run / ".rollouts.h5.0123abcd.tmp").write_bytes(b"left by a killed merge")
+    _assert_same(generate(SPEC, run, progress=False), reference)
+    assert not list(run.glob(".*tmp")) and json.loads((run / "run.json").read_text()) == SPEC.to_dict()
 
 
 def test_local_ray_instance(tmp_path: Path, reference: Path) -> None:

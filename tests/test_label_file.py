@@ -1,0 +1,129 @@
+"""The labeller: labels of a whole file by hand, per-task standardization, robomimic files, atomic writing."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _rollouts_data import CONFIG, assert_episode_equal, critic, episode_a, episode_b, toy_rollouts, write_robomimic
+
+import safefilter.data.rollouts.write as write
+from safefilter.core import DatasetError, InputError
+from safefilter.data.label_file import label_file
+from safefilter.data.rollouts.read import read_episode, read_labels
+from safefilter.data.rollouts.write import write_episodes
+
+
+@pytest.fixture
+def rollouts(tmp_path: Path) -> Path:
+    return toy_rollouts(tmp_path)
+
+
+def test_label_write_is_atomic(rollouts: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def failing(*args, **kwargs):
+        raise RuntimeError("interrupted")
+
+    monkeypatch.setattr(write, "_put_labels", failing)
+    before = rollouts.read_bytes()
+    with pytest.raises(RuntimeError, match="interrupted"):
+        label_file(rollouts, critic, CONFIG)
+    assert rollouts.read_bytes() == before
+    assert [p.name for p in rollouts.parent.iterdir()] == [rollouts.name]
+
+
+def _hand_labels() -> tuple[np.ndarray, np.ndarray]:
+    """Ā of episode_a (task 0) and episode_b (task 1, main rows then its 2 candidates), by hand."""
+    # episode_a, V(x_j) = j, r = [1,0,1,0,1,0], d_3 = 1, t_fail = 6, chunk starts 0, 2, 4:
+    #   A_0 = 1 + 0 + 0.25*2 - 0 = 1.5       F: lag 6-2 = 4 > W -> 0
+    #   A_2 = 1 + 0 + 0 (H=0, d_3) - 2 = -1  F: lag 2 -> e^-2
+    #   A_4 = 1 + 0 + 0.25*6 - 4 = -1.5      F: lag 0 -> 1
+    a = np.array([1.5, -1.0 - math.exp(-2.0), -2.5])
+    # episode_b, V(x_j) = j, r = 0, no failure, chunk starts 0, 2:
+    #   A_0 = 0.25*2 - 0 = 0.5 ; A_2 = 0.25*4 - 2 = -1
+    #   candidates at t=2 (V(x_2) = 2): n=0 (executed): 1 + 0.25*4 - 2 = 0, F = 0 (episode did not fail)
+    #                                   n=1: H = 0 -> 0 - 2 = -2, own branch failed -> F = 1 -> -3
+    b = np.array([0.5, -1.0, 0.0, -3.0])
+    return a, b
+
+
+def test_label_file_matches_hand_computation(rollouts: Path) -> None:
+    summary = label_file(rollouts, critic, CONFIG, task_count=3)
+    a, b = _hand_labels()
+    labels_a, config = read_labels(rollouts, 0)
+    labels_b, _ = read_labels(rollouts, 1)
+    assert config == CONFIG
+    np.testing.assert_array_equal(labels_a["chunk_start"], [0, 2, 4])
+    np.testing.assert_array_equal(labels_a["candidate_index"], [-1, -1, -1])
+    np.testing.assert_array_equal(labels_a["collision"], [0, 1, 0])
+    np.testing.assert_allclose(labels_a["advantage"], a)
+    np.testing.assert_array_equal(labels_b["chunk_start"], [0, 2, 2, 2])
+    np.testing.assert_array_equal(labels_b["candidate_index"], [-1, -1, 0, 1])
+    np.testing.assert_array_equal(labels_b["collision"], [0, 0, 0, 1])
+    np.testing.assert_allclose(labels_b["advantage"], b)
+    for labels, raw in ((labels_a, a), (labels_b, b)):  # one task per episode here
+        tilde = (raw - raw.mean()) / (raw.std() + 1e-4)
+        np.testing.assert_allclose(labels["advantage_tilde"], tilde)
+        np.testing.assert_array_equal(labels["binary"], (tilde >= -0.21).astype(int))
+        np.testing.assert_allclose(labels["soft"], 1.0 / (1.0 + np.exp(-(tilde + 0.21) / 0.25)))
+    # task 0: Ã = [1.3321, -0.2551, -1.0770] -> two negatives; task 1: Ã = [1.0257, -0.0932, 0.6527, -1.5851] -> one
+    assert summary["rows"] == 7 and summary["main_rows"] == 5 and summary["candidate_rows"] == 2
+    assert summary["per_task"][0]["negatives"] == 2
+    assert summary["per_task"][1]["negatives"] == 1
+    assert summary["per_task"][2]["rows"] == 0
+    assert summary["negative_share"] == pytest.approx(3 / 7)
+    # the episodes themselves are untouched
+    assert_episode_equal(read_episode(rollouts, 1), episode_b())
+
+
+def test_robomimic_layout_is_labelled(tmp_path: Path) -> None:
+    path = tmp_path / "libero.hdf5"
+    states = write_robomimic(path)
+    summary = label_file(path, lambda obs: obs["joint_states"].sum(axis=1), CONFIG)
+    assert summary["rows"] == 3 + 3  # starts 0,2,4 for T=6 and T=7
+    labels, _ = read_labels(path, 0)
+    v = states[0].sum(axis=1)
+    r = [0, 0, 0, 0, 0, 1.0]
+    by_hand = [r[t] + 0.5 * r[t + 1] + 0.25 * v[t + 2] - v[t] for t in (0, 2, 4)]
+    np.testing.assert_allclose(labels["advantage"], by_hand)
+
+
+def test_standardization_pools_all_rows_of_a_task(tmp_path: Path) -> None:
+    path = tmp_path / "one_task.hdf5"
+    b = episode_b()
+    b.task_id = 0
+    write_episodes(path, [episode_a(), b])
+    summary = label_file(path, critic, CONFIG)
+    a_raw, b_raw = _hand_labels()
+    pooled = np.concatenate([a_raw, b_raw])
+    tilde = (pooled - pooled.mean()) / (pooled.std() + 1e-4)
+    got = np.concatenate([read_labels(path, i)[0]["advantage_tilde"] for i in (0, 1)])
+    np.testing.assert_allclose(got, tilde)
+    assert summary["per_task"][0]["rows"] == 7
+    assert summary["per_task"][0]["mu"] == pytest.approx(pooled.mean())
+
+
+def test_every_window_with_stride_one(rollouts: Path) -> None:
+    summary = label_file(rollouts, critic, CONFIG, stride=1)
+    assert summary["main_rows"] == 5 + 3  # t = 0..4 for T = 6, t = 0..2 for T = 4
+    np.testing.assert_array_equal(read_labels(rollouts, 0)[0]["chunk_start"], [0, 1, 2, 3, 4])
+
+
+def test_bad_arguments_and_files(rollouts: Path, tmp_path: Path) -> None:
+    for kwargs, message in (
+        ({"batch_size": 0}, "batch_size"),
+        ({"task_count": 0}, "task_count"),
+        ({"stride": 3}, r"stride: expected an int in \[1, 2\]"),
+        ({"config": {"K": 2}}, "config"),
+    ):
+        with pytest.raises(InputError, match=message) as caught:
+            label_file(rollouts, critic, **{"config": CONFIG, **kwargs})
+        assert not isinstance(caught.value, DatasetError)
+    with pytest.raises(InputError, match="critic: expected 7 values"):
+        label_file(rollouts, lambda obs: np.zeros(3), CONFIG)
+    with pytest.raises(DatasetError, match=r"episode 1 \(demo_1\): task_id 1 outside \[0, task_count = 1\)"):
+        label_file(rollouts, critic, CONFIG, task_count=1)
+    with pytest.raises(DatasetError, match="no such rollouts file"):
+        label_file(tmp_path / "missing.h5", critic, CONFIG)
+    assert read_labels(rollouts, 0) is None  # nothing was written
