@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from safefilter.data.dataset import label_file, write_episodes
 from safefilter.data.episode import CandidateGroup, Episode
+from safefilter.data.label_file import label_file
+from safefilter.data.rollouts.write import write_episodes
 from safefilter.learned.model import VerifierConfig
 from safefilter.learned.sampler import ChunkTable
 

@@ -11,7 +11,7 @@ import torch
 from _dynamics_data import CONSTANT_ACTION, K, episode, step
 
 from safefilter.core import CheckpointError, InputError, State
-from safefilter.data.dataset import write_episodes
+from safefilter.data.rollouts.write import write_episodes
 from safefilter.eval.rollout_error import rollout_error
 from safefilter.learned.dynamics.data import load_transitions
 from safefilter.learned.dynamics.model import (

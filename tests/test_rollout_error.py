@@ -11,7 +11,7 @@ import pytest
 from _dynamics_data import K, episode
 
 from safefilter.core import InputError
-from safefilter.data.dataset import write_episodes
+from safefilter.data.rollouts.write import write_episodes
 from safefilter.eval.rollout_error import gated_rollout_error, rollout_error
 from safefilter.scheduler.world_model import StaticWorldModel
 

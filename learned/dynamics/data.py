@@ -11,11 +11,20 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import h5py
 import numpy as np
 
-from safefilter.core import InputError
-from safefilter.data.dataset import _demo_names, _obs_rows
+from safefilter.core import DatasetError, InputError
+from safefilter.data.rollouts.read import (
+    candidate_arrays,
+    demo_groups,
+    episode_actions,
+    episode_attr,
+    episode_length,
+    location,
+    obs_keys,
+    obs_rows,
+    open_rollouts,
+)
 
 PathLike = str | os.PathLike
 
@@ -91,33 +100,30 @@ def read_tracks(
     wanted = None if episodes is None else {int(e) for e in episodes}
     offset = 0
     for path in rollout_paths(paths):
-        with h5py.File(path, "r") as handle:
-            names = _demo_names(handle)
-            for local, name in enumerate(names):
+        with open_rollouts(path) as handle:
+            demos = demo_groups(handle)
+            for local, demo in enumerate(demos.values()):
                 index = offset + local
                 if wanted is not None and index not in wanted:
                     continue
-                demo = handle["data"][name]
-                T = int(demo["actions"].shape[0])
-                rows = np.arange(T + 1)
-                missing = [key for key in STATE_KEYS if key not in demo["obs"]]
+                rows = np.arange(episode_length(demo) + 1)
+                missing = [key for key in STATE_KEYS if key not in obs_keys(demo)]
                 if missing:
-                    raise InputError(f"{path}:{demo.name}/obs: missing {missing}; the world model needs {STATE_KEYS}")
-                obs = {key: _obs_rows(demo, key, rows).astype(np.float64) for key in STATE_KEYS}
+                    raise DatasetError(f"{location(demo)}/obs: missing {missing}; the world model needs {STATE_KEYS}")
+                obs = {key: obs_rows(demo, key, rows).astype(np.float64) for key in STATE_KEYS}
                 cand: dict[str, np.ndarray] = {}
-                if candidates and "candidates" in demo:
-                    group = demo["candidates"]
-                    cand = {key: group[key][()] for key in ("t", "chunks", "rewards", "failed", "executed")}
-                    cand.update({f"end_{key}": group["end_obs"][key][()].astype(np.float64) for key in STATE_KEYS})
+                if candidates:
+                    arrays, end = candidate_arrays(demo, ("t", "chunks", "rewards", "failed", "executed"), STATE_KEYS)
+                    cand = {**arrays, **{f"end_{key}": value.astype(np.float64) for key, value in end.items()}}
                 yield Track(
                     episode=index,
-                    task=str(demo.attrs.get("task", "")),
-                    instruction=str(demo.attrs.get("instruction", "")),
-                    actions=demo["actions"][()].astype(np.float64),
+                    task=str(episode_attr(demo, "task", "")),
+                    instruction=str(episode_attr(demo, "instruction", "")),
+                    actions=episode_actions(demo).astype(np.float64),
                     candidates=cand,
                     **obs,
                 )
-            offset += len(names)
+            offset += len(demos)
 
 
 def load_transitions(
@@ -130,7 +136,7 @@ def load_transitions(
     step limit may have cut them) are left out. The executed branch duplicates a trajectory window and is skipped.
 
     Args:
-        paths: Rollout files (the layout of :mod:`safefilter.data.dataset`).
+        paths: Rollout files (the layout of :mod:`safefilter.data.rollouts.format`).
         K: Chunk length.
         episodes: Global episode indices to read (all when None).
         candidates: Include the counterfactual branches.
