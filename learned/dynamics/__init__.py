@@ -1,0 +1,1 @@
+"""The bundled world model: features and residual targets, training data, the residual MLP, its training."""
