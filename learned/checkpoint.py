@@ -1,13 +1,13 @@
 """Verifier checkpoints: ``verifier.safetensors`` (weights) + ``verifier.json`` (configuration), never a pickle.
 
-JSON layout (``schema_version`` 1)::
+A verifier checkpoint is a :mod:`safefilter.io` checkpoint folder of format :data:`VERIFIER_FORMAT`::
 
     {
       "format": "safefilter-verifier",
-      "schema_version": 1,
+      "format_version": 1,
       "backbone": {"kind": ..., "hidden_dim": ...},   # summary for humans; the full config is in "model"
       "model": <VerifierConfig.to_dict()>,            # backbone config (type and dimensions), state keys, K, A, ...
-      "weights": {"file": "verifier.safetensors", "sha256": ..., "tensors": <count>},
+      "weights": {"file": "verifier.safetensors", "sha256": ...},
       "meta": {                                       # free-form, by convention:
         "thresholds": {"tau_p": ..., "tau_A": ..., ...},
         "calibration": {"kind": ..., ...} | absent,
@@ -18,17 +18,13 @@ JSON layout (``schema_version`` 1)::
       }
     }
 
-Both files are written atomically (temporary file in the same folder, fsync, ``os.replace``); the weights go first
-and the JSON records their SHA-256, so a JSON never points at weights from another save.
+:func:`safefilter.io.write_folder` writes both files atomically, the weights first, and the JSON records their
+SHA-256; :func:`safefilter.io.read_folder` refuses weights whose hash is missing or does not match, so a JSON never
+loads the weights of another save.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import math
-import os
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -36,39 +32,11 @@ import safetensors
 import safetensors.torch
 import torch
 
-from safefilter.core import InputError
+from safefilter.core import CheckpointError, InputError
+from safefilter.io import FolderFormat, check_json_finite, read_folder, read_json_document, write_folder
 from safefilter.learned.model import VerifierConfig, VerifierModel
 
-SCHEMA_VERSION = 1
-FORMAT = "safefilter-verifier"
-WEIGHTS_FILE = "verifier.safetensors"
-CONFIG_FILE = "verifier.json"
-
-
-def atomic_write_bytes(path: Path, payload: bytes) -> None:
-    """Write ``payload`` to ``path`` through a fsynced temporary file in the same folder and ``os.replace``."""
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        with open(temporary, "wb") as stream:
-            stream.write(payload)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
-
-
-def _check_json_finite(value: Any, where: str) -> None:
-    # NaN thresholds must never be saved: a NaN τ_p compares False everywhere and could not fail closed on reload.
-    if isinstance(value, float) and not math.isfinite(value):
-        raise InputError(f"{where}: expected a finite number, got {value}")
-    if isinstance(value, dict):
-        for key, item in value.items():
-            _check_json_finite(item, f"{where}[{key!r}]")
-    elif isinstance(value, (list, tuple)):
-        for index, item in enumerate(value):
-            _check_json_finite(item, f"{where}[{index}]")
+VERIFIER_FORMAT = FolderFormat("safefilter-verifier", 1, "verifier.json", "verifier.safetensors")
 
 
 def save_checkpoint(
@@ -86,54 +54,60 @@ def save_checkpoint(
         The path of the JSON file.
 
     Raises:
-        InputError: when ``meta`` is not JSON-able or holds NaN / inf.
+        InputError: when ``meta`` is not JSON-able or holds NaN / inf (nothing is written then).
     """
     meta = dict(meta or {})
-    _check_json_finite(meta, "meta")
-    directory = Path(directory)
+    check_json_finite(meta, "meta")
     # clone(): safetensors refuses tensors that share storage (tied weights); each name gets its own copy.
     tensors = {name: value.detach().cpu().contiguous().clone() for name, value in model.state_dict().items()}
-    payload = safetensors.torch.save(tensors, metadata={"format": FORMAT, "schema_version": str(SCHEMA_VERSION)})
+    payload = safetensors.torch.save(
+        tensors, metadata={"format": VERIFIER_FORMAT.name, "format_version": str(VERIFIER_FORMAT.version)}
+    )
     document = {
-        "format": FORMAT,
-        "schema_version": SCHEMA_VERSION,
         "backbone": {"kind": config.backbone["kind"], "hidden_dim": model.backbone.hidden_dim},
         "model": config.to_dict(),
-        "weights": {"file": WEIGHTS_FILE, "sha256": hashlib.sha256(payload).hexdigest(), "tensors": len(tensors)},
         "meta": meta,
     }
-    try:
-        text = json.dumps(document, indent=2, allow_nan=False)
-    except (TypeError, ValueError) as error:
-        raise InputError(f"meta: expected JSON-able values: {error}") from None
-    directory.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(directory / WEIGHTS_FILE, payload)
-    atomic_write_bytes(directory / CONFIG_FILE, text.encode("utf-8"))
-    return directory / CONFIG_FILE
+    return write_folder(directory, VERIFIER_FORMAT, document, payload)
 
 
 def read_checkpoint_json(directory: str | Path) -> dict[str, Any]:
-    """The checkpoint's JSON document, after checking its format and schema version.
+    """The checkpoint's JSON document, after checking its format and version (the weights are not read).
 
     Raises:
-        InputError: when the file is missing, not JSON, of another format, or of another schema version.
+        CheckpointError: when the file is missing, not JSON, of another format, or of another format version.
     """
-    path = Path(directory) / CONFIG_FILE
-    if not path.is_file():
-        raise InputError(f"checkpoint: {path} not found")
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise InputError(f"checkpoint: {path} is not valid JSON: {error}") from None
-    if not isinstance(document, dict) or document.get("format") != FORMAT:
-        raise InputError(f"checkpoint: {path} is not a {FORMAT} file")
-    version = document.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise InputError(
-            f"checkpoint: {path} has schema_version {version!r}, this safefilter reads schema_version "
-            f"{SCHEMA_VERSION}; retrain or convert the checkpoint"
+    return read_json_document(Path(directory) / VERIFIER_FORMAT.config_file, VERIFIER_FORMAT)
+
+
+def _check_robot(directory: Path, meta: dict[str, Any], robot_hash: str) -> None:
+    recorded = meta.get("robot_hash")
+    if recorded is None:
+        raise CheckpointError(
+            f"checkpoint: {directory} records no robot hash, so it cannot be confirmed to match robot "
+            f"{robot_hash[:12]}...; refusing to load"
         )
-    return document
+    if recorded != robot_hash:
+        raise CheckpointError(
+            f"checkpoint: {directory} was trained for robot model {str(recorded)[:12]}..., the filter's robot is "
+            f"{robot_hash[:12]}...; refusing to load a verifier trained on another robot"
+        )
+
+
+def _check_tensors(weights_path: Path, tensors: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]) -> None:
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"checkpoint: {weights_path} tensors do not fit the model: "
+            f"missing {missing[:5]}, unexpected {unexpected[:5]}"
+        )
+    for name, value in tensors.items():
+        if tuple(value.shape) != tuple(expected[name].shape):
+            raise CheckpointError(
+                f"checkpoint: tensor {name!r} has shape {tuple(value.shape)}, "
+                f"the model expects {tuple(expected[name].shape)}"
+            )
 
 
 def load_checkpoint(
@@ -150,51 +124,25 @@ def load_checkpoint(
         ``(model, meta)``.
 
     Raises:
-        InputError: on a schema mismatch, a robot mismatch (or no recorded robot when one is required), weights
-            that do not belong to the JSON, or missing / unexpected / mis-shaped tensors.
+        CheckpointError: on a format or version mismatch, a robot mismatch (or no recorded robot when one is
+            required), weights that do not belong to the JSON, or missing / unexpected / mis-shaped tensors.
     """
     directory = Path(directory)
-    document = read_checkpoint_json(directory)
+    document, payload = read_folder(directory, VERIFIER_FORMAT)
+    assert payload is not None  # the format has a weights file
     meta = document.get("meta") or {}
     if robot_hash is not None:
-        recorded = meta.get("robot_hash")
-        if recorded is None:
-            raise InputError(
-                f"checkpoint: {directory} records no robot hash, so it cannot be confirmed to match robot "
-                f"{robot_hash[:12]}...; refusing to load"
-            )
-        if recorded != robot_hash:
-            raise InputError(
-                f"checkpoint: {directory} was trained for robot model {str(recorded)[:12]}..., the filter's robot is "
-                f"{robot_hash[:12]}...; refusing to load a verifier trained on another robot"
-            )
-    weights_path = directory / str(document.get("weights", {}).get("file", WEIGHTS_FILE))
-    if not weights_path.is_file():
-        raise InputError(f"checkpoint: {weights_path} not found")
-    payload = weights_path.read_bytes()
-    expected_hash = document.get("weights", {}).get("sha256")
-    if expected_hash is not None and hashlib.sha256(payload).hexdigest() != expected_hash:
-        raise InputError(f"checkpoint: {weights_path} does not match the SHA-256 recorded in {CONFIG_FILE}")
+        _check_robot(directory, meta, robot_hash)
+    weights_path = directory / str(VERIFIER_FORMAT.weights_file)
     try:
         tensors = safetensors.torch.load(payload)
     except (safetensors.SafetensorError, ValueError) as error:
-        raise InputError(f"checkpoint: {weights_path} is not a valid safetensors file: {error}") from None
-    config = VerifierConfig.from_dict(document["model"])
-    model = VerifierModel(config, **backbone_runtime)
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
-    if missing or unexpected:
-        raise InputError(
-            f"checkpoint: {weights_path} tensors do not fit the model: "
-            f"missing {missing[:5]}, unexpected {unexpected[:5]}"
-        )
-    for name, value in tensors.items():
-        if tuple(value.shape) != tuple(expected[name].shape):
-            raise InputError(
-                f"checkpoint: tensor {name!r} has shape {tuple(value.shape)}, "
-                f"the model expects {tuple(expected[name].shape)}"
-            )
+        raise CheckpointError(f"checkpoint: {weights_path} is not a valid safetensors file: {error}") from None
+    try:
+        model = VerifierModel(VerifierConfig.from_dict(document.get("model")), **backbone_runtime)
+    except InputError as error:  # the JSON's model configuration cannot be built
+        raise CheckpointError(f"checkpoint: {directory / VERIFIER_FORMAT.config_file}: model: {error}") from None
+    _check_tensors(weights_path, tensors, model.state_dict())
     with torch.no_grad():
         model.load_state_dict(tensors, strict=True)
     model.eval()

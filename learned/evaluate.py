@@ -22,11 +22,12 @@ the chunks whose failures kinematics cannot see (wrong direction, early release,
 Also reported: the trajectory pass rates (executed chunks only, per successful / failed test episode), the
 expected calibration error of each row's probabilities, the ROC AUC of the scores, and the within-group ranking
 accuracy (share of same-context candidate pairs with different labels that the score orders correctly).
+
+:func:`deployed_tau_p` re-chooses a trained checkpoint's τ_p on its recorded validation split, for shipping.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Sequence
@@ -39,8 +40,9 @@ import torch
 from tqdm import tqdm
 
 from safefilter.core import InputError
-from safefilter.learned.calibrate import Calibration
-from safefilter.learned.checkpoint import atomic_write_bytes
+from safefilter.io import atomic_path, write_json, write_text
+from safefilter.learned.calibrate import Calibration, calibration_from_dict, choose_tau_p
+from safefilter.learned.checkpoint import load_checkpoint
 from safefilter.learned.metrics import expected_calibration_error, reliability_bins, roc_auc, verification_metrics
 from safefilter.learned.model import VerifierModel
 from safefilter.learned.sampler import ChunkTable
@@ -49,7 +51,7 @@ __all__ = [
     "TABLE_METRICS",
     "AblationEntry",
     "ablation_table",
-    "atomic_write_text",
+    "deployed_tau_p",
     "group_ranking_accuracy",
     "json_safe",
     "markdown_table",
@@ -66,13 +68,6 @@ TABLE_METRICS = (
     ("false_pass_rate", "False Pass Rate ↓"),
     ("false_reject_rate", "False Reject Rate ↓"),
 )
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def predict(
@@ -201,10 +196,9 @@ def _plots(entries: Sequence[AblationEntry], probabilities: list[np.ndarray], va
     import matplotlib.pyplot as plt
 
     def save(figure: Any, name: str) -> None:
-        tmp = out / f".{name}.{os.getpid()}.tmp.png"
-        figure.savefig(tmp, dpi=120, bbox_inches="tight")
+        with atomic_path(out / name) as temporary:
+            figure.savefig(temporary, format="png", dpi=120, bbox_inches="tight")
         plt.close(figure)
-        os.replace(tmp, out / name)
 
     figure, axis = plt.subplots(figsize=(5, 5))
     axis.plot([0, 1], [0, 1], "k--", linewidth=1, label="perfect calibration")
@@ -316,8 +310,35 @@ def ablation_table(
             **(extra or {}),
         }
     )
-    atomic_write_text(out / "ablation.json", json.dumps(document, indent=2, allow_nan=False))
-    atomic_write_text(out / "ablation.md", markdown)
+    write_json(out / "ablation.json", document)
+    write_text(out / "ablation.md", markdown)
     count = len(entries) if plot_entries is None else plot_entries
     _plots(list(entries)[:count], probabilities[:count], valid, out)
     return document
+
+
+def deployed_tau_p(verifier_dir: str | os.PathLike, criterion: str) -> float:
+    """The τ_p to deploy: ``criterion`` applied on the validation split a pipeline checkpoint records.
+
+    Args:
+        verifier_dir: A ``safefilter train`` run's ``verifier/`` folder; its meta records the rollout files, the
+            split and the calibration.
+        criterion: A :data:`~safefilter.learned.calibrate.TAU_CRITERIA` name, or ``"checkpoint"`` for the
+            checkpoint's own τ_p (the offline table's).
+
+    Returns:
+        The threshold on the calibrated p.
+
+    Raises:
+        CheckpointError: for a checkpoint :func:`load_checkpoint` refuses.
+        InputError: for an unknown criterion.
+    """
+    model, meta = load_checkpoint(verifier_dir)
+    if criterion == "checkpoint":
+        return float(meta["thresholds"]["tau_p"])
+    with_images = bool(model.config.backbone.get("use_image", False))
+    table = ChunkTable.from_files(meta["data"]["paths"], state_spec=model.config.state_spec, with_images=with_images)
+    rows = np.flatnonzero(np.isin(table.context_episode[table.context], meta["split"]["val_episodes"]))
+    logits, _ = predict(model, table, rows, with_images=with_images)
+    p = calibration_from_dict(meta["calibration"]).apply(logits)
+    return float(choose_tau_p(p, table.binary[rows], criterion=criterion).tau_p)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import pickle
 from pathlib import Path
@@ -11,9 +12,8 @@ import pytest
 import torch
 import transformers
 
-from safefilter.core import InputError
+from safefilter.core import CheckpointError, InputError
 from safefilter.learned import (
-    SCHEMA_VERSION,
     ContextBatch,
     VerifierConfig,
     VerifierModel,
@@ -23,6 +23,8 @@ from safefilter.learned import (
     save_checkpoint,
 )
 from safefilter.learned.backbones.hf import HFBackbone
+from safefilter.learned.checkpoint import VERIFIER_FORMAT
+from safefilter.paths import DEFAULT_FILTER
 
 torch.set_num_threads(1)
 
@@ -70,7 +72,9 @@ def test_roundtrip_gives_identical_outputs_and_meta(saved: tuple[Path, VerifierM
             assert torch.equal(mine, theirs)
     assert torch.equal(loaded.state_mean, model.state_mean)
     document = read_checkpoint_json(directory)
-    assert document["schema_version"] == SCHEMA_VERSION == 1
+    assert document["format"] == "safefilter-verifier" and document["format_version"] == VERIFIER_FORMAT.version == 1
+    weights = (directory / "verifier.safetensors").read_bytes()
+    assert document["weights"] == {"file": "verifier.safetensors", "sha256": hashlib.sha256(weights).hexdigest()}
     assert document["backbone"] == {"kind": "embedded", "hidden_dim": 32}
     assert document["model"]["backbone"]["d_model"] == 32 and document["model"]["state_dim"] == STATE_DIM
 
@@ -90,27 +94,27 @@ def test_nothing_is_unpickled(saved: tuple[Path, VerifierModel], monkeypatch: py
     load_checkpoint(directory)
 
 
-def test_schema_mismatch_raises(saved: tuple[Path, VerifierModel]) -> None:
+def test_format_mismatch_raises(saved: tuple[Path, VerifierModel]) -> None:
     directory, _ = saved
     path = directory / "verifier.json"
     document = json.loads(path.read_text())
-    document["schema_version"] = 2
+    document["format_version"] = 2
     path.write_text(json.dumps(document))
-    with pytest.raises(InputError, match="schema_version 2, this safefilter reads schema_version 1"):
+    with pytest.raises(CheckpointError, match="format_version: this safefilter reads 1, got 2"):
         load_checkpoint(directory)
     document["format"] = "something-else"
     path.write_text(json.dumps(document))
-    with pytest.raises(InputError, match="not a safefilter-verifier file"):
+    with pytest.raises(CheckpointError, match="format: expected 'safefilter-verifier', got 'something-else'"):
         load_checkpoint(directory)
 
 
 def test_robot_mismatch_raises(saved: tuple[Path, VerifierModel], tmp_path: Path) -> None:
     directory, _ = saved
-    with pytest.raises(InputError, match="trained for robot model aaaaaaaaaaaa.*another robot"):
+    with pytest.raises(CheckpointError, match="trained for robot model aaaaaaaaaaaa.*another robot"):
         load_checkpoint(directory, robot_hash="b" * 64)
     model, config = small_model()
     save_checkpoint(tmp_path / "no_robot", model, config, {"thresholds": {"tau_p": 0.5}})
-    with pytest.raises(InputError, match="records no robot hash"):
+    with pytest.raises(CheckpointError, match="records no robot hash"):
         load_checkpoint(tmp_path / "no_robot", robot_hash="b" * 64)
     load_checkpoint(tmp_path / "no_robot")  # no hash asked: loads
 
@@ -120,13 +124,23 @@ def test_weights_that_do_not_match_are_refused(saved: tuple[Path, VerifierModel]
     other, config = small_model(seed=1)
     save_checkpoint(tmp_path / "other", other, config, META)
     (directory / "verifier.safetensors").write_bytes((tmp_path / "other" / "verifier.safetensors").read_bytes())
-    with pytest.raises(InputError, match="does not match the SHA-256"):
+    with pytest.raises(CheckpointError, match="does not match the SHA-256"):
         load_checkpoint(directory)
     (directory / "verifier.safetensors").unlink()
-    with pytest.raises(InputError, match="not found"):
+    with pytest.raises(CheckpointError, match="not found"):
         load_checkpoint(directory)
-    with pytest.raises(InputError, match="not found"):
+    with pytest.raises(CheckpointError, match="not found"):
         load_checkpoint(tmp_path / "nowhere")
+
+
+def test_weights_without_a_recorded_hash_are_refused(saved: tuple[Path, VerifierModel]) -> None:
+    directory, _ = saved
+    path = directory / "verifier.json"
+    document = json.loads(path.read_text())
+    del document["weights"]["sha256"]
+    path.write_text(json.dumps(document))
+    with pytest.raises(CheckpointError, match="weights.sha256: missing"):
+        load_checkpoint(directory)
 
 
 def test_tensor_set_mismatch_is_refused(saved: tuple[Path, VerifierModel]) -> None:
@@ -134,9 +148,8 @@ def test_tensor_set_mismatch_is_refused(saved: tuple[Path, VerifierModel]) -> No
     path = directory / "verifier.json"
     document = json.loads(path.read_text())
     document["model"]["backbone"]["n_layers"] = 2  # the config now wants tensors the file lacks
-    document["weights"]["sha256"] = None
     path.write_text(json.dumps(document))
-    with pytest.raises(InputError, match="missing"):
+    with pytest.raises(CheckpointError, match="missing"):
         load_checkpoint(directory)
 
 
@@ -169,20 +182,27 @@ def test_interrupted_save_never_leaves_a_loadable_mismatched_pair(
 ) -> None:
     directory, _ = saved
     other, config = small_model(seed=1)
-    import safefilter.learned.checkpoint as checkpoint
+    import safefilter.io as io_module
 
-    real_replace = checkpoint.os.replace
+    real_replace = io_module.os.replace
 
     def replace_weights_only(source: str, target: str) -> None:
         if str(target).endswith(".json"):
             raise OSError("disk full")
         real_replace(source, target)
 
-    monkeypatch.setattr(checkpoint.os, "replace", replace_weights_only)
+    monkeypatch.setattr(io_module.os, "replace", replace_weights_only)
     with pytest.raises(OSError, match="disk full"):
         save_checkpoint(directory, other, config, META)
     monkeypatch.undo()
     # New weights, old JSON: the recorded SHA-256 catches it, and no temporary file is left behind.
     assert sorted(p.name for p in directory.iterdir()) == ["verifier.json", "verifier.safetensors"]
-    with pytest.raises(InputError, match="SHA-256"):
+    with pytest.raises(CheckpointError, match="SHA-256"):
         load_checkpoint(directory)
+
+
+def test_the_shipped_verifier_loads() -> None:
+    document = read_checkpoint_json(DEFAULT_FILTER)
+    assert document["format_version"] == 1 and set(document["weights"]) == {"file", "sha256"}
+    model, meta = load_checkpoint(DEFAULT_FILTER, robot_hash=document["meta"]["robot_hash"])
+    assert not model.training and meta == document["meta"]
