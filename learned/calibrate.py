@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize, minimize_scalar
 
-from safefilter.core import InputError
+from safefilter.core import InputError, check_probability, check_real
 from safefilter.learned.metrics import verification_metrics
 
 __all__ = [
@@ -147,10 +147,10 @@ class Calibration:
     def __post_init__(self) -> None:
         if self.method not in CALIBRATION_METHODS:
             raise InputError(f"method: expected one of {list(CALIBRATION_METHODS)}, got {self.method!r}")
-        if not (math.isfinite(self.temperature) and self.temperature > 0):
-            raise InputError(f"temperature: expected a finite value > 0, got {self.temperature!r}")
-        if not math.isfinite(self.bias) or (self.bias != 0.0 and self.method != "platt"):
-            raise InputError(f"bias: expected a finite value, non-zero only for method 'platt', got {self.bias!r}")
+        self.temperature = check_real(self.temperature, "temperature", 0.0, open_minimum=True)
+        self.bias = check_real(self.bias, "bias")
+        if self.bias != 0.0 and self.method != "platt":
+            raise InputError(f"bias: non-zero only for method 'platt', got {self.bias!r} for {self.method!r}")
         self.knots_x = np.asarray(self.knots_x, dtype=np.float64).reshape(-1)
         self.knots_y = np.asarray(self.knots_y, dtype=np.float64).reshape(-1)
         if self.method == "isotonic":
@@ -359,8 +359,7 @@ def choose_tau_p(
     y = _labels(valid_val, "valid_val", p.size)
     if criterion not in TAU_CRITERIA:
         raise InputError(f"criterion: expected one of {list(TAU_CRITERIA)}, got {criterion!r}")
-    if not (0.0 <= max_false_pass <= 1.0):
-        raise InputError(f"max_false_pass: expected a value in [0, 1], got {max_false_pass!r}")
+    max_false_pass = check_probability(max_false_pass, "max_false_pass")
     taus = _candidate_thresholds(p)
     # Passed counts per threshold from the sorted scores: pass set {p >= tau}.
     p_valid, p_invalid = np.sort(p[y]), np.sort(p[~y])
@@ -436,10 +435,9 @@ def conformal_tau_p(p_val_invalid: Any, alpha: float) -> ThresholdChoice:
     s = _finite_vector(p_val_invalid, "p_val_invalid")
     if np.any((s < 0) | (s > 1)):
         raise InputError("p_val_invalid: expected probabilities in [0, 1]")
-    if not (isinstance(alpha, (int, float)) and 0.0 < float(alpha) < 1.0):
-        raise InputError(f"alpha: expected a value in (0, 1), got {alpha!r}")
+    alpha = check_real(alpha, "alpha", 0.0, 1.0, open_minimum=True, open_maximum=True)
     n = s.size
-    k = math.ceil((n + 1) * (1.0 - float(alpha)) - 1e-12)  # the tolerance keeps exact products like 0.9*10 at 9
+    k = math.ceil((n + 1) * (1.0 - alpha) - 1e-12)  # the tolerance keeps exact products like 0.9*10 at 9
     if k > n:
         tau = float(np.nextafter(1.0, 2.0))
     else:
@@ -449,7 +447,7 @@ def conformal_tau_p(p_val_invalid: Any, alpha: float) -> ThresholdChoice:
         criterion="conformal",
         description=(
             f"split-conformal: pass iff p > the k-th smallest of the n = {n} invalid validation scores, "
-            f"k = ceil((n+1)(1-alpha)) = {k}, alpha = {float(alpha):g}; P(pass | invalid) <= alpha marginally"
+            f"k = ceil((n+1)(1-alpha)) = {k}, alpha = {alpha:g}; P(pass | invalid) <= alpha marginally"
         ),
         validation=verification_metrics(np.zeros(n, dtype=bool), s >= tau),
     )

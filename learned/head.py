@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from safefilter.core import InputError
+from safefilter.core import InputError, check_int, check_real
 
 
 class DualBranchHead(nn.Module):
@@ -38,14 +38,11 @@ class DualBranchHead(nn.Module):
 
     def __init__(self, in_dim: int, hidden_dim: int = 256, dropout: float = 0.1, input_norm: bool = True) -> None:
         super().__init__()
-        for name, value in (("in_dim", in_dim), ("hidden_dim", hidden_dim)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InputError(f"DualBranchHead.{name}: expected an int >= 1, got {value!r}")
-        if not 0.0 <= dropout < 1.0:
-            raise InputError(f"DualBranchHead.dropout: expected a value in [0, 1), got {dropout}")
+        in_dim = check_int(in_dim, "DualBranchHead.in_dim", minimum=1)
+        hidden_dim = check_int(hidden_dim, "DualBranchHead.hidden_dim", minimum=1)
         self.in_dim = in_dim
         self.hidden_dim = hidden_dim
-        self.dropout = float(dropout)
+        self.dropout = check_real(dropout, "DualBranchHead.dropout", 0.0, 1.0, open_maximum=True)
         self.norm = nn.LayerNorm(in_dim) if input_norm else None
         self.hidden = nn.Linear(in_dim, 2 * hidden_dim)
         self.output_weight = nn.Parameter(torch.empty(2, hidden_dim))

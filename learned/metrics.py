@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from safefilter.core import InputError
+from safefilter.core import InputError, check_int
 
 __all__ = [
     "expected_calibration_error",
@@ -176,8 +176,7 @@ def reliability_bins(p: Any, valid_true: Any, bins: int = 10) -> dict[str, np.nd
     if probs.ndim != 1 or not np.all(np.isfinite(probs)) or np.any((probs < 0) | (probs > 1)):
         raise InputError("p: expected a 1-D array of finite probabilities in [0, 1]")
     valid = _binary_vector(valid_true, "valid_true", probs.shape[0])
-    if isinstance(bins, bool) or not isinstance(bins, int) or bins < 1:
-        raise InputError(f"bins: expected an int >= 1, got {bins!r}")
+    bins = check_int(bins, "bins", minimum=1)
     edges = np.linspace(0.0, 1.0, bins + 1)
     which = np.clip(np.searchsorted(edges, probs, side="right") - 1, 0, bins - 1)
     count = np.bincount(which, minlength=bins)

@@ -8,7 +8,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from safefilter.core import InputError, State
+from safefilter.core import CheckpointError, InputError, State, check_probability
 from safefilter.learned.batch import ContextBatch, StateSpec, batch_from_state
 from safefilter.learned.checkpoint import load_checkpoint
 from safefilter.learned.model import VerifierModel
@@ -52,13 +52,12 @@ class LearnedVerifier:
             raise InputError(
                 f"calibration: expected an object with .apply(logits) -> p, got {type(calibration).__name__}"
             )
-        if not (isinstance(tau_p, (int, float)) and 0.0 <= float(tau_p) <= 1.0):
-            raise InputError(f"tau_p: expected a probability in [0, 1], got {tau_p!r}")
+        tau_p = check_probability(tau_p, "tau_p")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.state_spec = state_spec
         self.calibration = calibration
-        self.tau_p = float(tau_p)
+        self.tau_p = tau_p
         self.meta: dict[str, Any] = {}
 
     @classmethod
@@ -75,14 +74,17 @@ class LearnedVerifier:
         rebuilt by ``safefilter.learned.calibrate.calibration_from_dict``; without one, p = σ(logit).
 
         Raises:
-            InputError: on every refusal of :func:`load_checkpoint`, or an unreadable calibration / threshold.
+            CheckpointError: on every refusal of :func:`load_checkpoint`, or a calibration without a ``kind``.
+            InputError: on an unreadable calibration or threshold.
         """
         model, meta = load_checkpoint(directory, robot_hash=robot_hash, **backbone_runtime)
         calibration = None
         if meta.get("calibration") is not None:
             calibration_dict = meta["calibration"]
             if not isinstance(calibration_dict, dict) or "kind" not in calibration_dict:
-                raise InputError(f"checkpoint meta.calibration: expected a dict with 'kind', got {calibration_dict!r}")
+                raise CheckpointError(
+                    f"checkpoint meta.calibration: expected a dict with 'kind', got {calibration_dict!r}"
+                )
             from safefilter.learned.calibrate import calibration_from_dict
 
             calibration = calibration_from_dict(calibration_dict)

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from safefilter.core import InputError
+from safefilter.core import InputError, check_int
 from safefilter.learned.backbones.base import Backbone
 from safefilter.learned.backbones.text import hashed_token_batch
 from safefilter.learned.batch import MODALITIES, ContextBatch
@@ -196,23 +196,22 @@ class EmbeddedBackbone(Backbone):
         ffn_mult: int = 2,
     ) -> None:
         super().__init__()
-        for name, value in (
-            ("state_dim", state_dim),
-            ("action_dim", action_dim),
-            ("chunk_len", chunk_len),
-            ("d_model", d_model),
-            ("n_layers", n_layers),
-            ("n_heads", n_heads),
-            ("text_vocab", text_vocab),
-            ("max_text_tokens", max_text_tokens),
-            ("ffn_mult", ffn_mult),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InputError(f"EmbeddedBackbone.{name}: expected an int >= 1, got {value!r}")
+        state_dim, action_dim, chunk_len, d_model, n_layers, n_heads, max_text_tokens, ffn_mult = (
+            check_int(value, f"EmbeddedBackbone.{name}", minimum=1)
+            for name, value in (
+                ("state_dim", state_dim),
+                ("action_dim", action_dim),
+                ("chunk_len", chunk_len),
+                ("d_model", d_model),
+                ("n_layers", n_layers),
+                ("n_heads", n_heads),
+                ("max_text_tokens", max_text_tokens),
+                ("ffn_mult", ffn_mult),
+            )
+        )
+        text_vocab = check_int(text_vocab, "EmbeddedBackbone.text_vocab", minimum=2)  # id 0 is padding
         if d_model % n_heads:
             raise InputError(f"EmbeddedBackbone.n_heads: {n_heads} does not divide d_model = {d_model}")
-        if text_vocab < 2:
-            raise InputError(f"EmbeddedBackbone.text_vocab: expected >= 2 (id 0 is padding), got {text_vocab}")
         if use_image and (patch < 8 or patch % 8 or image_size % patch):
             raise InputError(
                 f"EmbeddedBackbone.patch: expected a multiple of 8 that divides image_size = {image_size}, got {patch}"

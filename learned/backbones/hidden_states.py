@@ -6,7 +6,7 @@ from typing import Any
 
 import torch
 
-from safefilter.core import InputError
+from safefilter.core import InputError, check_int
 from safefilter.learned.backbones.base import Backbone
 from safefilter.learned.batch import MODALITIES, ContextBatch
 
@@ -25,9 +25,7 @@ class HiddenStatesBackbone(Backbone):
 
     def __init__(self, hidden_dim: int) -> None:
         super().__init__()
-        if isinstance(hidden_dim, bool) or not isinstance(hidden_dim, int) or hidden_dim < 1:
-            raise InputError(f"HiddenStatesBackbone.hidden_dim: expected an int >= 1, got {hidden_dim!r}")
-        self.hidden_dim = hidden_dim
+        self.hidden_dim = check_int(hidden_dim, "HiddenStatesBackbone.hidden_dim", minimum=1)
 
     def config(self) -> dict[str, Any]:
         return {"kind": self.kind, "hidden_dim": self.hidden_dim}
