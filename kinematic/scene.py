@@ -8,8 +8,6 @@ detached (``Scene.structure_version`` changes).
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +20,7 @@ import tomllib
 import yaml
 
 from safefilter.core import InputError, as_float_array
+from safefilter.io import write_text
 
 Pose = np.ndarray | tuple[Sequence[float], Sequence[float]]
 
@@ -281,10 +280,7 @@ class Scene:
             text = yaml.safe_dump(content, sort_keys=False)
         else:
             raise InputError(f"scene path: expected a .toml, .yaml or .yml file, got {path}")
-        handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        with os.fdopen(handle, "w") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
+        write_text(path, text)
 
     @classmethod
     def load(cls, path: str | Path) -> Scene:

@@ -20,14 +20,16 @@ raises rejects the chunk as unrepaired.
 Every verdict's ``info`` says what each layer did (``info["kinematic_passed"]`` is True only when ``Verdict.chunk`` is
 a chunk that the full kinematic check passed, original or repaired); its ``timings`` hold seconds per layer under
 ``kinematic``, ``verifier``, ``repair`` and their ``total``.
+
+A pretrained filter is a folder: ``filter.json`` (the :data:`FILTER_FORMAT` checkpoint document: robot, action
+space, scene, margins, thresholds, repair), an optional ``scene.toml`` and the verifier checkpoint.
+:func:`write_filter_config` writes ``filter.json``, :func:`ship_filter` a whole folder from a training run, and
+:meth:`SafetyFilter.from_pretrained` loads one.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,16 +37,28 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind
-from safefilter.kinematic.action_space import ActionSpace, action_space_from_config, hold_chunk
+from safefilter.core import (
+    CheckpointError,
+    InputError,
+    State,
+    Status,
+    Verdict,
+    Violation,
+    ViolationKind,
+    check_probability,
+    check_real,
+)
+from safefilter.io import FolderFormat, read_folder, write_bytes, write_folder
+from safefilter.kinematic.action_space import ActionSpace, EEDelta, action_space_from_config, hold_chunk
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 
-CONFIG_NAME = "filter.json"
-CONFIG_FORMAT = "safefilter.filter/1"
+FILTER_FORMAT = FolderFormat("safefilter-filter", 1, "filter.json")
 SCENE_NAME = "scene.toml"
+#: The fields every ``filter.json`` holds besides its format.
+_REQUIRED_FIELDS = ("robot", "action_space", "margin", "self_margin", "repair", "verifier")
 
 
 class Verifier(Protocol):
@@ -59,14 +73,6 @@ class Verifier(Protocol):
     def score(self, chunks: np.ndarray, state: State) -> tuple[np.ndarray, np.ndarray]:
         """Safety confidence p (N,) in [0, 1] and predicted advantage Â (N,) for chunks (N, K, action_dim)."""
         ...
-
-
-def _check_probability(value: object, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise InputError(f"{name}: expected a number in [0, 1], got {value!r}")
-    if not math.isfinite(float(value)) or not 0.0 <= float(value) <= 1.0:
-        raise InputError(f"{name}: expected a finite value in [0, 1], got {value!r}")
-    return float(value)
 
 
 class SafetyFilter:
@@ -99,18 +105,13 @@ class SafetyFilter:
             if not hasattr(verifier, "tau_p"):
                 raise InputError("tau_p: not given, and the verifier has no tau_p attribute")
             tau_p = verifier.tau_p
-        self.tau_p = None if tau_p is None else _check_probability(tau_p, "tau_p")
-        if verifier_budget_s is not None and (
-            isinstance(verifier_budget_s, bool)
-            or not isinstance(verifier_budget_s, (int, float))
-            or not math.isfinite(verifier_budget_s)
-            or verifier_budget_s <= 0
-        ):
-            raise InputError(f"verifier_budget_s: expected a finite value > 0 [s] or None, got {verifier_budget_s!r}")
+        self.tau_p = None if tau_p is None else check_probability(tau_p, "tau_p")
+        if verifier_budget_s is not None:
+            verifier_budget_s = check_real(verifier_budget_s, "verifier_budget_s", 0.0, open_minimum=True)
         self.checker = checker
         self.verifier = verifier
         self.repair = repair
-        self.verifier_budget_s = None if verifier_budget_s is None else float(verifier_budget_s)
+        self.verifier_budget_s = verifier_budget_s
         self.verifier_calls = 0
 
     @property
@@ -357,26 +358,22 @@ class SafetyFilter:
         ``LearnedVerifier.from_checkpoint(path, robot_hash=...)``.
 
         Raises:
-            InputError: for a missing or malformed configuration, or a robot model that differs from the one the
-                checkpoint was written for.
+            CheckpointError: for a missing or malformed ``filter.json`` (or one of another format or version), or a
+                robot model that differs from the one the checkpoint was written for.
+            InputError: for field values the filter's parts refuse.
         """
         folder = Path(path)
-        config_path = folder / CONFIG_NAME
-        if not config_path.is_file():
-            raise InputError(f"path: {folder} holds no {CONFIG_NAME}")
-        try:
-            config = json.loads(config_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise InputError(f"{config_path}: malformed JSON: {error}") from None
-        if not isinstance(config, dict) or config.get("format") != CONFIG_FORMAT:
-            raise InputError(f"{config_path}: expected format {CONFIG_FORMAT!r}")
-        for key in ("robot", "action_space", "margin", "self_margin", "repair", "verifier"):
+        config_path = folder / FILTER_FORMAT.config_file
+        config, _ = read_folder(folder, FILTER_FORMAT)
+        for key in _REQUIRED_FIELDS:
             if key not in config:
-                raise InputError(f"{config_path}: missing field {key!r}")
+                raise CheckpointError(f"checkpoint: {config_path}: missing field {key!r}")
         robot = Robot.from_preset(str(config["robot"]))
         expected_hash = config.get("robot_hash")
         if expected_hash is not None and expected_hash != robot.model_hash():
-            raise InputError(f"{config_path}: robot_hash does not match the installed {robot.name} model")
+            raise CheckpointError(
+                f"checkpoint: {config_path}: robot_hash does not match the installed {robot.name} model"
+            )
         checker = KinematicChecker(
             robot,
             _scene_from_config(config.get("scene"), folder),
@@ -413,7 +410,7 @@ def _scene_from_config(value: object, folder: Path) -> Scene:
         return Scene.load(folder / value)
     if isinstance(value, dict):
         return Scene.from_dict(value, source="filter.json scene")
-    raise InputError(f"scene: expected null, a file name or a mapping, got {type(value).__name__}")
+    raise CheckpointError(f"scene: expected null, a file name or a mapping, got {type(value).__name__}")
 
 
 def _jsonable(value: object) -> object:
@@ -439,7 +436,8 @@ def write_filter_config(
 ) -> Path:
     """Write ``filter.json`` (and ``scene.toml`` for a :class:`~safefilter.Scene`) into a checkpoint directory.
 
-    The verifier's own files are written by the learned layer into the same directory.
+    The verifier's own files are written by the learned layer into the same directory. Every file is written
+    atomically.
 
     Args:
         path: The checkpoint directory (created when missing).
@@ -458,21 +456,23 @@ def write_filter_config(
 
     Returns:
         The path of ``filter.json``.
+
+    Raises:
+        InputError: for a ``tau_p`` outside [0, 1] or values JSON cannot hold (nothing is written then).
     """
     folder = Path(path)
-    folder.mkdir(parents=True, exist_ok=True)
     robot = Robot.from_preset(robot_preset)
+    if tau_p is not None:
+        tau_p = check_probability(tau_p, "tau_p")
+    action_config = {k: _jsonable(v) for k, v in action_space.to_config().items()}
+    action_space_from_config(action_config)  # what is written must load back
     scene_entry: str | None
     if isinstance(scene, Scene):
         scene.save(folder / SCENE_NAME)
         scene_entry = SCENE_NAME
     else:
         scene_entry = scene
-    if tau_p is not None:
-        tau_p = _check_probability(tau_p, "tau_p")
-    action_config = {k: _jsonable(v) for k, v in action_space.to_config().items()}
     config = {
-        "format": CONFIG_FORMAT,
         "robot": robot_preset,
         "robot_hash": robot.model_hash(),
         "action_space": action_config,
@@ -485,11 +485,36 @@ def write_filter_config(
         "verifier": bool(verifier),
         "verifier_budget_s": verifier_budget_s,
     }
-    action_space_from_config(action_config)  # what is written must load back
-    target = folder / CONFIG_NAME
-    handle, temporary = tempfile.mkstemp(dir=folder, prefix=CONFIG_NAME, suffix=".tmp")
-    with os.fdopen(handle, "w") as stream:
-        json.dump(config, stream, indent=2)
-        stream.write("\n")
-    os.replace(temporary, target)
-    return target
+    return write_folder(folder, FILTER_FORMAT, config)
+
+
+def ship_filter(verifier_dir: str | Path, out: str | Path, criterion: str = "youden") -> float:
+    """Write a pretrained filter folder from a training run: its verifier checkpoint and ``filter.json``.
+
+    ``filter.json`` is for the simulator's Panda: EEDelta at the control rate, a 10 mm margin, the default repair.
+    The deployed τ_p (in ``filter.json``) follows ``criterion`` on the run's validation split
+    (:func:`~safefilter.learned.evaluate.deployed_tau_p`); the copied checkpoint keeps the offline table's own τ_p.
+
+    Args:
+        verifier_dir: A ``safefilter train`` run's ``verifier/`` folder.
+        out: The filter folder (created when missing).
+        criterion: A τ_p criterion of :func:`~safefilter.learned.calibrate.choose_tau_p`, or ``"checkpoint"``.
+
+    Returns:
+        The deployed τ_p.
+
+    Raises:
+        CheckpointError: for a verifier checkpoint that does not load.
+    """
+    # Lazy: torch and PyBullet load only when a filter is shipped.
+    from safefilter.data.sim.world import CONTROL_HZ
+    from safefilter.learned.checkpoint import VERIFIER_FORMAT
+    from safefilter.learned.evaluate import deployed_tau_p
+
+    verifier_dir, out = Path(verifier_dir), Path(out)
+    tau_p = deployed_tau_p(verifier_dir, criterion)
+    # The weights first: a verifier.json is never beside weights it does not record.
+    for name in (VERIFIER_FORMAT.weights_file, VERIFIER_FORMAT.config_file):
+        write_bytes(out / str(name), (verifier_dir / str(name)).read_bytes())
+    write_filter_config(out, "panda", EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2), margin=0.01, tau_p=tau_p)
+    return tau_p

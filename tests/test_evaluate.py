@@ -10,8 +10,15 @@ import pytest
 import torch
 from _learned_data import synthetic_table, tiny_config, tiny_rollouts
 
+from safefilter.core import InputError
 from safefilter.learned.calibrate import Calibration
-from safefilter.learned.evaluate import AblationEntry, ablation_table, group_ranking_accuracy, precheck_mask
+from safefilter.learned.evaluate import (
+    AblationEntry,
+    ablation_table,
+    deployed_tau_p,
+    group_ranking_accuracy,
+    precheck_mask,
+)
 from safefilter.learned.pipeline import ROW_NAMES, evaluate_run, run_training_pipeline
 from safefilter.learned.train import TrainConfig
 from safefilter.learned.verifier import LearnedVerifier
@@ -89,3 +96,9 @@ def test_pipeline_end_to_end(tmp_path: Path) -> None:
     assert verifier.meta["data"]["profile"] is None  # tiny_rollouts are not `safefilter rollout` files
     again = evaluate_run(run, out_dir=tmp_path / "eval2", progress=False, log=lambda _: None)
     assert [row["all"] for row in again["rows"][:3]] == [row["all"] for row in summary["rows"][:3]]
+    # Shipping re-chooses tau_p on the recorded validation split: the pipeline's own criterion gives its own tau_p.
+    assert deployed_tau_p(run / "verifier", "f1_at_false_pass") == verifier.tau_p
+    assert deployed_tau_p(run / "verifier", "checkpoint") == verifier.tau_p
+    assert 0.0 <= deployed_tau_p(run / "verifier", "youden") <= 1.0
+    with pytest.raises(InputError, match="criterion"):
+        deployed_tau_p(run / "verifier", "accuracy")
