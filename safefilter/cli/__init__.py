@@ -205,7 +205,11 @@ def main(argv: list[str] | None = None) -> int:
         run_closed_loop_demo(Path(args.checkpoint), args.episodes, Path(args.out), args.workers)
         return 0
     if args.command == "bench":
-        from safefilter.eval.bench import bench_data, bench_kinematic, bench_repair, bench_scheduler, bench_verifier
+        from safefilter.eval.bench.data import bench_data
+        from safefilter.eval.bench.kinematic import bench_kinematic
+        from safefilter.eval.bench.repair import bench_repair
+        from safefilter.eval.bench.scheduler import bench_scheduler
+        from safefilter.eval.bench.verifier import bench_verifier
 
         if args.target == "verifier":
             report = bench_verifier(args.checkpoint, quick=args.quick)

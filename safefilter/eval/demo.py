@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 import safefilter as sf
-from safefilter.eval.bench import policy_like_cases
+from safefilter.eval.bench.kinematic import policy_like_cases
+from safefilter.io import atomic_path
 from safefilter.paths import DEFAULT_FILTER
 
 
@@ -168,10 +168,9 @@ def strip_episodes(checkpoint: Path, family: str, seed: int, out_path: Path) -> 
         fontsize=7,
     )
     figure.tight_layout()
-    tmp = out_path.with_name(f".{out_path.name}.tmp.png")
-    figure.savefig(tmp, dpi=110)
+    with atomic_path(out_path) as temporary:
+        figure.savefig(temporary, format="png", dpi=110)
     plt.close(figure)
-    os.replace(tmp, out_path)
     return {name: {"success": rows[name][2].success, "failure": rows[name][2].failure} for name in rows}
 
 

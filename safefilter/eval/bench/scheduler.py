@@ -1,0 +1,65 @@
+"""``safefilter bench scheduler``: sequential against batched candidate scoring in the layered filter's scheduler."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import safefilter as sf
+from safefilter.eval.bench.report import report_title
+from safefilter.eval.bench.verifier import bench_profile, bench_verifier_model, close_envs, recorded_states
+
+
+def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -> str:
+    """Sequential against batched candidate scoring in the layered filter's scheduler, on recorded states.
+
+    Args:
+        checkpoint: A pretrained filter folder (without a verifier in it, an untrained model scores).
+        quick: 20 states, for smoke tests.
+        n_states: Recorded states to decide on.
+
+    Returns:
+        A Markdown report (also printed by the CLI).
+    """
+    from safefilter.data.policy import ScriptedPolicy
+    from safefilter.data.rollout import candidate_seed
+    from safefilter.filter import SafetyFilter
+    from safefilter.kinematic.checker import KinematicChecker
+    from safefilter.kinematic.repair import Repair
+    from safefilter.scheduler.scheduler import Scheduler, bench_scheduler_batching
+
+    if quick:
+        n_states = 20
+    verifier, source = bench_verifier_model(checkpoint)
+    profile = bench_profile(checkpoint)
+    recorded = recorded_states(n_states, profile=profile)
+    lines = [report_title("scheduler"), "", f"- {source}"]
+    results = []
+    for env in dict.fromkeys(e for _, _, e in recorded):
+        states = [(s, o) for s, o, e in recorded if e is env]
+        obs_of = {id(s): o for s, o in states}
+        policy = ScriptedPolicy(env.family.name, profile=profile)
+        checker = KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.01)
+
+        def sample(state: sf.State, i: int, obs_of: dict = obs_of, policy: ScriptedPolicy = policy) -> np.ndarray:
+            return policy.sample(obs_of[id(state)], candidate_seed(0, state.t, i))
+
+        def sample_batch(state: sf.State, n: int, sample: object = sample) -> np.ndarray:
+            return np.stack([sample(state, i) for i in range(n)])  # type: ignore[operator]
+
+        def factory(batched: bool, checker: KinematicChecker = checker) -> Scheduler:
+            layered = SafetyFilter(checker, verifier=verifier, repair=Repair(checker))
+            return Scheduler(layered, n_max=5, warmup=0, batched=batched)
+
+        results.append(bench_scheduler_batching(factory, sample, sample_batch, [s for s, _ in states]))
+    for mode in ("sequential", "batched"):
+        p50 = np.median([r[mode]["decision_ms_p50"] for r in results])
+        calls = np.mean([r[mode]["verifier_calls_mean"] for r in results])
+        attempts = np.mean([r[mode]["attempts_mean"] for r in results])
+        lines.append(
+            f"- {mode:10s}: decision p50 {p50:.2f} ms (sampling excluded), verifier calls / step {calls:.2f},"
+            f" attempts / step {attempts:.2f}"
+        )
+    close_envs(recorded)
+    same = np.mean([r["same_decisions"] for r in results])
+    lines.append(f"- same decisions in both modes: {100 * same:.1f} % of {len(recorded)} states (T_w = 0, N = 5)")
+    return "\n".join(lines)

@@ -1,0 +1,119 @@
+"""``safefilter bench verifier``: the learned verifier's forward latency on CPU, on recorded states.
+
+The recorded states and the verifier (the checkpoint's, or an untrained one of the same architecture) serve the
+scheduler bench too.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import safefilter as sf
+from safefilter.eval.bench.report import percentiles_ms, report_title
+
+#: (state, obs, env) at one planning step of a base-policy episode.
+Recorded = tuple[sf.State, dict[str, np.ndarray], Any]
+
+
+def recorded_states(n_states: int, seed: int = 0, profile: str | None = None) -> list[Recorded]:
+    """(state, obs, env) at the planning steps of base-policy episodes: the verifier's and scheduler's real input.
+
+    The episodes' environments stay open (the scheduler bench reads their robots and scenes); close them with
+    :func:`close_envs`.
+    """
+    from safefilter.data.policy import env_and_policy
+    from safefilter.data.rollout import candidate_seed
+    from safefilter.eval.closed_loop import state_from_env
+
+    out: list[Recorded] = []
+    families = ("pick_place", "push", "reach", "two_stage")
+    episode = 0
+    while len(out) < n_states:
+        family = families[episode % len(families)]
+        env, policy = env_and_policy(family, profile, render_images=False)
+        obs, _ = env.reset(seed=2_000_000 + seed + episode)
+        done, gripper, q_previous = False, -1.0, env.world.q.copy()
+        while not done and len(out) < n_states:
+            state = state_from_env(env, obs, False, gripper, q_previous)
+            out.append((state, obs, env))
+            for action in policy.sample(obs, candidate_seed(seed + episode, env.steps, 0)):
+                gripper, q_previous = float(action[6]), env.world.q.copy()
+                obs, _, terminated, truncated, _ = env.step(action)
+                done = terminated or truncated
+                if done:
+                    break
+        episode += 1
+    return out
+
+
+def close_envs(recorded: list[Recorded]) -> None:
+    """Close the environments of :func:`recorded_states`."""
+    for env in dict.fromkeys(e for _, _, e in recorded):
+        env.close()
+
+
+def bench_verifier_model(checkpoint: str) -> tuple[Any, str]:
+    """The checkpoint's verifier, or (when there is none) an untrained default model of the same architecture.
+
+    Returns:
+        ``(verifier, source)``: the verifier and, for the report, where it came from.
+    """
+    import torch
+
+    from safefilter.learned.batch import StateSpec
+    from safefilter.learned.model import VerifierConfig, build_model
+    from safefilter.learned.verifier import LearnedVerifier
+
+    torch.set_num_threads(1)
+    if (Path(checkpoint) / "verifier.json").is_file():
+        return LearnedVerifier.from_checkpoint(checkpoint), f"checkpoint {checkpoint}"
+    spec = StateSpec()
+    config = VerifierConfig.embedded(state_dim=47, state_keys=spec.keys, state_groups=(9, 7, 28, 3), use_image=False)
+    return LearnedVerifier(build_model(config), spec), "untrained default architecture (no checkpoint found)"
+
+
+def bench_profile(checkpoint: str) -> str | None:
+    """The base-policy profile the checkpoint's verifier was trained on (None without a checkpoint: the default)."""
+    from safefilter.eval.closed_loop import checkpoint_profile
+
+    return checkpoint_profile(checkpoint) if (Path(checkpoint) / "verifier.json").is_file() else None
+
+
+def bench_verifier(checkpoint: str, quick: bool = False, n_calls: int = 2000) -> str:
+    """Single-chunk and N=5 forward latency of the learned verifier on CPU (one torch thread).
+
+    Args:
+        checkpoint: A pretrained filter folder (without a verifier in it, an untrained model is timed).
+        quick: 100 calls, for smoke tests.
+        n_calls: Timed calls per candidate count.
+
+    Returns:
+        A Markdown report (also printed by the CLI).
+    """
+    if quick:
+        n_calls = 100
+    verifier, source = bench_verifier_model(checkpoint)
+    recorded = recorded_states(20, profile=bench_profile(checkpoint))
+    rng = np.random.default_rng(0)
+    chunks = rng.normal(0.0, 0.01, (n_calls, 5, 5, 7))
+    for state, _, _ in recorded[:5]:
+        verifier.score(chunks[0], state)  # warm-up: allocator, caches
+    lines = [report_title("verifier"), "", f"- {source}"]
+    for n in (1, 5):
+        times = []
+        for i in range(n_calls):
+            state = recorded[i % len(recorded)][0]
+            start = time.perf_counter()
+            verifier.score(chunks[i, :n], state)
+            times.append(time.perf_counter() - start)
+        array = np.array(times)
+        lines.append(
+            f"- N={n} candidates in one pass, {n_calls} calls, 1 torch thread: {percentiles_ms(array)};"
+            f" throughput {n / np.median(array):.0f} chunks/s"
+        )
+    close_envs(recorded)
+    return "\n".join(lines)
