@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -28,9 +30,10 @@ def test_unknown_command_exits_with_usage() -> None:
 
 
 @pytest.mark.parametrize("target", ["kinematic", "repair"])
-def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", target, "--quick"]) == 0
+def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["bench", target, "--quick", "--out", str(tmp_path / "report.md")]) == 0
     out = capsys.readouterr().out
+    assert (tmp_path / "report.md").read_text() == out  # the printed report, written too
     assert "p50" in out and "p99" in out
     if target == "kinematic":
         assert "ratio (PyBullet p50 / safefilter p50)" in out
@@ -82,7 +85,7 @@ def test_bench_verifier_and_scheduler_quick(capsys: pytest.CaptureFixture[str]) 
 
 
 def test_critic_widths_option() -> None:
-    from safefilter.cli import _widths
+    from safefilter.cli.label import _widths
 
     assert _widths("256,256", "--critic-hidden") == (256, 256)
     for bad in ("", "a,b", "0,16"):
@@ -91,7 +94,59 @@ def test_critic_widths_option() -> None:
 
 
 def test_cli_profile_names_match_the_policy_module() -> None:
-    from safefilter import cli
+    from safefilter.cli import names
     from safefilter.data.policy import DEFAULT_PROFILE, PROFILES
 
-    assert set(cli.PROFILE_NAMES) == set(PROFILES) and cli.DEFAULT_PROFILE == DEFAULT_PROFILE
+    assert set(names.PROFILE_NAMES) == set(PROFILES) and names.DEFAULT_PROFILE == DEFAULT_PROFILE
+
+
+def test_cli_family_names_match_the_task_suite() -> None:
+    from safefilter.cli import names
+    from safefilter.data.sim.tasks import FAMILIES
+
+    assert set(names.FAMILY_NAMES) == set(FAMILIES)
+
+
+def test_every_subcommand_module_registers_and_runs() -> None:
+    import argparse
+
+    from safefilter.cli import COMMANDS
+
+    parser = argparse.ArgumentParser()
+    commands = parser.add_subparsers(dest="command")
+    for command in COMMANDS:
+        command.register(commands)
+    names = list(commands.choices)
+    assert names == [
+        "demo",
+        "bench",
+        "rollout",
+        "label",
+        "train",
+        "ship",
+        "evaluate",
+        "evaluate-closed-loop",
+        "evaluate-world-model",
+    ]
+    for name, command in zip(names, COMMANDS):
+        assert commands.choices[name].get_default("run") is command.run
+
+
+@pytest.mark.parametrize("command", [[], ["bench"], ["train"], ["evaluate-world-model"]])
+def test_help_loads_no_heavy_engine(command: list[str]) -> None:
+    script = (
+        "import sys\n"
+        "from safefilter.cli import main\n"
+        "try:\n"
+        f"    main({[*command, '--help']!r})\n"
+        "except SystemExit as error:\n"
+        "    assert error.code == 0\n"
+        "print(sorted(m for m in ('torch', 'pinocchio', 'pybullet', 'matplotlib') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+
+
+def test_python_dash_m_safefilter_runs_the_cli() -> None:
+    done = subprocess.run([sys.executable, "-m", "safefilter", "--help"], capture_output=True, text=True)
+    assert done.returncode == 0 and "evaluate-world-model" in done.stdout

@@ -1,0 +1,60 @@
+"""``safefilter bench <target>``: the benchmarks, where the speed targets are checked."""
+
+from __future__ import annotations
+
+import argparse
+
+from safefilter.cli.names import DEFAULT_PROFILE, PROFILE_NAMES
+from safefilter.paths import DEFAULT_FILTER
+
+TARGETS = ("kinematic", "repair", "data", "verifier", "scheduler")
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``bench`` parser to ``commands``."""
+    parser = commands.add_parser("bench", help="benchmarks (speed targets are checked here)")
+    parser.add_argument("target", choices=list(TARGETS))
+    parser.add_argument("--chunks", type=int, default=1000, help="chunks (kinematic) or near-miss cases (repair)")
+    parser.add_argument("--reference-chunks", type=int, default=200, help="chunks run through the PyBullet route")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="a small run, for smoke tests")
+    parser.add_argument("--profile", default=DEFAULT_PROFILE, choices=PROFILE_NAMES, help="base-policy pace (data)")
+    parser.add_argument("--out", help="also write the Markdown report to this file")
+    parser.add_argument(
+        "--checkpoint", default=str(DEFAULT_FILTER), help="verifier / filter folder (verifier, scheduler)"
+    )
+    parser.set_defaults(run=run)
+
+
+def _report(args: argparse.Namespace) -> str:
+    """The Markdown report of ``args.target``."""
+    if args.target == "kinematic":
+        from safefilter.eval.bench.kinematic import bench_kinematic
+
+        return bench_kinematic(args.chunks, args.reference_chunks, args.seed, quick=args.quick)
+    if args.target == "repair":
+        from safefilter.eval.bench.repair import bench_repair
+
+        return bench_repair(args.chunks, None, args.seed, quick=args.quick)
+    if args.target == "data":
+        from safefilter.eval.bench.data import bench_data
+
+        return bench_data(seed=args.seed, quick=args.quick, profile=args.profile)
+    if args.target == "verifier":
+        from safefilter.eval.bench.verifier import bench_verifier
+
+        return bench_verifier(args.checkpoint, quick=args.quick)
+    from safefilter.eval.bench.scheduler import bench_scheduler
+
+    return bench_scheduler(args.checkpoint, quick=args.quick)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the target's report (and write it to ``--out``)."""
+    from safefilter.io import write_text
+
+    report = _report(args)
+    print(report)
+    if args.out:
+        write_text(args.out, report + "\n")
+    return 0

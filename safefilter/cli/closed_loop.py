@@ -1,0 +1,55 @@
+"""``safefilter evaluate-closed-loop``: the closed-loop comparison of the filter and its baselines."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from safefilter.cli.names import FAMILY_NAMES
+from safefilter.paths import DEFAULT_FILTER
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``evaluate-closed-loop`` parser to ``commands``."""
+    parser = commands.add_parser("evaluate-closed-loop", help="closed-loop comparison of the filter and baselines")
+    parser.add_argument("--checkpoint", default=str(DEFAULT_FILTER), help="pretrained filter folder")
+    parser.add_argument("--out", default="closed_loop_out", help="output folder (Markdown, JSON, PNG)")
+    parser.add_argument("--episodes", type=int, default=200, help="episodes per family (same seeds for every method)")
+    parser.add_argument("--families", default=",".join(sorted(FAMILY_NAMES)))
+    parser.add_argument("--methods", default="base,random,best_of_n,verifier,layered,kinematic")
+    parser.add_argument("--n-max", type=int, default=5, help="N, candidates per planning step")
+    parser.add_argument("--warmup", type=int, default=20, help="T_w [control steps]")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--batched", action="store_true", help="score the N candidates in one verifier pass")
+    parser.add_argument("--budgets", default="1,3,5,10", help="N values of the decision-time sweep ('' to skip)")
+    parser.add_argument("--budget-episodes", type=int, default=25, help="episodes per family in the sweep")
+    parser.add_argument(
+        "--merge", nargs="*", default=[], help="closed_loop.json files of earlier runs (same seeds) to report together"
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the methods (and the decision-time sweep), merge earlier runs' episodes, write and print the report."""
+    from safefilter.eval.closed_loop import ClosedLoopConfig, budget_sweep, run_closed_loop, write_report
+
+    config = ClosedLoopConfig(
+        families=tuple(f for f in args.families.split(",") if f),
+        methods=tuple(m for m in args.methods.split(",") if m),
+        episodes=args.episodes,
+        n_max=args.n_max,
+        warmup=args.warmup,
+        checkpoint=args.checkpoint,
+        workers=args.workers,
+        batched=args.batched,
+    )
+    records = run_closed_loop(config)
+    for earlier in args.merge:
+        previous = json.loads(Path(earlier).read_text())["episodes"]
+        records += [r for r in previous if r["method"] not in config.methods]
+    budgets = [int(n) for n in args.budgets.split(",") if n]
+    sweep = budget_sweep(config, budgets, episodes=args.budget_episodes) if budgets else None
+    command = "safefilter " + " ".join(args.argv)
+    print(write_report(records, Path(args.out), config, sweep, command=command))
+    return 0

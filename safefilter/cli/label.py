@@ -1,0 +1,66 @@
+"""``safefilter label``: fit a critic (or load one) and label a rollouts file in place."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from safefilter.cli.names import FAMILY_NAMES
+from safefilter.core import InputError
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``label`` parser to ``commands``."""
+    parser = commands.add_parser("label", help="fit a critic (or load one) and label a rollouts file in place")
+    parser.add_argument("rollouts", help="an HDF5 rollouts file (safefilter or robomimic/LIBERO layout)")
+    parser.add_argument("--critic", help="a saved critic folder; default: train one and save it beside the file")
+    parser.add_argument("--stride", type=int, default=1, help="label a chunk every STRIDE steps (K: planning steps)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tau-a", type=float, default=-0.21, help="τ_A, the label threshold on Ã (paper: -0.21)")
+    parser.add_argument("--critic-rounds", type=int, default=10, help="PPO value rounds (returns recomputed)")
+    parser.add_argument("--critic-epochs", type=int, default=20, help="passes over the data per round")
+    parser.add_argument("--critic-hidden", default="256,256", help="hidden layer widths of the critic MLP")
+    parser.add_argument("--critic-activation", default="relu", choices=("relu", "tanh"))
+    parser.add_argument(
+        "--critic-velocity", action="store_true", help="feed the joint velocities to the critic (v1 labels did)"
+    )
+    parser.set_defaults(run=run)
+
+
+def _widths(text: str, option: str) -> tuple[int, ...]:
+    """Comma-separated positive layer widths, e.g. ``"256,256"``; raises :class:`InputError` naming ``option``."""
+    try:
+        widths = tuple(int(w) for w in text.split(",") if w.strip())
+    except ValueError:
+        widths = ()
+    if not widths or min(widths) < 1:
+        raise InputError(f"{option}: expected comma-separated positive layer widths, got {text!r}")
+    return widths
+
+
+def run(args: argparse.Namespace) -> int:
+    """Label the file (training and saving a critic beside it unless ``--critic`` names one); print the summary."""
+    from safefilter.data import dataset
+    from safefilter.data.critic import Critic, CriticConfig, train_critic
+    from safefilter.data.labels import LabelConfig
+
+    path = Path(args.rollouts)
+    if args.critic:
+        critic = Critic.load(args.critic)
+    else:
+        episodes = list(dataset.iter_episodes(path))
+        critic_config = CriticConfig(
+            seed=args.seed,
+            rounds=args.critic_rounds,
+            epochs=args.critic_epochs,
+            joint_velocity=args.critic_velocity,
+            hidden=_widths(args.critic_hidden, "--critic-hidden"),
+            activation=args.critic_activation,
+        )
+        critic = train_critic(episodes, n_tasks=len(FAMILY_NAMES), config=critic_config)
+        critic.save(path.parent / "critic")
+    config = LabelConfig(tau_A=args.tau_a)
+    summary = dataset.label_file(path, critic, config=config, task_count=len(FAMILY_NAMES), stride=args.stride)
+    print(json.dumps(summary, indent=2, default=float))
+    return 0

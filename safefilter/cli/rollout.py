@@ -1,0 +1,60 @@
+"""``safefilter rollout``: roll out the base policy in the PyBullet task suite (resumable, shard by shard)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from safefilter.cli.names import DEFAULT_PROFILE, FAMILY_NAMES, PROFILE_NAMES
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``rollout`` parser to ``commands``."""
+    parser = commands.add_parser("rollout", help="roll out the base policy in the PyBullet task suite (resumable)")
+    parser.add_argument("out_dir", help="output folder: run.json, shards/, rollouts.h5")
+    parser.add_argument("--families", default=",".join(sorted(FAMILY_NAMES)), help="comma-separated task families")
+    parser.add_argument("--episodes-per-family", type=int, default=10)
+    parser.add_argument("--shard-size", type=int, default=10, help="episodes per shard (unit of resumption)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--candidates", type=int, default=5, help="N candidates per planning step")
+    parser.add_argument("--no-counterfactual", action="store_true", help="label only the executed chunks")
+    parser.add_argument("--no-images", action="store_true", help="skip camera rendering (zeros)")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument(
+        "--profile",
+        default=DEFAULT_PROFILE,
+        choices=PROFILE_NAMES,
+        help="the base policy's pace (slow: 0.13 m/s; fast: 0.4 m/s, the v1 dataset the shipped verifier saw)",
+    )
+    parser.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
+    parser.add_argument("--ray", default=None, metavar="auto|ADDRESS|local", help="run the shards on Ray")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Generate (or resume) the run, merge its shards and print the summary as JSON."""
+    from safefilter.data.parallel import RunSpec, flag_agreement, generate, summarize_rollouts
+    from safefilter.data.rollout import RolloutConfig
+
+    spec = RunSpec(
+        families=tuple(f for f in args.families.split(",") if f),
+        episodes_per_family=args.episodes_per_family,
+        seed=args.seed,
+        shard_size=args.shard_size,
+        rollout=RolloutConfig(
+            n_candidates=args.candidates,
+            counterfactual=not args.no_counterfactual,
+            render_images=not args.no_images,
+            image_size=args.image_size,
+            profile=args.profile,
+        ),
+    )
+    merged = generate(spec, args.out_dir, workers=args.workers, ray_address=args.ray)
+    agreement = flag_agreement(args.out_dir)
+    summary = {
+        "rollouts": str(merged),
+        "flag_agreement": {"rate": agreement.rate, **vars(agreement)},
+        **summarize_rollouts(merged),
+    }
+    print(json.dumps(summary, indent=2))
+    return 0

@@ -1,0 +1,53 @@
+"""``safefilter train``: train, calibrate and evaluate the learned verifier on labelled rollouts."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add the ``train`` parser to ``commands``."""
+    parser = commands.add_parser(
+        "train", help="train, calibrate and evaluate the learned verifier on labelled rollouts"
+    )
+    parser.add_argument("rollouts", nargs="+", help="labelled HDF5 rollout files")
+    parser.add_argument("--out", required=True, help="run folder (train_full/, train_raw_bce/, verifier/, eval/)")
+    parser.add_argument("--epochs", type=int, default=10)
+    parser.add_argument("--batch-size", type=int, default=512)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--images", action="store_true", help="the embedded backbone also reads the camera image")
+    parser.add_argument("--rank", type=float, default=None, help="also train with the ranking term (this λ_rank)")
+    parser.add_argument("--no-ablation", action="store_true", help="skip the raw-BCE ablation model")
+    parser.add_argument("--max-episodes", type=int, default=None, help="use only the first episodes (quick runs)")
+    parser.add_argument("--ship", default=None, help="also write a pretrained filter folder (see `safefilter ship`)")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the training pipeline for the simulator's Panda (and ship its verifier with ``--ship``)."""
+    import torch
+
+    import safefilter as sf
+    from safefilter.cli.ship import ship
+    from safefilter.learned.pipeline import run_training_pipeline
+    from safefilter.learned.train import TrainConfig
+
+    torch.set_num_threads(args.threads)
+    robot = sf.Robot.from_preset("panda")
+    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, seed=args.seed, num_threads=args.threads)
+    run_training_pipeline(
+        args.rollouts,
+        args.out,
+        train_config=config,
+        use_image=args.images,
+        robot_hash=robot.model_hash(),
+        action_space={"kind": "ee_delta"},
+        lambda_rank_compare=args.rank,
+        train_ablation=not args.no_ablation,
+        max_episodes=args.max_episodes,
+    )
+    if args.ship:
+        ship(Path(args.out) / "verifier", Path(args.ship))
+    return 0
