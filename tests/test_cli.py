@@ -150,3 +150,22 @@ def test_help_loads_no_heavy_engine(command: list[str]) -> None:
 def test_python_dash_m_safefilter_runs_the_cli() -> None:
     done = subprocess.run([sys.executable, "-m", "safefilter", "--help"], capture_output=True, text=True)
     assert done.returncode == 0 and "evaluate-world-model" in done.stdout
+
+
+def test_ship_writes_the_filter_folder_and_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    import safefilter as sf
+    from safefilter.learned.checkpoint import save_checkpoint
+    from safefilter.learned.model import VerifierConfig, build_model
+
+    config = VerifierConfig.embedded(
+        state_dim=47, state_groups=(9, 7, 28, 3), use_image=False, d_model=16, n_layers=1, n_heads=2, head_hidden=32
+    )
+    meta = {"thresholds": {"tau_p": 0.3}, "robot_hash": sf.Robot.from_preset("panda").model_hash()}
+    save_checkpoint(tmp_path / "run" / "verifier", build_model(config, seed=0), config, meta)
+    out = tmp_path / "shipped"
+    assert main(["ship", str(tmp_path / "run"), "--out", str(out), "--criterion", "checkpoint"]) == 0
+    assert capsys.readouterr().out == f"pretrained filter: {out} (deployed tau_p 0.3000, criterion checkpoint)\n"
+    assert json.loads((out / "filter.json").read_text())["tau_p"] == 0.3
+    assert sf.SafetyFilter.from_pretrained(out).tau_p == 0.3

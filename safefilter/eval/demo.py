@@ -187,7 +187,7 @@ def run_closed_loop_demo(
     )
 
     if not (checkpoint / "verifier.json").is_file():
-        raise sf.InputError(f"checkpoint: {checkpoint} holds no verifier checkpoint (see docs/verifier.md)")
+        raise sf.CheckpointError(f"checkpoint: {checkpoint} holds no verifier checkpoint (see docs/verifier.md)")
     out_dir.mkdir(parents=True, exist_ok=True)
     config = ClosedLoopConfig(
         methods=("base", "layered"), episodes=episodes, checkpoint=str(checkpoint), workers=workers
