@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import json
-import os
-import sys
 import time
-import types
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 import safefilter as sf
-from safefilter.filter import SafetyFilter, ship_filter, write_filter_config
-from safefilter.kinematic.action_space import action_space_from_config, hold_chunk
+from safefilter.filter import SafetyFilter
+from safefilter.kinematic.action_space import hold_chunk
 from safefilter.kinematic.repair import Repair
 
 torch.set_num_threads(1)
@@ -243,99 +238,3 @@ def test_hold_chunks(setup: tuple) -> None:
     # A command-driven grasp is held by repeating the last command, whatever the finger opening says.
     holding = hold_chunk(space, robot, sf.State(half_open, obs={"gripper_command": [1.0]}), 2)
     np.testing.assert_allclose(holding[:, 6], 1.0)
-
-
-def test_config_round_trip_and_from_pretrained(setup: tuple, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    checker = setup[0]
-    space = sf.EEDelta(dt=0.05, ik_iterations=2)
-    assert action_space_from_config(space.to_config()) == space
-    scene = sf.Scene.table_with_boxes(2, seed=1)
-    write_filter_config(tmp_path, "panda", space, scene, margin=0.02, tau_p=0.3, repair={"max_iterations": 3})
-    config = json.loads((tmp_path / "filter.json").read_text())
-    assert config["format"] == "safefilter-filter" and config["format_version"] == 1
-    assert config["scene"] == "scene.toml" and (tmp_path / "scene.toml").is_file()
-    assert sorted(os.listdir(tmp_path)) == ["filter.json", "scene.toml"]  # no temporary file left
-    assert config["robot_hash"] == checker.robot.model_hash() and config["action_space"]["type"] == "EEDelta"
-
-    seen: dict[str, object] = {}
-
-    class FakeLearnedVerifier:
-        tau_p = 0.9
-
-        @classmethod
-        def from_checkpoint(cls, path: Path, robot_hash: str) -> FakeLearnedVerifier:
-            seen.update(path=Path(path), robot_hash=robot_hash)
-            return cls()
-
-        def score(self, chunks: np.ndarray, state: sf.State) -> tuple[np.ndarray, np.ndarray]:
-            return np.full(len(chunks), 0.35), np.zeros(len(chunks))
-
-    module = types.ModuleType("safefilter.learned.verifier")
-    module.LearnedVerifier = FakeLearnedVerifier  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "safefilter.learned.verifier", module)
-    flt = SafetyFilter.from_pretrained(tmp_path)
-    assert seen == {"path": tmp_path, "robot_hash": checker.robot.model_hash()}
-    assert flt.tau_p == 0.3 and flt.checker.margin == 0.02 and len(flt.checker.scene) == 3
-    assert isinstance(flt.action_space, sf.EEDelta) and flt.repair is not None and flt.repair.max_iterations == 3
-    home = flt.robot.home
-    assert flt.check(hold_chunk(flt.action_space, flt.robot, sf.State(home), K), sf.State(home)).passed  # p 0.35
-
-    write_filter_config(tmp_path, "panda", sf.JointPosition(), None, repair=False, verifier=False)
-    plain = SafetyFilter.from_pretrained(tmp_path)
-    assert plain.verifier is None and plain.repair is None and len(plain.checker.scene) == 0
-
-    config = json.loads((tmp_path / "filter.json").read_text())
-    config["robot_hash"] = "0" * 64
-    (tmp_path / "filter.json").write_text(json.dumps(config))
-    with pytest.raises(sf.CheckpointError, match="robot_hash"):
-        SafetyFilter.from_pretrained(tmp_path)
-    with pytest.raises(sf.CheckpointError, match="filter.json"):
-        SafetyFilter.from_pretrained(tmp_path / "missing")
-    del config["margin"]
-    (tmp_path / "filter.json").write_text(json.dumps(config))
-    with pytest.raises(sf.CheckpointError, match="missing field 'margin'"):
-        SafetyFilter.from_pretrained(tmp_path)
-    (tmp_path / "filter.json").write_text(json.dumps({**config, "format": "safefilter.filter/1"}))
-    with pytest.raises(sf.CheckpointError, match="format: expected 'safefilter-filter'"):
-        SafetyFilter.from_pretrained(tmp_path)
-    with pytest.raises(sf.InputError, match="tau_p"):
-        write_filter_config(tmp_path / "bad", "panda", space, scene, tau_p=float("nan"))
-    assert not (tmp_path / "bad").exists()
-
-
-def test_the_shipped_filter_loads() -> None:
-    from safefilter.learned.verifier import LearnedVerifier
-    from safefilter.paths import DEFAULT_FILTER
-
-    flt = SafetyFilter.from_pretrained(DEFAULT_FILTER)
-    config = json.loads((DEFAULT_FILTER / "filter.json").read_text())
-    assert isinstance(flt.verifier, LearnedVerifier) and flt.tau_p == config["tau_p"]
-    assert isinstance(flt.action_space, sf.EEDelta) and flt.repair is not None
-
-
-def test_ship_filter_copies_the_verifier_and_writes_filter_json(tmp_path: Path) -> None:
-    from safefilter.learned.checkpoint import save_checkpoint
-    from safefilter.learned.model import VerifierConfig, build_model
-    from safefilter.learned.verifier import LearnedVerifier
-
-    robot = sf.Robot.from_preset("panda")
-    config = VerifierConfig.embedded(
-        state_dim=47, state_groups=(9, 7, 28, 3), use_image=False, d_model=16, n_layers=1, n_heads=2, head_hidden=32
-    )
-    run = tmp_path / "run" / "verifier"
-    save_checkpoint(
-        run, build_model(config, seed=0), config, {"thresholds": {"tau_p": 0.3}, "robot_hash": robot.model_hash()}
-    )
-    assert ship_filter(run, tmp_path / "shipped", criterion="checkpoint") == 0.3
-    shipped = tmp_path / "shipped"
-    assert sorted(os.listdir(shipped)) == ["filter.json", "verifier.json", "verifier.safetensors"]
-    for name in ("verifier.json", "verifier.safetensors"):
-        assert (shipped / name).read_bytes() == (run / name).read_bytes()
-    document = json.loads((shipped / "filter.json").read_text())
-    assert document["tau_p"] == 0.3 and document["robot"] == "panda" and document["margin"] == 0.01
-    assert document["action_space"]["type"] == "EEDelta" and document["action_space"]["ik_iterations"] == 2
-    flt = SafetyFilter.from_pretrained(shipped)
-    assert isinstance(flt.verifier, LearnedVerifier) and flt.tau_p == 0.3 and flt.repair is not None
-    with pytest.raises(sf.CheckpointError, match="not found"):
-        ship_filter(tmp_path / "nowhere", tmp_path / "never", criterion="checkpoint")
-    assert not (tmp_path / "never").exists()

@@ -23,10 +23,10 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 
 def ship(verifier_dir: Path, out: Path, criterion: str = "youden") -> None:
-    """Write the filter folder (:func:`safefilter.filter.ship_filter`) and say where, with its deployed τ_p."""
+    """Write the filter folder (:func:`safefilter.pretrained.ship_filter`) and say where, with its deployed τ_p."""
     import torch
 
-    from safefilter.filter import ship_filter
+    from safefilter.pretrained import ship_filter
 
     # The validation split is scored on two torch threads whichever command ships (`train --threads N --ship`
     # included), so that one run always ships one threshold.

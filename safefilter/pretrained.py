@@ -1,0 +1,196 @@
+"""Pretrained filter folders: ``filter.json`` (the face's checkpoint format), its scene and a verifier checkpoint.
+
+A folder holds ``filter.json``, a :mod:`safefilter.io` checkpoint document of format :data:`FILTER_FORMAT` (robot
+preset and model hash, action space, scene, margins, thresholds, repair, whether a verifier is present), an
+optional ``scene.toml`` and, when ``"verifier": true``, the learned verifier's checkpoint. :func:`write_filter_config`
+writes ``filter.json``, :func:`ship_filter` a whole folder from a training run, and :func:`filter_parts` reads one
+back for :meth:`SafetyFilter.from_pretrained <safefilter.filter.SafetyFilter.from_pretrained>`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safefilter.core import CheckpointError, check_probability
+from safefilter.io import FolderFormat, read_folder, write_bytes, write_folder
+from safefilter.kinematic.action_space import ActionSpace, EEDelta, action_space_from_config
+from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.repair import Repair
+from safefilter.kinematic.robot import Robot
+from safefilter.kinematic.scene import Scene
+
+FILTER_FORMAT = FolderFormat("safefilter-filter", 1, "filter.json")
+SCENE_NAME = "scene.toml"
+#: The fields every ``filter.json`` holds besides its format.
+_REQUIRED_FIELDS = ("robot", "action_space", "margin", "self_margin", "repair", "verifier")
+
+
+def filter_parts(path: str | Path) -> dict[str, Any]:
+    """The :class:`~safefilter.filter.SafetyFilter` arguments a pretrained filter folder describes.
+
+    Args:
+        path: The folder.
+
+    Returns:
+        ``checker``, ``verifier`` (a ``LearnedVerifier`` or None), ``repair`` (or None), ``tau_p`` (None: the
+        verifier's own) and ``verifier_budget_s`` [s] (or None).
+
+    Raises:
+        CheckpointError: for a missing or malformed ``filter.json`` (or one of another format or version), a robot
+            model that differs from the one the folder was written for, or a verifier checkpoint that does not load.
+    """
+    folder = Path(path)
+    config_path = folder / FILTER_FORMAT.config_file
+    config, _ = read_folder(folder, FILTER_FORMAT)
+    for key in _REQUIRED_FIELDS:
+        if key not in config:
+            raise CheckpointError(f"checkpoint: {config_path}: missing field {key!r}")
+    robot = Robot.from_preset(str(config["robot"]))
+    expected_hash = config.get("robot_hash")
+    if expected_hash is not None and expected_hash != robot.model_hash():
+        raise CheckpointError(f"checkpoint: {config_path}: robot_hash does not match the installed {robot.name} model")
+    checker = KinematicChecker(
+        robot,
+        _scene_from_config(config.get("scene"), folder),
+        action_space_from_config(config["action_space"]),
+        margin=float(config["margin"]),
+        self_margin=float(config["self_margin"]),
+        sweep=bool(config.get("sweep", True)),
+    )
+    repair_config = config["repair"]
+    repair = None
+    if repair_config:
+        repair = Repair(checker, **(repair_config if isinstance(repair_config, dict) else {}))
+    verifier = None
+    if config["verifier"]:
+        from safefilter.learned.verifier import LearnedVerifier  # lazy: torch loads only when a verifier is used
+
+        verifier = LearnedVerifier.from_checkpoint(folder, robot_hash=robot.model_hash())
+    return {
+        "checker": checker,
+        "verifier": verifier,
+        "repair": repair,
+        "tau_p": config.get("tau_p"),
+        "verifier_budget_s": config.get("verifier_budget_s"),
+    }
+
+
+def _scene_from_config(value: object, folder: Path) -> Scene:
+    """None: an empty scene; a file name: a scene file in the checkpoint folder; a mapping: an inline scene."""
+    if value is None:
+        return Scene()
+    if isinstance(value, str):
+        return Scene.load(folder / value)
+    if isinstance(value, dict):
+        return Scene.from_dict(value, source="filter.json scene")
+    raise CheckpointError(f"scene: expected null, a file name or a mapping, got {type(value).__name__}")
+
+
+def _jsonable(value: object) -> object:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def write_filter_config(
+    path: str | Path,
+    robot_preset: str,
+    action_space: ActionSpace,
+    scene: Scene | str | None = None,
+    margin: float = 0.01,
+    self_margin: float = 0.0,
+    sweep: bool = True,
+    tau_p: float | None = None,
+    repair: bool | dict[str, Any] = True,
+    verifier: bool = True,
+    verifier_budget_s: float | None = None,
+) -> Path:
+    """Write ``filter.json`` (and ``scene.toml`` for a :class:`~safefilter.Scene`) into a checkpoint directory.
+
+    The verifier's own files are written by the learned layer into the same directory. Every file is written
+    atomically.
+
+    Args:
+        path: The checkpoint directory (created when missing).
+        robot_preset: A :meth:`Robot.available_presets` name.
+        action_space: The action space the policy's chunks use.
+        scene: A scene (written to ``scene.toml``), the name of a scene file already in the directory, or None for
+            an empty scene.
+        margin: Scene clearance [m].
+        self_margin: Self clearance [m].
+        sweep: Certify the motion between waypoints.
+        tau_p: Acceptance threshold; None takes the verifier's own.
+        repair: False for no repair, True for the default one, or a mapping of :class:`~safefilter.Repair` keyword
+            arguments.
+        verifier: Whether the directory holds a learned verifier to load.
+        verifier_budget_s: Verifier time budget [s], or None.
+
+    Returns:
+        The path of ``filter.json``.
+
+    Raises:
+        InputError: for a ``tau_p`` outside [0, 1] or values JSON cannot hold (nothing is written then).
+    """
+    folder = Path(path)
+    robot = Robot.from_preset(robot_preset)
+    if tau_p is not None:
+        tau_p = check_probability(tau_p, "tau_p")
+    action_config = {k: _jsonable(v) for k, v in action_space.to_config().items()}
+    action_space_from_config(action_config)  # what is written must load back
+    scene_entry: str | None
+    if isinstance(scene, Scene):
+        scene.save(folder / SCENE_NAME)
+        scene_entry = SCENE_NAME
+    else:
+        scene_entry = scene
+    config = {
+        "robot": robot_preset,
+        "robot_hash": robot.model_hash(),
+        "action_space": action_config,
+        "scene": scene_entry,
+        "margin": float(margin),
+        "self_margin": float(self_margin),
+        "sweep": bool(sweep),
+        "tau_p": tau_p,
+        "repair": {k: _jsonable(v) for k, v in repair.items()} if isinstance(repair, dict) else bool(repair),
+        "verifier": bool(verifier),
+        "verifier_budget_s": verifier_budget_s,
+    }
+    return write_folder(folder, FILTER_FORMAT, config)
+
+
+def ship_filter(verifier_dir: str | Path, out: str | Path, criterion: str = "youden") -> float:
+    """Write a pretrained filter folder from a training run: its verifier checkpoint and ``filter.json``.
+
+    ``filter.json`` is for the simulator's Panda: EEDelta at the control rate, a 10 mm margin, the default repair.
+    The deployed τ_p (in ``filter.json``) follows ``criterion`` on the run's validation split
+    (:func:`~safefilter.learned.evaluate.deployed_tau_p`); the copied checkpoint keeps the offline table's own τ_p.
+
+    Args:
+        verifier_dir: A ``safefilter train`` run's ``verifier/`` folder.
+        out: The filter folder (created when missing).
+        criterion: A τ_p criterion of :func:`~safefilter.learned.calibrate.choose_tau_p`, or ``"checkpoint"``.
+
+    Returns:
+        The deployed τ_p.
+
+    Raises:
+        CheckpointError: for a verifier checkpoint that does not load.
+    """
+    # Lazy: torch and PyBullet load only when a filter is shipped.
+    from safefilter.data.sim.world import CONTROL_HZ
+    from safefilter.learned.checkpoint import VERIFIER_FORMAT
+    from safefilter.learned.evaluate import deployed_tau_p
+
+    verifier_dir, out = Path(verifier_dir), Path(out)
+    tau_p = deployed_tau_p(verifier_dir, criterion)
+    # The weights first: a verifier.json is never beside weights it does not record.
+    for name in (VERIFIER_FORMAT.weights_file, VERIFIER_FORMAT.config_file):
+        write_bytes(out / str(name), (verifier_dir / str(name)).read_bytes())
+    write_filter_config(out, "panda", EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2), margin=0.01, tau_p=tau_p)
+    return tau_p
