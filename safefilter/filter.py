@@ -34,16 +34,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from safefilter.core import (
-    InputError,
-    State,
-    Status,
-    Verdict,
-    Violation,
-    ViolationKind,
-    check_probability,
-    check_real,
-)
+from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind, check_probability, check_real
 from safefilter.kinematic.action_space import ActionSpace, hold_chunk
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
