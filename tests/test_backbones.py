@@ -87,6 +87,16 @@ def test_embedded_reads_every_input() -> None:
     assert not torch.allclose(modality_pool(*backbone(changed)), base)
 
 
+def test_cached_token_rows_made_while_scoring_serve_training() -> None:
+    with torch.inference_mode():
+        hashed_token_batch(["cached while scoring"], 4096, 16)
+    ids, _ = hashed_token_batch(["cached while scoring"], 4096, 16)
+    assert not ids.is_inference()
+    backbone = small_embedded(use_image=False)
+    hidden, _ = backbone(ContextBatch(["cached while scoring"], torch.zeros(1, STATE_DIM), torch.zeros(1, 5, 7)))
+    hidden.sum().backward()  # autograd accepts the cached row
+
+
 def test_embedded_without_image_and_empty_instruction() -> None:
     backbone = small_embedded(use_image=False)
     assert not backbone.uses_image

@@ -31,7 +31,10 @@ def hashed_tokens(text: str, vocab_size: int, max_tokens: int, pad_id: int = 0) 
 @functools.lru_cache(maxsize=4096)
 def _hashed_row(text: str, vocab_size: int, max_tokens: int, pad_id: int) -> tuple[torch.Tensor, int]:
     ids, count = hashed_tokens(text, vocab_size, max_tokens, pad_id)
-    return torch.tensor(ids, dtype=torch.long), count
+    # A row first made under torch.inference_mode (scoring) is reused in training: it must be a normal tensor,
+    # since autograd refuses inference tensors.
+    with torch.inference_mode(False):
+        return torch.tensor(ids, dtype=torch.long), count
 
 
 def hashed_token_batch(
