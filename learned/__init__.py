@@ -23,7 +23,7 @@ from safefilter.learned.calibrate import (
     conformal_tau_p,
     fit_calibration,
 )
-from safefilter.learned.checkpoint import SCHEMA_VERSION, load_checkpoint, read_checkpoint_json, save_checkpoint
+from safefilter.learned.checkpoint import VERIFIER_FORMAT, load_checkpoint, read_checkpoint_json, save_checkpoint
 from safefilter.learned.head import DualBranchHead
 from safefilter.learned.losses import (
     focal_loss,
@@ -44,7 +44,7 @@ from safefilter.learned.verifier import CalibrationLike, LearnedVerifier
 
 __all__ = [
     "MODALITIES",
-    "SCHEMA_VERSION",
+    "VERIFIER_FORMAT",
     "Backbone",
     "BalancedBatchSampler",
     "Calibration",

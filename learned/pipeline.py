@@ -39,9 +39,10 @@ import numpy as np
 
 from safefilter.core import InputError
 from safefilter.data.rollouts.read import rollout_profile
+from safefilter.io import write_json
 from safefilter.learned.calibrate import Calibration, choose_tau_p, conformal_tau_p, fit_calibration
 from safefilter.learned.checkpoint import load_checkpoint, save_checkpoint
-from safefilter.learned.evaluate import AblationEntry, ablation_table, atomic_write_text, json_safe, predict
+from safefilter.learned.evaluate import AblationEntry, ablation_table, json_safe, predict
 from safefilter.learned.model import VerifierConfig, VerifierModel
 from safefilter.learned.sampler import ChunkTable, EpisodeSplit, split_by_episode
 from safefilter.learned.train import TrainConfig, train
@@ -230,7 +231,7 @@ def run_training_pipeline(
     rank = _rank()
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "split.json", json.dumps(split_doc))
+        write_json(out / "split.json", split_doc, indent=None)
         log(
             f"data: {summary_data['chunks']} chunks, {summary_data['episodes']} episodes, negative share "
             f"{summary_data['negative_share']:.3f}, tasks {summary_data['tasks']}"
@@ -359,7 +360,7 @@ def run_training_pipeline(
             "seconds": time.perf_counter() - started,
         }
     )
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False))
+    write_json(out / "summary.json", summary)
     return summary
 
 

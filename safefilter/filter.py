@@ -20,14 +20,13 @@ raises rejects the chunk as unrepaired.
 Every verdict's ``info`` says what each layer did (``info["kinematic_passed"]`` is True only when ``Verdict.chunk`` is
 a chunk that the full kinematic check passed, original or repaired); its ``timings`` hold seconds per layer under
 ``kinematic``, ``verifier``, ``repair`` and their ``total``.
+
+:meth:`SafetyFilter.from_pretrained` loads a pretrained filter folder (:mod:`safefilter.pretrained`).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,16 +34,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind
-from safefilter.kinematic.action_space import ActionSpace, action_space_from_config, hold_chunk
+from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind, check_probability, check_real
+from safefilter.kinematic.action_space import ActionSpace, hold_chunk
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
-from safefilter.kinematic.scene import Scene
-
-CONFIG_NAME = "filter.json"
-CONFIG_FORMAT = "safefilter.filter/1"
-SCENE_NAME = "scene.toml"
+from safefilter.pretrained import filter_parts
 
 
 class Verifier(Protocol):
@@ -59,14 +54,6 @@ class Verifier(Protocol):
     def score(self, chunks: np.ndarray, state: State) -> tuple[np.ndarray, np.ndarray]:
         """Safety confidence p (N,) in [0, 1] and predicted advantage Â (N,) for chunks (N, K, action_dim)."""
         ...
-
-
-def _check_probability(value: object, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise InputError(f"{name}: expected a number in [0, 1], got {value!r}")
-    if not math.isfinite(float(value)) or not 0.0 <= float(value) <= 1.0:
-        raise InputError(f"{name}: expected a finite value in [0, 1], got {value!r}")
-    return float(value)
 
 
 class SafetyFilter:
@@ -99,18 +86,13 @@ class SafetyFilter:
             if not hasattr(verifier, "tau_p"):
                 raise InputError("tau_p: not given, and the verifier has no tau_p attribute")
             tau_p = verifier.tau_p
-        self.tau_p = None if tau_p is None else _check_probability(tau_p, "tau_p")
-        if verifier_budget_s is not None and (
-            isinstance(verifier_budget_s, bool)
-            or not isinstance(verifier_budget_s, (int, float))
-            or not math.isfinite(verifier_budget_s)
-            or verifier_budget_s <= 0
-        ):
-            raise InputError(f"verifier_budget_s: expected a finite value > 0 [s] or None, got {verifier_budget_s!r}")
+        self.tau_p = None if tau_p is None else check_probability(tau_p, "tau_p")
+        if verifier_budget_s is not None:
+            verifier_budget_s = check_real(verifier_budget_s, "verifier_budget_s", 0.0, open_minimum=True)
         self.checker = checker
         self.verifier = verifier
         self.repair = repair
-        self.verifier_budget_s = None if verifier_budget_s is None else float(verifier_budget_s)
+        self.verifier_budget_s = verifier_budget_s
         self.verifier_calls = 0
 
     @property
@@ -350,146 +332,21 @@ class SafetyFilter:
     # ------------------------------------------------------------------------------------------- checkpoints
     @classmethod
     def from_pretrained(cls, path: str | Path) -> SafetyFilter:
-        """Load a filter from a checkpoint directory written with :func:`write_filter_config`.
+        """Load a filter from a pretrained filter folder (see :mod:`safefilter.pretrained`).
 
-        The directory holds ``filter.json`` (robot preset, action space, scene, margins, thresholds, repair) and,
+        The folder holds ``filter.json`` (robot preset, action space, scene, margins, thresholds, repair) and,
         when ``"verifier": true``, the learned verifier's checkpoint, loaded by
         ``LearnedVerifier.from_checkpoint(path, robot_hash=...)``.
 
         Raises:
-            InputError: for a missing or malformed configuration, or a robot model that differs from the one the
-                checkpoint was written for.
+            CheckpointError: for a missing or malformed ``filter.json`` (or one of another format or version), or a
+                robot model that differs from the one the checkpoint was written for.
+            InputError: for field values the filter's parts refuse.
         """
-        folder = Path(path)
-        config_path = folder / CONFIG_NAME
-        if not config_path.is_file():
-            raise InputError(f"path: {folder} holds no {CONFIG_NAME}")
-        try:
-            config = json.loads(config_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise InputError(f"{config_path}: malformed JSON: {error}") from None
-        if not isinstance(config, dict) or config.get("format") != CONFIG_FORMAT:
-            raise InputError(f"{config_path}: expected format {CONFIG_FORMAT!r}")
-        for key in ("robot", "action_space", "margin", "self_margin", "repair", "verifier"):
-            if key not in config:
-                raise InputError(f"{config_path}: missing field {key!r}")
-        robot = Robot.from_preset(str(config["robot"]))
-        expected_hash = config.get("robot_hash")
-        if expected_hash is not None and expected_hash != robot.model_hash():
-            raise InputError(f"{config_path}: robot_hash does not match the installed {robot.name} model")
-        checker = KinematicChecker(
-            robot,
-            _scene_from_config(config.get("scene"), folder),
-            action_space_from_config(config["action_space"]),
-            margin=float(config["margin"]),
-            self_margin=float(config["self_margin"]),
-            sweep=bool(config.get("sweep", True)),
-        )
-        repair_config = config["repair"]
-        repair = None
-        if repair_config:
-            repair = Repair(checker, **(repair_config if isinstance(repair_config, dict) else {}))
-        verifier = None
-        if config["verifier"]:
-            from safefilter.learned.verifier import LearnedVerifier  # lazy: torch loads only when a verifier is used
-
-            verifier = LearnedVerifier.from_checkpoint(folder, robot_hash=robot.model_hash())
-        return cls(
-            checker, verifier, repair, tau_p=config.get("tau_p"), verifier_budget_s=config.get("verifier_budget_s")
-        )
+        return cls(**filter_parts(path))
 
     def __repr__(self) -> str:
         verifier = type(self.verifier).__name__ if self.verifier is not None else None
         return (
             f"SafetyFilter({self.checker!r}, verifier={verifier}, repair={self.repair is not None}, tau_p={self.tau_p})"
         )
-
-
-def _scene_from_config(value: object, folder: Path) -> Scene:
-    """None: an empty scene; a file name: a scene file in the checkpoint folder; a mapping: an inline scene."""
-    if value is None:
-        return Scene()
-    if isinstance(value, str):
-        return Scene.load(folder / value)
-    if isinstance(value, dict):
-        return Scene.from_dict(value, source="filter.json scene")
-    raise InputError(f"scene: expected null, a file name or a mapping, got {type(value).__name__}")
-
-
-def _jsonable(value: object) -> object:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def write_filter_config(
-    path: str | Path,
-    robot_preset: str,
-    action_space: ActionSpace,
-    scene: Scene | str | None = None,
-    margin: float = 0.01,
-    self_margin: float = 0.0,
-    sweep: bool = True,
-    tau_p: float | None = None,
-    repair: bool | dict[str, Any] = True,
-    verifier: bool = True,
-    verifier_budget_s: float | None = None,
-) -> Path:
-    """Write ``filter.json`` (and ``scene.toml`` for a :class:`~safefilter.Scene`) into a checkpoint directory.
-
-    The verifier's own files are written by the learned layer into the same directory.
-
-    Args:
-        path: The checkpoint directory (created when missing).
-        robot_preset: A :meth:`Robot.available_presets` name.
-        action_space: The action space the policy's chunks use.
-        scene: A scene (written to ``scene.toml``), the name of a scene file already in the directory, or None for
-            an empty scene.
-        margin: Scene clearance [m].
-        self_margin: Self clearance [m].
-        sweep: Certify the motion between waypoints.
-        tau_p: Acceptance threshold; None takes the verifier's own.
-        repair: False for no repair, True for the default one, or a mapping of :class:`~safefilter.Repair` keyword
-            arguments.
-        verifier: Whether the directory holds a learned verifier to load.
-        verifier_budget_s: Verifier time budget [s], or None.
-
-    Returns:
-        The path of ``filter.json``.
-    """
-    folder = Path(path)
-    folder.mkdir(parents=True, exist_ok=True)
-    robot = Robot.from_preset(robot_preset)
-    scene_entry: str | None
-    if isinstance(scene, Scene):
-        scene.save(folder / SCENE_NAME)
-        scene_entry = SCENE_NAME
-    else:
-        scene_entry = scene
-    if tau_p is not None:
-        tau_p = _check_probability(tau_p, "tau_p")
-    action_config = {k: _jsonable(v) for k, v in action_space.to_config().items()}
-    config = {
-        "format": CONFIG_FORMAT,
-        "robot": robot_preset,
-        "robot_hash": robot.model_hash(),
-        "action_space": action_config,
-        "scene": scene_entry,
-        "margin": float(margin),
-        "self_margin": float(self_margin),
-        "sweep": bool(sweep),
-        "tau_p": tau_p,
-        "repair": {k: _jsonable(v) for k, v in repair.items()} if isinstance(repair, dict) else bool(repair),
-        "verifier": bool(verifier),
-        "verifier_budget_s": verifier_budget_s,
-    }
-    action_space_from_config(action_config)  # what is written must load back
-    target = folder / CONFIG_NAME
-    handle, temporary = tempfile.mkstemp(dir=folder, prefix=CONFIG_NAME, suffix=".tmp")
-    with os.fdopen(handle, "w") as stream:
-        json.dump(config, stream, indent=2)
-        stream.write("\n")
-    os.replace(temporary, target)
-    return target

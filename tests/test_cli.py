@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -28,9 +30,10 @@ def test_unknown_command_exits_with_usage() -> None:
 
 
 @pytest.mark.parametrize("target", ["kinematic", "repair"])
-def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", target, "--quick"]) == 0
+def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert main(["bench", target, "--quick", "--out", str(tmp_path / "report.md")]) == 0
     out = capsys.readouterr().out
+    assert (tmp_path / "report.md").read_text() == out  # the printed report, written too
     assert "p50" in out and "p99" in out
     if target == "kinematic":
         assert "ratio (PyBullet p50 / safefilter p50)" in out
@@ -41,7 +44,8 @@ def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixt
 def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
     import json
 
-    from safefilter.data import dataset
+    from safefilter.data.rollouts.read import episode_count, read_labels
+    from safefilter.learned.sampler import ChunkTable
 
     args = [
         "rollout",
@@ -61,14 +65,14 @@ def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> Non
     summary = json.loads(out[out.find("{") :])
     assert summary["families"]["reach"]["episodes"] == 2 and 0.0 <= summary["flag_agreement"]["rate"] <= 1.0
     rollouts = tmp_path / "rollouts.h5"
-    assert dataset.episode_count(rollouts) == 2
+    assert episode_count(rollouts) == 2
     assert main(["label", str(rollouts)]) == 0
-    labels, config = dataset.read_labels(rollouts, 0)
+    labels, config = read_labels(rollouts, 0)
     assert config.tau_A == -0.21
     assert set(labels) >= {"advantage", "advantage_tilde", "binary", "soft", "collision", "candidate_index"}
     assert (tmp_path / "critic" / "critic.safetensors").exists()
-    assert len(dataset.ChunkSampleReader([rollouts], with_images=False)) == sum(
-        len(dataset.read_labels(rollouts, i)[0]["binary"]) for i in range(2)
+    assert len(ChunkTable.from_files([rollouts], with_images=False, progress=False)) == sum(
+        len(read_labels(rollouts, i)[0]["binary"]) for i in range(2)
     )
 
 
@@ -82,7 +86,7 @@ def test_bench_verifier_and_scheduler_quick(capsys: pytest.CaptureFixture[str]) 
 
 
 def test_critic_widths_option() -> None:
-    from safefilter.cli import _widths
+    from safefilter.cli.label import _widths
 
     assert _widths("256,256", "--critic-hidden") == (256, 256)
     for bad in ("", "a,b", "0,16"):
@@ -91,7 +95,79 @@ def test_critic_widths_option() -> None:
 
 
 def test_cli_profile_names_match_the_policy_module() -> None:
-    from safefilter import cli
+    from safefilter.cli import names
     from safefilter.data.policy import DEFAULT_PROFILE, PROFILES
 
-    assert set(cli.PROFILE_NAMES) == set(PROFILES) and cli.DEFAULT_PROFILE == DEFAULT_PROFILE
+    assert set(names.PROFILE_NAMES) == set(PROFILES) and names.DEFAULT_PROFILE == DEFAULT_PROFILE
+
+
+def test_cli_family_names_match_the_task_suite() -> None:
+    from safefilter.cli import names
+    from safefilter.data.sim.tasks import FAMILIES
+
+    assert set(names.FAMILY_NAMES) == set(FAMILIES)
+
+
+def test_every_subcommand_module_registers_and_runs() -> None:
+    import argparse
+
+    from safefilter.cli import COMMANDS
+
+    parser = argparse.ArgumentParser()
+    commands = parser.add_subparsers(dest="command")
+    for command in COMMANDS:
+        command.register(commands)
+    names = list(commands.choices)
+    assert names == [
+        "demo",
+        "bench",
+        "rollout",
+        "label",
+        "train",
+        "ship",
+        "evaluate",
+        "evaluate-closed-loop",
+        "evaluate-world-model",
+        "dynamics",
+    ]
+    for name, command in zip(names, COMMANDS):
+        assert commands.choices[name].get_default("run") is command.run
+
+
+@pytest.mark.parametrize("command", [[], ["bench"], ["train"], ["evaluate-world-model"]])
+def test_help_loads_no_heavy_engine(command: list[str]) -> None:
+    script = (
+        "import sys\n"
+        "from safefilter.cli import main\n"
+        "try:\n"
+        f"    main({[*command, '--help']!r})\n"
+        "except SystemExit as error:\n"
+        "    assert error.code == 0\n"
+        "print(sorted(m for m in ('torch', 'pinocchio', 'pybullet', 'matplotlib') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+
+
+def test_python_dash_m_safefilter_runs_the_cli() -> None:
+    done = subprocess.run([sys.executable, "-m", "safefilter", "--help"], capture_output=True, text=True)
+    assert done.returncode == 0 and "evaluate-world-model" in done.stdout
+
+
+def test_ship_writes_the_filter_folder_and_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    import safefilter as sf
+    from safefilter.learned.checkpoint import save_checkpoint
+    from safefilter.learned.model import VerifierConfig, build_model
+
+    config = VerifierConfig.embedded(
+        state_dim=47, state_groups=(9, 7, 28, 3), use_image=False, d_model=16, n_layers=1, n_heads=2, head_hidden=32
+    )
+    meta = {"thresholds": {"tau_p": 0.3}, "robot_hash": sf.Robot.from_preset("panda").model_hash()}
+    save_checkpoint(tmp_path / "run" / "verifier", build_model(config, seed=0), config, meta)
+    out = tmp_path / "shipped"
+    assert main(["ship", str(tmp_path / "run"), "--out", str(out), "--criterion", "checkpoint"]) == 0
+    assert capsys.readouterr().out == f"pretrained filter: {out} (deployed tau_p 0.3000, criterion checkpoint)\n"
+    assert json.loads((out / "filter.json").read_text())["tau_p"] == 0.3
+    assert sf.SafetyFilter.from_pretrained(out).tau_p == 0.3

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from safefilter.cli import main
-from safefilter.core import InputError
+from safefilter.core import CheckpointError, InputError
 from safefilter.eval.closed_loop import (
     ClosedLoopConfig,
     checkpoint_profile,
@@ -70,16 +70,26 @@ def test_cli_closed_loop_without_verifier(tmp_path: Path, capsys: pytest.Capture
 
 
 def test_load_verifier_takes_the_deployed_tau_p_and_refuses_a_bad_one(tmp_path: Path) -> None:
-    for name in ("verifier.json", "verifier.safetensors"):
-        shutil.copyfile(DEFAULT_FILTER / name, tmp_path / name)
-    (tmp_path / "filter.json").write_text(json.dumps({"tau_p": 0.42}))
-    assert load_verifier(str(tmp_path)).tau_p == 0.42
-    (tmp_path / "filter.json").write_text(json.dumps({"tau_p": float("nan")}))
-    with pytest.raises(InputError, match="tau_p"):
-        load_verifier(str(tmp_path))
-    (tmp_path / "filter.json").write_text("{not json")
-    with pytest.raises(InputError, match="filter.json"):
-        load_verifier(str(tmp_path))
+    folder = tmp_path / "filter"
+    shutil.copytree(DEFAULT_FILTER, folder)
+    document = json.loads((folder / "filter.json").read_text())
+    assert load_verifier(folder).tau_p == document["tau_p"]
+    (folder / "filter.json").write_text(json.dumps({**document, "tau_p": 0.42}))
+    assert load_verifier(str(folder)).tau_p == 0.42
+    for bad in (float("nan"), 1.5, "high"):
+        (folder / "filter.json").write_text(json.dumps({**document, "tau_p": bad}))
+        with pytest.raises(CheckpointError, match="tau_p"):
+            load_verifier(folder)
+    (folder / "filter.json").write_text(json.dumps({**document, "verifier": False}))
+    with pytest.raises(CheckpointError, match="without a learned verifier"):
+        load_verifier(folder)
+    (folder / "filter.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="filter.json"):
+        load_verifier(folder)
+    (folder / "filter.json").unlink()  # a bare training run: the verifier's own τ_p
+    assert (
+        load_verifier(folder).tau_p == json.loads((folder / "verifier.json").read_text())["meta"]["thresholds"]["tau_p"]
+    )
 
 
 def test_the_policy_profile_follows_the_checkpoint(tmp_path: Path) -> None:

@@ -173,3 +173,19 @@ def test_save_load_round_trip(tmp_path: Path, random_file: Path, trained: Learne
     (folder / WEIGHTS_FILE).unlink()
     with pytest.raises(CheckpointError, match="not found"):
         LearnedDynamics.load(folder)
+
+
+def test_the_dynamics_command_trains_saves_and_measures(tmp_path: Path, random_file: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from safefilter.cli import main
+
+    out = tmp_path / "model"
+    common = ["--data", str(random_file), "--horizon", "2"]
+    assert main(["dynamics", "train", *common, "--out", str(out), "--epochs", "2", "--hidden", "32"]) == 0
+    printed = capsys.readouterr().out
+    assert "best epoch" in printed and "static reference (nothing moves):" in printed
+    report = json.loads((out / "rollout_error.json").read_text())
+    assert report["episodes"] == "val" and report["learned"]["horizon_chunks"] == 2
+    assert LearnedDynamics.load(out).config.hidden == 32
+    assert main(["dynamics", "evaluate", "--model", str(out), *common, "--all-episodes"]) == 0
+    report = json.loads((out / "rollout_error.json").read_text())
+    assert report["episodes"] == "all" and report["learned"]["windows"] == report["static"]["windows"] > 0

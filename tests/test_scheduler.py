@@ -20,9 +20,10 @@ import pytest
 import torch
 
 import safefilter as sf
+from safefilter.eval.bench.scheduler import bench_scheduler_batching
 from safefilter.filter import SafetyFilter
 from safefilter.kinematic.repair import Repair
-from safefilter.scheduler.scheduler import Decision, Scheduler, bench_scheduler_batching
+from safefilter.scheduler.scheduler import Decision, Scheduler
 from safefilter.scheduler.world_model import GateCounter, WorldModel, gated_predict
 
 torch.set_num_threads(1)

@@ -20,7 +20,6 @@ starts in; a chunk that fails it counts as an executed chunk with a kinematic vi
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Callable
@@ -33,7 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from safefilter.core import InputError, State
+from safefilter.core import CheckpointError, InputError, State, check_probability
 from safefilter.data.policy import LEGACY_PROFILE, env_and_policy, get_profile
 from safefilter.data.rollout import candidate_seed
 from safefilter.filter import SafetyFilter
@@ -41,6 +40,7 @@ from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
 from safefilter.learned.checkpoint import read_checkpoint_json
 from safefilter.learned.verifier import LearnedVerifier
+from safefilter.pretrained import FILTER_FORMAT, filter_parts
 from safefilter.scheduler.scheduler import Scheduler
 
 METHODS = ("base", "random", "best_of_n", "verifier", "layered", "kinematic")
@@ -283,23 +283,29 @@ def _audit_checker(env: Any) -> Any:
 # ------------------------------------------------------------------------------------------------ parallel runs
 
 
-def load_verifier(checkpoint: str) -> Any:
+def load_verifier(checkpoint: str | Path) -> Any:
     """The learned verifier of a pretrained filter folder (torch limited to one thread per process).
 
-    A ``filter.json`` beside the checkpoint sets the deployed τ_p (as :meth:`SafetyFilter.from_pretrained` does).
+    A ``filter.json`` in the folder (:mod:`safefilter.pretrained`) sets the deployed τ_p, as
+    :meth:`SafetyFilter.from_pretrained` does; a bare training-run folder keeps the verifier's own τ_p.
+
+    Raises:
+        CheckpointError: for a malformed ``filter.json``, a filter without a verifier, or a τ_p outside [0, 1].
     """
     torch.set_num_threads(1)
-    verifier = LearnedVerifier.from_checkpoint(checkpoint)
-    config = Path(checkpoint) / "filter.json"
-    if config.is_file():
+    folder = Path(checkpoint)
+    if not (folder / FILTER_FORMAT.config_file).is_file():
+        return LearnedVerifier.from_checkpoint(folder)
+    parts = filter_parts(folder)
+    verifier = parts["verifier"]
+    where = folder / FILTER_FORMAT.config_file
+    if verifier is None:
+        raise CheckpointError(f"checkpoint: {where} describes a filter without a learned verifier")
+    if parts["tau_p"] is not None:
         try:
-            tau_p = json.loads(config.read_text()).get("tau_p")
-        except (json.JSONDecodeError, AttributeError) as error:
-            raise InputError(f"{config}: expected a filter.json object with tau_p: {error}") from None
-        if tau_p is not None:
-            if isinstance(tau_p, bool) or not isinstance(tau_p, (int, float)) or not 0.0 <= tau_p <= 1.0:
-                raise InputError(f"{config}: tau_p: expected a probability in [0, 1], got {tau_p!r}")
-            verifier.tau_p = float(tau_p)
+            verifier.tau_p = check_probability(parts["tau_p"], "tau_p")
+        except InputError as error:
+            raise CheckpointError(f"checkpoint: {where}: {error}") from None
     return verifier
 
 

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 import safefilter as sf
-from safefilter.eval.bench import policy_like_cases
+from safefilter.eval.bench.kinematic import policy_like_cases
+from safefilter.io import atomic_path
 from safefilter.paths import DEFAULT_FILTER
 
 
@@ -168,10 +168,9 @@ def strip_episodes(checkpoint: Path, family: str, seed: int, out_path: Path) -> 
         fontsize=7,
     )
     figure.tight_layout()
-    tmp = out_path.with_name(f".{out_path.name}.tmp.png")
-    figure.savefig(tmp, dpi=110)
+    with atomic_path(out_path) as temporary:
+        figure.savefig(temporary, format="png", dpi=110)
     plt.close(figure)
-    os.replace(tmp, out_path)
     return {name: {"success": rows[name][2].success, "failure": rows[name][2].failure} for name in rows}
 
 
@@ -179,16 +178,11 @@ def run_closed_loop_demo(
     checkpoint: Path = DEFAULT_FILTER, episodes: int = 5, out_dir: Path = Path("demo_out"), workers: int = 2
 ) -> str:
     """The main job of ``make demo``: base against the layered filter, a few episodes per family, plus a strip."""
-    from safefilter.eval.closed_loop import (
-        ClosedLoopConfig,
-        markdown_table,
-        resolved_profile,
-        run_closed_loop,
-        summarize,
-    )
+    from safefilter.eval.closed_loop import ClosedLoopConfig, resolved_profile, run_closed_loop
+    from safefilter.eval.report import markdown_table, summarize
 
     if not (checkpoint / "verifier.json").is_file():
-        raise sf.InputError(f"checkpoint: {checkpoint} holds no verifier checkpoint (see docs/verifier.md)")
+        raise sf.CheckpointError(f"checkpoint: {checkpoint} holds no verifier checkpoint (see docs/verifier.md)")
     out_dir.mkdir(parents=True, exist_ok=True)
     config = ClosedLoopConfig(
         methods=("base", "layered"), episodes=episodes, checkpoint=str(checkpoint), workers=workers
