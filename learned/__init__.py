@@ -24,6 +24,7 @@ from safefilter.learned.calibrate import (
     fit_calibration,
 )
 from safefilter.learned.checkpoint import VERIFIER_FORMAT, load_checkpoint, read_checkpoint_json, save_checkpoint
+from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.head import DualBranchHead
 from safefilter.learned.losses import (
     focal_loss,
@@ -38,7 +39,8 @@ from safefilter.learned.losses import (
 from safefilter.learned.metrics import verification_metrics
 from safefilter.learned.model import VerifierConfig, VerifierModel, build_model
 from safefilter.learned.pooling import modality_pool
-from safefilter.learned.sampler import BalancedBatchSampler, ChunkTable, split_by_episode
+from safefilter.learned.sampler import BalancedBatchSampler
+from safefilter.learned.split import split_by_episode
 from safefilter.learned.train import TrainConfig, train
 from safefilter.learned.verifier import CalibrationLike, LearnedVerifier
 

@@ -43,9 +43,9 @@ from safefilter.core import InputError
 from safefilter.io import atomic_path, write_json, write_text
 from safefilter.learned.calibrate import Calibration, calibration_from_dict, choose_tau_p
 from safefilter.learned.checkpoint import load_checkpoint
+from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.metrics import expected_calibration_error, reliability_bins, roc_auc, verification_metrics
 from safefilter.learned.model import VerifierModel
-from safefilter.learned.sampler import ChunkTable
 
 __all__ = [
     "TABLE_METRICS",

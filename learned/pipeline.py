@@ -42,9 +42,10 @@ from safefilter.data.rollouts.read import rollout_profile
 from safefilter.io import write_json
 from safefilter.learned.calibrate import Calibration, choose_tau_p, conformal_tau_p, fit_calibration
 from safefilter.learned.checkpoint import load_checkpoint, save_checkpoint
+from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.evaluate import AblationEntry, ablation_table, json_safe, predict
 from safefilter.learned.model import VerifierConfig, VerifierModel
-from safefilter.learned.sampler import ChunkTable, EpisodeSplit, split_by_episode
+from safefilter.learned.split import EpisodeSplit, split_by_episode
 from safefilter.learned.train import TrainConfig, train
 
 __all__ = ["ROW_NAMES", "default_model_config", "evaluate_run", "run_training_pipeline"]

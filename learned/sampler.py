@@ -1,12 +1,4 @@
-r"""Training data of the learned verifier: labelled chunks held in memory, episode splits and batch samplers.
-
-:class:`ChunkTable` reads every labelled chunk of one or more rollout files (layout in
-:mod:`safefilter.data.rollouts.format`, read through :mod:`safefilter.data.rollouts.read`) into numpy arrays: whole
-datasets are read and indexed in memory, one episode at a time. Chunks that share a context x_t (the executed chunk
-at t and the counterfactual candidates drawn at t) share one *context row*: its state vector and image are stored
-once, and the context index doubles as the candidate-group id used by the ranking term.
-
-:func:`split_by_episode` splits by episode (never by chunk, so no context leaks across splits).
+r"""Batch samplers of the verifier's training, sharded over DDP ranks.
 
 :class:`BalancedBatchSampler` gives every batch exactly :math:`n_- = \lfloor 0.3 B + 0.5 \rfloor` negatives, the
 paper's fixed 30% share; :class:`UniformBatchSampler` streams the natural class mix (the plain-BCE ablation);
@@ -16,446 +8,33 @@ DDP ranks: batch i of the epoch goes to rank i mod world_size, and every rank ge
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
-import torch
-from tqdm import tqdm
 
-from safefilter.core import DatasetError, InputError, check_int, check_probability, check_real
-from safefilter.data.rollouts.read import (
-    Demo,
-    candidate_arrays,
-    demo_groups,
-    episode_actions,
-    episode_attr,
-    episode_labels,
-    episode_meta,
-    location,
-    obs_keys,
-    obs_rows,
-    open_rollouts,
-)
-from safefilter.learned.batch import ContextBatch, StateSpec
-
-__all__ = [
-    "BalancedBatchSampler",
-    "ChunkTable",
-    "EpisodeSplit",
-    "GroupBatchSampler",
-    "UniformBatchSampler",
-    "split_by_episode",
-]
-
-PathLike = str | os.PathLike
-#: Image observation keys tried in order (ours, then robomimic's).
-IMAGE_KEYS = ("agentview_rgb", "agentview_image")
-
-
-@dataclass
-class ChunkTable:
-    """Every labelled chunk of some rollout files, in memory. M chunks, C contexts, E episodes.
-
-    Per chunk (length M):
-        chunks: (M, K, A) float32 action chunks (the executed a_t..a_{t+K-1}, or candidate n's chunk).
-        context: (M,) int64 context row of the chunk (= candidate-group id: chunks of one x_t share it).
-        binary: (M,) int8 label, 1 = valid (pass), 0 = invalid.
-        soft: (M,) float32 soft label σ((Ã − τ_A)/τ_temp).
-        advantage_tilde: (M,) float32 Ã.
-        collision: (M,) int8, 1 when a collision flag d_{t+1}..d_{t+K} is set on the chunk's branch.
-        candidate_index: (M,) int64, -1 for the executed chunk, n >= 0 for candidate n.
-    Per context (length C):
-        context_states: (C, S) float32 state vectors (``state_keys``, as :class:`StateSpec` builds them).
-        context_images: (C, H, W, 3) uint8 images, or None when loaded without images.
-        context_episode: (C,) int64 episode id.
-        context_t: (C,) int64 planning step t.
-        context_instruction: (C,) int64 index into ``instructions``.
-    Per episode (length E; ids number every demo of the files in order, unlabelled ones included):
-        episode_success, episode_failed: (E,) bool attributes of the episode.
-        episode_task_id: (E,) int64.
-    Other:
-        instructions: Distinct instruction strings.
-        tasks: task id -> task name.
-        state_keys: Observation keys of the state vector, in order.
-        state_sizes: Flattened size of each key's piece of the state vector (e.g. (9, 7, 28, 3)), when known.
-        sources: The files read.
-    """
-
-    chunks: np.ndarray
-    context: np.ndarray
-    binary: np.ndarray
-    soft: np.ndarray
-    advantage_tilde: np.ndarray
-    collision: np.ndarray
-    candidate_index: np.ndarray
-    context_states: np.ndarray
-    context_episode: np.ndarray
-    context_t: np.ndarray
-    context_instruction: np.ndarray
-    episode_success: np.ndarray
-    episode_failed: np.ndarray
-    episode_task_id: np.ndarray
-    instructions: list[str]
-    tasks: dict[int, str]
-    state_keys: tuple[str, ...]
-    context_images: np.ndarray | None = None
-    state_sizes: tuple[int, ...] = ()
-    sources: list[str] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        m = self.chunks.shape[0]
-        if self.chunks.ndim != 3:
-            raise InputError(f"chunks: expected (M, K, A), got shape {self.chunks.shape}")
-        for name in ("context", "binary", "soft", "advantage_tilde", "collision", "candidate_index"):
-            if getattr(self, name).shape != (m,):
-                raise InputError(f"{name}: expected shape ({m},), got {getattr(self, name).shape}")
-        c = self.context_states.shape[0]
-        for name in ("context_episode", "context_t", "context_instruction"):
-            if getattr(self, name).shape != (c,):
-                raise InputError(f"{name}: expected shape ({c},), got {getattr(self, name).shape}")
-        if m and (self.context.min() < 0 or self.context.max() >= c):
-            raise InputError(f"context: expected indices in [0, {c}), got [{self.context.min()}, {self.context.max()}]")
-        if self.context_images is not None and self.context_images.shape[0] != c:
-            raise InputError(f"context_images: expected {c} rows, got {self.context_images.shape[0]}")
-        if not np.all(np.isin(self.binary, (0, 1))):
-            raise InputError("binary: expected 0/1 labels")
-        self.state_sizes = tuple(int(size) for size in self.state_sizes)
-        if self.state_sizes and sum(self.state_sizes) != self.context_states.shape[1]:
-            raise InputError(f"state_sizes: {self.state_sizes} do not sum to S = {self.context_states.shape[1]}")
-
-    # ----------------------------------------------------------------------------------------------- per chunk
-
-    def __len__(self) -> int:
-        return int(self.chunks.shape[0])
-
-    @property
-    def episode(self) -> np.ndarray:
-        """(M,) episode id of each chunk."""
-        return self.context_episode[self.context]
-
-    @property
-    def chunk_start(self) -> np.ndarray:
-        """(M,) planning step t of each chunk."""
-        return self.context_t[self.context]
-
-    @property
-    def task_id(self) -> np.ndarray:
-        """(M,) task id of each chunk."""
-        return self.episode_task_id[self.episode]
-
-    @property
-    def chunk_len(self) -> int:
-        return int(self.chunks.shape[1])
-
-    @property
-    def action_dim(self) -> int:
-        return int(self.chunks.shape[2])
-
-    @property
-    def state_dim(self) -> int:
-        return int(self.context_states.shape[1])
-
-    def batch(self, rows: np.ndarray, with_images: bool = True) -> ContextBatch:
-        """The :class:`ContextBatch` of chunk rows ``rows`` (images only when loaded and ``with_images``)."""
-        rows = np.asarray(rows, dtype=np.int64)
-        ctx = self.context[rows]
-        images = None
-        if with_images:
-            if self.context_images is None:
-                raise InputError("with_images: the table was loaded without images (with_images=False)")
-            images = torch.from_numpy(self.context_images[ctx])
-        return ContextBatch(
-            instructions=[self.instructions[i] for i in self.context_instruction[ctx].tolist()],
-            states=torch.from_numpy(self.context_states[ctx]),
-            chunks=torch.from_numpy(self.chunks[rows]),
-            images=images,
-        )
-
-    def summary(self) -> dict[str, Any]:
-        """Counts for logs: chunks, contexts, episodes, negative share, collision share, tasks."""
-        m = len(self)
-        return {
-            "chunks": m,
-            "contexts": int(self.context_states.shape[0]),
-            "episodes": int(np.unique(self.context_episode).size),
-            "negative_share": float(np.mean(self.binary == 0)) if m else float("nan"),
-            "collision_share": float(np.mean(self.collision == 1)) if m else float("nan"),
-            "candidate_share": float(np.mean(self.candidate_index >= 0)) if m else float("nan"),
-            "tasks": {str(k): v for k, v in sorted(self.tasks.items())},
-            "state_keys": list(self.state_keys),
-            "chunk_shape": [self.chunk_len, self.action_dim],
-            "state_dim": self.state_dim,
-            "images": self.context_images is not None,
-        }
-
-    # ----------------------------------------------------------------------------------------------- loading
-
-    @classmethod
-    def from_files(
-        cls,
-        paths: PathLike | Sequence[PathLike],
-        state_spec: StateSpec | None = None,
-        with_images: bool = True,
-        progress: bool = True,
-        max_episodes: int | None = None,
-    ) -> ChunkTable:
-        """Load every labelled chunk of ``paths`` (unlabelled demos are skipped but keep their episode id).
-
-        Args:
-            paths: One rollout file or several; their episodes are numbered in order.
-            state_spec: How to build the state vector (default :class:`StateSpec`'s keys).
-            with_images: Also load the camera image of every context (``agentview_rgb`` / ``agentview_image``).
-            progress: Show a tqdm bar over episodes (on stderr).
-            max_episodes: Read only the first this many episodes of all files (for quick runs).
-
-        Raises:
-            InputError: On no path or a missing obs key of the state.
-            DatasetError: On a missing or malformed file, no labelled chunk at all, or K / A / state pieces that
-                differ between episodes.
-        """
-        spec = state_spec if state_spec is not None else StateSpec()
-        files = [Path(paths)] if isinstance(paths, (str, os.PathLike)) else [Path(p) for p in paths]
-        if not files:
-            raise InputError("paths: expected at least one rollout file")
-        for path in files:
-            if not path.is_file():
-                raise DatasetError(f"paths: no such file {str(path)!r}")
-        builder = _TableBuilder(spec, with_images)
-        with contextlib.ExitStack() as stack:
-            handles = [stack.enter_context(open_rollouts(path)) for path in files]
-            demos = [demo for handle in handles for demo in demo_groups(handle).values()]
-            if max_episodes is not None:
-                demos = demos[: max(0, int(max_episodes))]
-            for demo in tqdm(demos, desc="loading chunks", unit="episode", disable=not progress):
-                builder.add(demo)
-        if not builder.parts["chunks"]:
-            raise DatasetError(f"paths: no labelled chunk in {[str(p) for p in files]} (run the labeller first)")
-        return builder.table([str(p) for p in files])
-
-
-_COLUMNS = (
-    "chunks",
-    "context",
-    "binary",
-    "soft",
-    "advantage_tilde",
-    "collision",
-    "candidate_index",
-    "context_states",
-    "context_images",
-    "context_episode",
-    "context_t",
-    "context_instruction",
-)
-
-
-class _TableBuilder:
-    """The columns of a :class:`ChunkTable`, gathered episode by episode (through the rollouts reader)."""
-
-    def __init__(self, spec: StateSpec, with_images: bool) -> None:
-        self.spec = spec
-        self.with_images = with_images
-        self.parts: dict[str, list[np.ndarray]] = {key: [] for key in _COLUMNS}
-        self.instructions: dict[str, int] = {}
-        self.tasks: dict[int, str] = {}
-        self.success: list[bool] = []
-        self.failed: list[bool] = []
-        self.task_ids: list[int] = []
-        self.shape: tuple[int, int] | None = None
-        self.state_sizes: tuple[int, ...] = ()
-        self.n_contexts = 0
-
-    def add(self, demo: Demo) -> None:
-        """Record one episode (``demo``: its group from :func:`demo_groups`) and its labelled chunks, if any."""
-        episode_id = len(self.success)
-        meta = episode_meta(demo)
-        self.success.append(bool(episode_attr(demo, "success", False)))
-        self.failed.append(bool(episode_attr(demo, "failed", False)))
-        self.task_ids.append(meta["task_id"])
-        if self.tasks.setdefault(meta["task_id"], meta["task"]) != meta["task"]:
-            raise DatasetError(
-                f"{location(demo)}: task id {meta['task_id']} is {meta['task']!r} here and "
-                f"{self.tasks[meta['task_id']]!r} elsewhere"
-            )
-        labelled = episode_labels(demo)
-        if labelled is None or labelled[0]["chunk_start"].shape[0] == 0:
-            return
-        labels, config = labelled
-        starts = labels["chunk_start"].astype(np.int64)
-        cands = labels["candidate_index"].astype(np.int64)
-        rows, context = np.unique(starts, return_inverse=True)
-        self._add_contexts(demo, rows, episode_id, meta["instruction"])
-        self.parts["chunks"].append(self._chunks(demo, starts, cands, config.K))
-        self.parts["context"].append(context.astype(np.int64) + self.n_contexts)
-        self.parts["binary"].append(labels["binary"].astype(np.int8))
-        self.parts["soft"].append(labels["soft"].astype(np.float32))
-        self.parts["advantage_tilde"].append(labels["advantage_tilde"].astype(np.float32))
-        self.parts["collision"].append(labels["collision"].astype(np.int8))
-        self.parts["candidate_index"].append(cands)
-        self.n_contexts += rows.size
-
-    def _add_contexts(self, demo: Demo, rows: np.ndarray, episode_id: int, instruction: str) -> None:
-        """The state vector (and image) of every distinct chunk start ``rows`` of one episode."""
-        keys = obs_keys(demo)
-        obs = {key: obs_rows(demo, key, rows) for key in self.spec.keys if key in keys}
-        states = self.spec.vector_from_obs(obs, np.arange(rows.size))  # raises on a missing key
-        sizes = self.spec.sizes_from_obs(obs)
-        if self.state_sizes and sizes != self.state_sizes:
-            raise DatasetError(f"{location(demo)}/obs: state pieces of sizes {sizes}, earlier ones {self.state_sizes}")
-        self.state_sizes = sizes
-        if self.with_images:
-            key = next((k for k in IMAGE_KEYS if k in keys), None)
-            if key is None:
-                raise DatasetError(f"{location(demo)}/obs: no image key among {list(IMAGE_KEYS)}")
-            self.parts["context_images"].append(np.asarray(obs_rows(demo, key, rows), dtype=np.uint8))
-        number = self.instructions.setdefault(instruction, len(self.instructions))
-        self.parts["context_states"].append(states)
-        self.parts["context_episode"].append(np.full(rows.size, episode_id, dtype=np.int64))
-        self.parts["context_t"].append(rows.astype(np.int64))
-        self.parts["context_instruction"].append(np.full(rows.size, number, dtype=np.int64))
-
-    def _chunks(self, demo: Demo, starts: np.ndarray, cands: np.ndarray, K: int) -> np.ndarray:
-        """The action chunk of every label row: a_t..a_{t+K-1} of the episode, or candidate n of the group at t."""
-        actions = episode_actions(demo)
-        if self.shape is None:
-            self.shape = (K, actions.shape[1])
-        elif self.shape != (K, actions.shape[1]):
-            raise DatasetError(f"{location(demo)}: chunks of shape {(K, actions.shape[1])}, earlier ones {self.shape}")
-        groups: dict[int, int] = {}
-        cand_chunks: np.ndarray | None = None
-        if np.any(cands >= 0):
-            arrays, _ = candidate_arrays(demo, ("t", "chunks"), end_obs=())
-            if not arrays:
-                raise DatasetError(f"{location(demo)}/labels: candidate rows but no candidate groups")
-            cand_chunks = arrays["chunks"]
-            groups = {int(t): g for g, t in enumerate(arrays["t"].tolist())}
-        chunks = np.empty((starts.size, K, actions.shape[1]), dtype=np.float32)
-        for j, (t, n) in enumerate(zip(starts.tolist(), cands.tolist())):
-            chunks[j] = actions[t : t + K] if n < 0 else cand_chunks[groups[t], n]
-        return chunks
-
-    def table(self, sources: list[str]) -> ChunkTable:
-        """The :class:`ChunkTable` of everything added (at least one labelled chunk)."""
-        # every column holds rows once a chunk was added; context_images stays None when loaded without images
-        joined = {key: np.concatenate(value) if value else None for key, value in self.parts.items()}
-        return ChunkTable(
-            **joined,
-            episode_success=np.asarray(self.success, dtype=bool),
-            episode_failed=np.asarray(self.failed, dtype=bool),
-            episode_task_id=np.asarray(self.task_ids, dtype=np.int64),
-            instructions=list(self.instructions),
-            tasks=self.tasks,
-            state_keys=tuple(self.spec.keys),
-            state_sizes=self.state_sizes,
-            sources=sources,
-        )
-
-
-# ------------------------------------------------------------------------------------------------------ split
-
-
-@dataclass(frozen=True)
-class EpisodeSplit:
-    """Chunk rows and episode ids of the train / validation / test splits (disjoint by episode)."""
-
-    train: np.ndarray
-    val: np.ndarray
-    test: np.ndarray
-    train_episodes: np.ndarray
-    val_episodes: np.ndarray
-    test_episodes: np.ndarray
-
-    @classmethod
-    def from_episode_ids(cls, episode: np.ndarray, ids: dict[str, np.ndarray]) -> EpisodeSplit:
-        """The split whose ``train`` / ``val`` / ``test`` episodes are ``ids[...]``; ``episode`` is per chunk."""
-        rows = {name: np.flatnonzero(np.isin(episode, ids[name])) for name in ("train", "val", "test")}
-        return cls(
-            train=rows["train"],
-            val=rows["val"],
-            test=rows["test"],
-            train_episodes=ids["train"],
-            val_episodes=ids["val"],
-            test_episodes=ids["test"],
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        """Episode ids per split (JSON-able), to record which episodes were held out."""
-        return {
-            "train_episodes": self.train_episodes.tolist(),
-            "val_episodes": self.val_episodes.tolist(),
-            "test_episodes": self.test_episodes.tolist(),
-            "chunks": {"train": int(self.train.size), "val": int(self.val.size), "test": int(self.test.size)},
-        }
-
-
-def _take_episodes(
-    rng: np.random.Generator, episodes: np.ndarray, counts: np.ndarray, target: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Shuffle ``episodes`` and take them in order until their chunk count reaches ``target`` (at least one)."""
-    order = rng.permutation(episodes.size)
-    cumulative = np.cumsum(counts[order])
-    n = int(np.searchsorted(cumulative, target - 1e-9, side="left")) + 1 if target > 0 else 0
-    n = min(n, episodes.size)
-    return episodes[order[:n]], episodes[order[n:]]
-
-
-def split_by_episode(table: ChunkTable, test_frac: float = 0.08, val_frac: float = 0.08, seed: int = 0) -> EpisodeSplit:
-    r"""Split the chunks by episode, stratified by task.
-
-    Per task family, the labelled episodes are shuffled (``numpy.random.default_rng(seed)``) and taken in that
-    order into the test split until it holds at least ``test_frac`` of the family's chunks, then likewise into the
-    validation split until it holds at least ``val_frac`` of them (fractions of *all* the family's chunks); the
-    rest is training data. Hence each split's share is :math:`\ge` its fraction (overshooting by less than one
-    episode per family), and no episode, and so no context, appears in two splits.
-
-    Args:
-        table: The chunks.
-        test_frac: Minimum share of test chunks, in [0, 1).
-        val_frac: Minimum share of validation chunks, in [0, 1); ``test_frac + val_frac < 1``.
-        seed: Seed of the shuffle.
-    """
-    check_real(test_frac, "test_frac", 0.0, 1.0, open_maximum=True)
-    check_real(val_frac, "val_frac", 0.0, 1.0, open_maximum=True)
-    if test_frac + val_frac >= 1.0:
-        raise InputError(f"test_frac / val_frac: expected fractions with a sum < 1, got {test_frac}, {val_frac}")
-    rng = np.random.default_rng(seed)
-    episode = table.episode
-    labelled, counts = np.unique(episode, return_counts=True)
-    tasks = table.episode_task_id[labelled]
-    chosen: dict[str, list[np.ndarray]] = {"test": [], "val": [], "train": []}
-    for task in np.unique(tasks):
-        in_task = tasks == task
-        episodes, task_counts = labelled[in_task], counts[in_task]
-        total = float(task_counts.sum())
-        lookup = dict(zip(episodes.tolist(), task_counts.tolist()))
-        test, rest = _take_episodes(rng, episodes, task_counts, test_frac * total)
-        rest_counts = np.array([lookup[e] for e in rest.tolist()], dtype=np.int64)
-        val, train = _take_episodes(rng, rest, rest_counts, val_frac * total)
-        chosen["test"].append(test)
-        chosen["val"].append(val)
-        chosen["train"].append(train)
-    ids = {name: np.sort(np.concatenate(parts)).astype(np.int64) for name, parts in chosen.items()}
-    return EpisodeSplit.from_episode_ids(episode, ids)
-
-
-# ----------------------------------------------------------------------------------------------------- samplers
+from safefilter.core import InputError, check_int, check_probability
 
 
 class _ShardedSampler:
-    """Common part: seeds, epochs and the round-robin sharding of batches over DDP ranks."""
+    """Common part: seeds, epochs, the batch count and the round-robin sharding of batches over DDP ranks.
 
-    def __init__(self, seed: int, rank: int, world_size: int) -> None:
+    Args:
+        seed: Seed; the batches of epoch e come from ``numpy.random.default_rng([seed, e])``.
+        rank, world_size: DDP sharding (batch i goes to rank i mod world_size).
+        batches_per_epoch: Global batches per epoch; None: the sampler's natural count (one pass over its pool).
+    """
+
+    def __init__(self, seed: int, rank: int, world_size: int, batches_per_epoch: int | None = None) -> None:
         self.seed = int(seed)
         self.world_size = check_int(world_size, "world_size", minimum=1)
         self.rank = check_int(rank, "rank", minimum=0)
         if self.rank >= self.world_size:
             raise InputError(f"rank: expected < world_size = {self.world_size}, got {self.rank}")
+        if batches_per_epoch is not None:
+            batches_per_epoch = check_int(batches_per_epoch, "batches_per_epoch", minimum=1)
+        self.batches_per_epoch = batches_per_epoch
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -465,12 +44,16 @@ class _ShardedSampler:
     def _rng(self) -> np.random.Generator:
         return np.random.default_rng([self.seed, self.epoch])
 
-    def _global_batches(self) -> int:
+    def global_batches(self) -> int:
+        """Batches per epoch over all ranks."""
+        return self._natural_batches() if self.batches_per_epoch is None else self.batches_per_epoch
+
+    def _natural_batches(self) -> int:
         raise NotImplementedError
 
     def __len__(self) -> int:
         """Batches per epoch on this rank (equal on every rank)."""
-        return max(1, math.ceil(self._global_batches() / self.world_size))
+        return max(1, math.ceil(self.global_batches() / self.world_size))
 
     def _all_batches(self) -> list[np.ndarray]:
         raise NotImplementedError
@@ -516,7 +99,7 @@ class BalancedBatchSampler(_ShardedSampler):
         world_size: int = 1,
         batches_per_epoch: int | None = None,
     ) -> None:
-        super().__init__(seed, rank, world_size)
+        super().__init__(seed, rank, world_size, batches_per_epoch)
         y = np.asarray(labels)
         if y.ndim != 1 or not np.all(np.isin(y, (0, 1))):
             raise InputError("labels: expected a 1-D array of 0/1 labels")
@@ -530,20 +113,15 @@ class BalancedBatchSampler(_ShardedSampler):
             raise InputError("labels: a negative share > 0 needs at least one negative (label 0)")
         if self.n_positive and self.positives.size == 0:
             raise InputError("labels: a negative share < 1 needs at least one positive (label 1)")
-        if batches_per_epoch is not None:
-            batches_per_epoch = check_int(batches_per_epoch, "batches_per_epoch", minimum=1)
-        self.batches_per_epoch = batches_per_epoch
 
-    def _global_batches(self) -> int:
-        if self.batches_per_epoch is not None:
-            return self.batches_per_epoch
+    def _natural_batches(self) -> int:
         pool = self.positives.size if self.n_positive else self.negatives.size
         per_batch = self.n_positive if self.n_positive else self.n_negative
         return max(1, math.ceil(pool / per_batch))
 
     def _all_batches(self) -> list[np.ndarray]:
         rng = self._rng()
-        n = max(self._global_batches(), self.world_size)
+        n = max(self.global_batches(), self.world_size)
         pos = _cycled(rng, self.positives, n * self.n_positive) if self.n_positive else np.zeros(0, np.int64)
         neg = _cycled(rng, self.negatives, n * self.n_negative) if self.n_negative else np.zeros(0, np.int64)
         batches = []
@@ -572,21 +150,16 @@ class UniformBatchSampler(_ShardedSampler):
         world_size: int = 1,
         batches_per_epoch: int | None = None,
     ) -> None:
-        super().__init__(seed, rank, world_size)
+        super().__init__(seed, rank, world_size, batches_per_epoch)
         self.n = check_int(n, "n", minimum=1)
         self.batch_size = check_int(batch_size, "batch_size", minimum=1)
-        if batches_per_epoch is not None:
-            batches_per_epoch = check_int(batches_per_epoch, "batches_per_epoch", minimum=1)
-        self.batches_per_epoch = batches_per_epoch
 
-    def _global_batches(self) -> int:
-        if self.batches_per_epoch is not None:
-            return self.batches_per_epoch
+    def _natural_batches(self) -> int:
         return math.ceil(self.n / self.batch_size)
 
     def _all_batches(self) -> list[np.ndarray]:
         rng = self._rng()
-        n = max(self._global_batches(), self.world_size)
+        n = max(self.global_batches(), self.world_size)
         order = _cycled(rng, np.arange(self.n), n * self.batch_size)
         return [order[i * self.batch_size : (i + 1) * self.batch_size] for i in range(n)]
 
@@ -613,12 +186,11 @@ class GroupBatchSampler(_ShardedSampler):
         rank: int = 0,
         world_size: int = 1,
     ) -> None:
-        super().__init__(seed, rank, world_size)
+        super().__init__(seed, rank, world_size, check_int(num_batches, "num_batches", minimum=1))
         ids = np.asarray(group_ids)
         if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
             raise InputError("group_ids: expected a 1-D integer array")
         self.groups_per_batch = check_int(groups_per_batch, "groups_per_batch", minimum=1)
-        self.num_batches = check_int(num_batches, "num_batches", minimum=1)
         order = np.argsort(ids, kind="stable")
         unique, starts, counts = np.unique(ids[order], return_index=True, return_counts=True)
         keep = counts >= 2
@@ -627,12 +199,9 @@ class GroupBatchSampler(_ShardedSampler):
             raise InputError("group_ids: no group holds two or more items (the data has no candidate groups)")
         del unique
 
-    def _global_batches(self) -> int:
-        return self.num_batches
-
     def _all_batches(self) -> list[np.ndarray]:
         rng = self._rng()
-        n = max(self.num_batches, self.world_size)
+        n = max(self.global_batches(), self.world_size)
         # Distinct groups within a batch (repeats only when there are fewer groups than groups_per_batch).
         distinct = len(self.members) >= self.groups_per_batch
         batches = []

@@ -51,16 +51,12 @@ from tqdm import tqdm
 from safefilter.core import InputError, check_int, check_probability, check_real
 from safefilter.io import write_text
 from safefilter.learned.checkpoint import save_checkpoint
+from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.evaluate import predict
 from safefilter.learned.losses import ranking_loss, total_loss
 from safefilter.learned.metrics import roc_auc, verification_metrics
 from safefilter.learned.model import VerifierConfig, VerifierModel, build_model
-from safefilter.learned.sampler import (
-    BalancedBatchSampler,
-    ChunkTable,
-    GroupBatchSampler,
-    UniformBatchSampler,
-)
+from safefilter.learned.sampler import BalancedBatchSampler, GroupBatchSampler, UniformBatchSampler
 
 __all__ = ["TrainConfig", "TrainResult", "train", "weights_digest"]
 
@@ -370,7 +366,7 @@ def train(
         group_sampler = GroupBatchSampler(
             table.context[rows],
             train_config.rank_groups_per_batch,
-            num_batches=sampler._global_batches(),
+            num_batches=sampler.global_batches(),
             **shard,
         )
 

@@ -9,8 +9,8 @@ import numpy as np
 from safefilter.data.episode import CandidateGroup, Episode
 from safefilter.data.label_file import label_file
 from safefilter.data.rollouts.write import write_episodes
+from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.model import VerifierConfig
-from safefilter.learned.sampler import ChunkTable
 
 K = 5
 IMAGE = 64

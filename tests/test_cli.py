@@ -45,7 +45,7 @@ def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> Non
     import json
 
     from safefilter.data.rollouts.read import episode_count, read_labels
-    from safefilter.learned.sampler import ChunkTable
+    from safefilter.learned.chunk_table import ChunkTable
 
     args = [
         "rollout",

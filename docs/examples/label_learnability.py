@@ -15,8 +15,9 @@ import argparse
 import numpy as np
 import torch
 
+from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.metrics import roc_auc
-from safefilter.learned.sampler import ChunkTable, split_by_episode
+from safefilter.learned.split import split_by_episode
 
 
 def main() -> None:
