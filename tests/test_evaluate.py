@@ -11,15 +11,10 @@ import torch
 from _learned_data import synthetic_table, tiny_config, tiny_rollouts
 
 from safefilter.core import InputError
+from safefilter.eval.ablation import AblationEntry, ablation_table
+from safefilter.eval.training_run import ROW_NAMES, evaluate_run, run_training_pipeline
 from safefilter.learned.calibrate import Calibration
-from safefilter.learned.evaluate import (
-    AblationEntry,
-    ablation_table,
-    deployed_tau_p,
-    group_ranking_accuracy,
-    precheck_mask,
-)
-from safefilter.learned.pipeline import ROW_NAMES, evaluate_run, run_training_pipeline
+from safefilter.learned.evaluate import deployed_tau_p, group_ranking_accuracy, precheck_mask
 from safefilter.learned.train import TrainConfig
 from safefilter.learned.verifier import LearnedVerifier
 

@@ -37,6 +37,8 @@ FACE = "face"
 FORBIDDEN_EXTERNAL: dict[str, tuple[str, ...]] = {
     "core": ("pinocchio", "coal", "torch", "pybullet", "h5py", "osqp", "safetensors", "matplotlib"),
     "kinematic": ("torch", "h5py", "matplotlib"),
+    "data": ("matplotlib",),
+    "learned": ("matplotlib",),
     "scheduler": ("torch", "safetensors", "pybullet", "h5py", "matplotlib"),
 }
 #: Modules exempt from an external rule, with the reason (cross-check references load a second engine on purpose).

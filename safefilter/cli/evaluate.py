@@ -16,7 +16,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Re-evaluate the run's checkpoints and write the table."""
-    from safefilter.learned.pipeline import evaluate_run
+    from safefilter.eval.training_run import evaluate_run
 
     evaluate_run(args.run_dir, paths=args.rollouts or None, out_dir=args.out)
     return 0

@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     import safefilter as sf
     from safefilter.cli.ship import ship
-    from safefilter.learned.pipeline import run_training_pipeline
+    from safefilter.eval.training_run import run_training_pipeline
     from safefilter.learned.train import TrainConfig
 
     torch.set_num_threads(args.threads)

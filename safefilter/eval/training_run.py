@@ -2,8 +2,8 @@
 
 :func:`run_training_pipeline` does, in order:
 
-1. load the labelled chunks (:class:`~safefilter.learned.sampler.ChunkTable`);
-2. split by episode (:func:`~safefilter.learned.sampler.split_by_episode`: test >= 8%, validation from the rest);
+1. load the labelled chunks (:class:`~safefilter.learned.chunk_table.ChunkTable`);
+2. split by episode (:func:`~safefilter.learned.split.split_by_episode`: test >= 8%, validation from the rest);
 3. train the full model (focal + soft + reg, 30% negative batches) and, for the ablation, a plain-BCE model on the
    natural stream; optionally a third model with the candidate ranking term;
 4. calibrate the full model's logits on the validation split and choose τ_p there (stated criterion), plus the
@@ -11,7 +11,7 @@
 5. save the deployable checkpoint (``<out>/verifier``: weights, calibration, thresholds, tasks, action space,
    robot hash) through :func:`~safefilter.learned.checkpoint.save_checkpoint`;
 6. evaluate on the test split: the ablation table on all chunks and on precheck-passing chunks, as Markdown,
-   JSON and two PNGs (:func:`~safefilter.learned.evaluate.ablation_table`).
+   JSON and two PNGs (:func:`~safefilter.eval.ablation.ablation_table`).
 
 Run folder layout::
 
@@ -39,11 +39,12 @@ import numpy as np
 
 from safefilter.core import InputError
 from safefilter.data.rollouts.read import rollout_profile
+from safefilter.eval.ablation import AblationEntry, ablation_table
 from safefilter.io import write_json
 from safefilter.learned.calibrate import Calibration, choose_tau_p, conformal_tau_p, fit_calibration
 from safefilter.learned.checkpoint import load_checkpoint, save_checkpoint
 from safefilter.learned.chunk_table import ChunkTable
-from safefilter.learned.evaluate import AblationEntry, ablation_table, json_safe, predict
+from safefilter.learned.evaluate import json_safe, predict
 from safefilter.learned.model import VerifierConfig, VerifierModel
 from safefilter.learned.split import EpisodeSplit, split_by_episode
 from safefilter.learned.train import TrainConfig, train
@@ -386,7 +387,7 @@ def evaluate_run(
         log: Receives the two Markdown tables (default ``print``).
 
     Returns:
-        The ablation JSON document (:func:`~safefilter.learned.evaluate.ablation_table`).
+        The ablation JSON document (:func:`~safefilter.eval.ablation.ablation_table`).
     """
     run = Path(run_dir)
     full_model, meta = load_checkpoint(run / "verifier", robot_hash=robot_hash)
