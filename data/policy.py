@@ -87,7 +87,7 @@ class PolicyProfile:
 #: ``fast``: 0.4 m/s, the pace of the first dataset (v1), on which the shipped verifier was trained.
 #: ``slow``: 0.133 m/s with three times the step limits: episodes three times as long (the default dataset: 104-176
 #: steps on average per family, like LIBERO's), so that a failure's lead-up (the window W = 20 steps) is a small part
-#: of each episode and the negative share drops to about 5 % (docs/data.md).
+#: of each episode and the negative share drops (measured in docs/data.md).
 PROFILES: dict[str, PolicyProfile] = {
     "fast": PolicyProfile("fast", 0.02, 1.0, FAMILY_NOISE),
     "slow": PolicyProfile("slow", 0.02 / 3.0, 3.0, SLOW_FAMILY_NOISE),

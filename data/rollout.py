@@ -143,7 +143,8 @@ def _branches(env: TaskEnv, chunks: np.ndarray, t: int, shared_flag: float, K: i
     end_obs: dict[str, list[np.ndarray]] = {key: [] for key in OBS_KEYS}
     saved = env.snapshot()
     placeholder: dict[str, np.ndarray] = {}
-    # A branch's end image would only feed the critic, which does not look at images: skip the 40 ms renders.
+    # A branch's end image would only feed the critic, which does not look at images: skip their renders (an image
+    # costs more than a step's physics, docs/performance.md).
     env.hold_image = True
     for i in range(1, n):
         obs = None

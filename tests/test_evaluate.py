@@ -97,3 +97,14 @@ def test_pipeline_end_to_end(tmp_path: Path) -> None:
     assert 0.0 <= deployed_tau_p(run / "verifier", "youden") <= 1.0
     with pytest.raises(InputError, match="criterion"):
         deployed_tau_p(run / "verifier", "accuracy")
+
+
+def test_recorded_data_paths_are_relative_below_the_working_directory(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from safefilter.eval.training_run import _portable
+
+    (tmp_path / "datasets").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert _portable(tmp_path / "datasets" / "r.h5") == str(Path("datasets") / "r.h5")
+    assert _portable("datasets/r.h5") == str(Path("datasets") / "r.h5")
+    elsewhere = Path("/") / "elsewhere" / "r.h5"
+    assert _portable(elsewhere) == str(elsewhere)

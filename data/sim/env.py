@@ -32,7 +32,8 @@ class TaskEnv(gymnasium.Env):
     Args:
         family: A name of :data:`~safefilter.data.sim.tasks.FAMILIES` or a :class:`TaskFamily`.
         image_size: Camera image side [px].
-        render_images: Render the camera (about 40 ms per image on this CPU); off, images are zeros.
+        render_images: Render the camera (it costs more than a step's physics: docs/performance.md); off, images
+            are zeros.
         image_every: Render at most every this many steps and hold the image in between (planning steps need it).
         max_steps: Episode step limit; None: the family's ``max_steps`` (a policy profile scales it, see
             :meth:`~safefilter.data.policy.PolicyProfile.max_steps`).

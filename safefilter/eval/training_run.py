@@ -79,6 +79,16 @@ def default_model_config(table: ChunkTable, use_image: bool = True, **backbone_a
     )
 
 
+def _portable(path: str | os.PathLike) -> str:
+    """A recorded data path: relative to the working directory when below it, so that no checkpoint names a
+    folder of the machine it was trained on."""
+    resolved = Path(path).resolve()
+    try:
+        return str(resolved.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def _rank() -> int:
     import torch.distributed as dist
 
@@ -241,7 +251,7 @@ def run_training_pipeline(
         log(f"split by episode: train {split.train.size}, val {split.val.size}, test {split.test.size} chunks")
     profiles = {rollout_profile(p) for p in table.sources}
     data_meta = {
-        "paths": [str(Path(p).resolve()) for p in table.sources],
+        "paths": [_portable(p) for p in table.sources],
         "max_episodes": max_episodes,
         # The base-policy pace of the data: the closed-loop evaluation runs the policy the verifier was trained on.
         "profile": profiles.pop() if len(profiles) == 1 else None,
