@@ -171,3 +171,14 @@ def test_ship_writes_the_filter_folder_and_says_so(tmp_path: Path, capsys: pytes
     assert capsys.readouterr().out == f"pretrained filter: {out} (deployed tau_p 0.3000, criterion checkpoint)\n"
     assert json.loads((out / "filter.json").read_text())["tau_p"] == 0.3
     assert sf.SafetyFilter.from_pretrained(out).tau_p == 0.3
+
+
+def test_options_forwards_the_named_arguments() -> None:
+    import argparse
+
+    from safefilter.cli.names import options
+
+    args = argparse.Namespace(batch_size=8, lr=0.1, out="x")
+    assert options(args, "batch_size", "lr") == {"batch_size": 8, "lr": 0.1}
+    with pytest.raises(AttributeError):
+        options(args, "epochs")

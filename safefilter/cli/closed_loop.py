@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from safefilter.cli.names import FAMILY_NAMES
+from safefilter.cli.names import FAMILY_NAMES, options
 from safefilter.paths import DEFAULT_FILTER
 
 
@@ -38,12 +38,7 @@ def run(args: argparse.Namespace) -> int:
     config = ClosedLoopConfig(
         families=tuple(f for f in args.families.split(",") if f),
         methods=tuple(m for m in args.methods.split(",") if m),
-        episodes=args.episodes,
-        n_max=args.n_max,
-        warmup=args.warmup,
-        checkpoint=args.checkpoint,
-        workers=args.workers,
-        batched=args.batched,
+        **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
     )
     records = run_closed_loop(config)
     for earlier in args.merge:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from safefilter.cli.names import options
+
 
 def register(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("dynamics", help="train the learned dynamics world model, or measure a saved one")
@@ -42,18 +44,8 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     if args.action == "train":
-        model = train_dynamics(
-            args.data,
-            args.out,
-            epochs=args.epochs,
-            seed=args.seed,
-            hidden=args.hidden,
-            layers=args.layers,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            rotation_weight=args.rotation_weight,
-            max_episodes=args.max_episodes,
-        )
+        hyperparameters = ("epochs", "seed", "hidden", "layers", "batch_size", "lr", "rotation_weight", "max_episodes")
+        model = train_dynamics(args.data, args.out, **options(args, *hyperparameters))
         out = Path(args.out)
         print(f"trained in {model.meta['seconds']:.0f} s, best epoch {model.meta['best_epoch']}; saved to {out}")
     else:

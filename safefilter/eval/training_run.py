@@ -101,6 +101,34 @@ def _split_from_meta(table: ChunkTable, split: dict[str, Any]) -> EpisodeSplit:
     return EpisodeSplit.from_episode_ids(episode, ids)
 
 
+def _ablation(
+    table: ChunkTable,
+    split: EpisodeSplit,
+    raw_model: VerifierModel | None,
+    full_model: VerifierModel,
+    calibration: Calibration,
+    tau_p: float,
+    conformal: dict[str, Any] | None,
+    ranking: tuple[VerifierModel, Calibration, float, float] | None,
+    batch_size: int,
+    progress: bool,
+    out: Path,
+    tau_choice: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """The ablation table of the test split (rows of :data:`ROW_NAMES`), written under ``out``."""
+    entries = _entries(
+        table, split.test, raw_model, full_model, calibration, tau_p, conformal, ranking, batch_size, progress
+    )
+    return ablation_table(
+        table,
+        split.test,
+        entries,
+        out,
+        extra={"tau_choice": tau_choice, "split": split.to_dict()},
+        plot_entries=3 if raw_model is not None else 2,
+    )
+
+
 def _entries(
     table: ChunkTable,
     test_rows: np.ndarray,
@@ -330,9 +358,9 @@ def run_training_pipeline(
     checkpoint = save_checkpoint(out / "verifier", full.model, model_config, meta)
     log(f"checkpoint: {checkpoint.parent}")
 
-    entries = _entries(
+    document = _ablation(
         table,
-        split.test,
+        split,
         raw.model if raw is not None else None,
         full.model,
         calibration,
@@ -341,14 +369,8 @@ def run_training_pipeline(
         ranking,
         batch_size,
         progress,
-    )
-    document = ablation_table(
-        table,
-        split.test,
-        entries,
-        out / "eval",
-        extra={"tau_choice": choice.to_dict(), "split": split.to_dict()},
-        plot_entries=3 if raw is not None else 2,
+        out=out / "eval",
+        tau_choice=choice.to_dict(),
     )
     log(document["markdown"])
     summary = json_safe(
@@ -422,9 +444,9 @@ def evaluate_run(
         raw_model, _ = load_checkpoint(run / "train_raw_bce", robot_hash=None)
     calibration = Calibration.from_dict(meta["calibration"])
     conformal = meta.get("conformal")
-    entries = _entries(
+    document = _ablation(
         table,
-        split.test,
+        split,
         raw_model,
         full_model,
         calibration,
@@ -433,14 +455,8 @@ def evaluate_run(
         None,
         batch_size,
         progress,
-    )
-    document = ablation_table(
-        table,
-        split.test,
-        entries,
-        Path(out_dir) if out_dir is not None else run / "eval",
-        extra={"tau_choice": meta.get("tau_choice"), "split": split.to_dict()},
-        plot_entries=3 if raw_model is not None else 2,
+        out=Path(out_dir) if out_dir is not None else run / "eval",
+        tau_choice=meta.get("tau_choice"),
     )
     log(document["markdown"])
     return document
