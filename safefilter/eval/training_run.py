@@ -115,36 +115,12 @@ def _ablation(
     out: Path,
     tau_choice: dict[str, Any] | None,
 ) -> dict[str, Any]:
-    """The ablation table of the test split (rows of :data:`ROW_NAMES`), written under ``out``."""
-    entries = _entries(
-        table, split.test, raw_model, full_model, calibration, tau_p, conformal, ranking, batch_size, progress
-    )
-    return ablation_table(
-        table,
-        split.test,
-        entries,
-        out,
-        extra={"tau_choice": tau_choice, "split": split.to_dict()},
-        plot_entries=3 if raw_model is not None else 2,
-    )
-
-
-def _entries(
-    table: ChunkTable,
-    test_rows: np.ndarray,
-    raw_model: VerifierModel | None,
-    full_model: VerifierModel,
-    calibration: Calibration,
-    tau_p: float,
-    conformal: dict[str, Any] | None,
-    ranking: tuple[VerifierModel, Calibration, float, float] | None,
-    batch_size: int,
-    progress: bool,
-) -> list[AblationEntry]:
-    full_logits, _ = predict(full_model, table, test_rows, batch_size=batch_size, progress=progress)
+    """The ablation table of the test split (rows of :data:`ROW_NAMES`, then the variants), written under ``out``."""
+    rows = split.test
+    full_logits, _ = predict(full_model, table, rows, batch_size=batch_size, progress=progress)
     entries = []
     if raw_model is not None:
-        raw_logits, _ = predict(raw_model, table, test_rows, batch_size=batch_size, progress=progress)
+        raw_logits, _ = predict(raw_model, table, rows, batch_size=batch_size, progress=progress)
         entries.append(AblationEntry(ROW_NAMES[0], _ROW_DESCRIPTIONS[0], raw_logits, Calibration(), 0.5))
     entries.append(AblationEntry(ROW_NAMES[1], _ROW_DESCRIPTIONS[1], full_logits, Calibration(), 0.5))
     entries.append(AblationEntry(ROW_NAMES[2], _ROW_DESCRIPTIONS[2], full_logits, calibration, tau_p))
@@ -160,7 +136,7 @@ def _entries(
         )
     if ranking is not None:
         model, rank_calibration, rank_tau, lam = ranking
-        logits, _ = predict(model, table, test_rows, batch_size=batch_size, progress=progress)
+        logits, _ = predict(model, table, rows, batch_size=batch_size, progress=progress)
         entries.append(
             AblationEntry(
                 f"Ours + ranking term (lambda_rank={lam:g})",
@@ -170,7 +146,8 @@ def _entries(
                 rank_tau,
             )
         )
-    return entries
+    extra = {"tau_choice": tau_choice, "split": split.to_dict()}
+    return ablation_table(table, rows, entries, out, extra=extra, plot_entries=3 if raw_model is not None else 2)
 
 
 def _calibrate(
