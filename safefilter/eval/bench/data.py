@@ -6,6 +6,15 @@ import tempfile
 import time
 from pathlib import Path
 
+import torch
+
+from safefilter.data.critic.features import feature_dim
+from safefilter.data.critic.model import Critic
+from safefilter.data.critic.network import ValueNetwork
+from safefilter.data.label_file import label_file
+from safefilter.data.parallel import RunSpec, generate
+from safefilter.data.policy import get_profile
+from safefilter.data.rollout import RolloutConfig
 from safefilter.eval.bench.report import report_title
 
 
@@ -24,15 +33,6 @@ def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False
     Returns:
         A Markdown report (also printed by the CLI).
     """
-    import torch
-
-    from safefilter.data.critic.features import feature_dim
-    from safefilter.data.critic.model import Critic
-    from safefilter.data.critic.network import ValueNetwork
-    from safefilter.data.label_file import label_file
-    from safefilter.data.parallel import RunSpec, generate
-    from safefilter.data.policy import get_profile
-    from safefilter.data.rollout import RolloutConfig
 
     pace = get_profile(profile).name
     torch.set_num_threads(1)

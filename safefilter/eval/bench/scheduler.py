@@ -9,8 +9,13 @@ import numpy as np
 
 import safefilter as sf
 from safefilter.core import State
+from safefilter.data.policy import ScriptedPolicy
+from safefilter.data.rollout import candidate_seed
 from safefilter.eval.bench.report import report_title
 from safefilter.eval.bench.verifier import bench_profile, bench_verifier_model, close_envs, recorded_states
+from safefilter.filter import SafetyFilter
+from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.repair import Repair
 from safefilter.scheduler.scheduler import BatchSampler, Sampler, Scheduler
 
 
@@ -25,11 +30,6 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
     Returns:
         A Markdown report (also printed by the CLI).
     """
-    from safefilter.data.policy import ScriptedPolicy
-    from safefilter.data.rollout import candidate_seed
-    from safefilter.filter import SafetyFilter
-    from safefilter.kinematic.checker import KinematicChecker
-    from safefilter.kinematic.repair import Repair
 
     if quick:
         n_states = 20

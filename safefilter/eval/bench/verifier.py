@@ -11,9 +11,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 import safefilter as sf
+from safefilter.data.policy import env_and_policy
+from safefilter.data.rollout import candidate_seed
 from safefilter.eval.bench.report import percentiles_ms, report_title
+from safefilter.eval.closed_loop import checkpoint_profile, state_from_env
+from safefilter.learned.batch import StateSpec
+from safefilter.learned.model import VerifierConfig, build_model
+from safefilter.learned.verifier import LearnedVerifier
 
 #: (state, obs, env) at one planning step of a base-policy episode.
 Recorded = tuple[sf.State, dict[str, np.ndarray], Any]
@@ -25,9 +32,6 @@ def recorded_states(n_states: int, seed: int = 0, profile: str | None = None) ->
     The episodes' environments stay open (the scheduler bench reads their robots and scenes); close them with
     :func:`close_envs`.
     """
-    from safefilter.data.policy import env_and_policy
-    from safefilter.data.rollout import candidate_seed
-    from safefilter.eval.closed_loop import state_from_env
 
     out: list[Recorded] = []
     families = ("pick_place", "push", "reach", "two_stage")
@@ -62,11 +66,6 @@ def bench_verifier_model(checkpoint: str) -> tuple[Any, str]:
     Returns:
         ``(verifier, source)``: the verifier and, for the report, where it came from.
     """
-    import torch
-
-    from safefilter.learned.batch import StateSpec
-    from safefilter.learned.model import VerifierConfig, build_model
-    from safefilter.learned.verifier import LearnedVerifier
 
     torch.set_num_threads(1)
     if (Path(checkpoint) / "verifier.json").is_file():
@@ -78,7 +77,6 @@ def bench_verifier_model(checkpoint: str) -> tuple[Any, str]:
 
 def bench_profile(checkpoint: str) -> str | None:
     """The base-policy profile the checkpoint's verifier was trained on (None without a checkpoint: the default)."""
-    from safefilter.eval.closed_loop import checkpoint_profile
 
     return checkpoint_profile(checkpoint) if (Path(checkpoint) / "verifier.json").is_file() else None
 
