@@ -1,4 +1,4 @@
-"""THE reader of rollouts files (layout in :mod:`safefilter.data.rollouts.format`, or plain robomimic / LIBERO).
+"""The one reader of rollouts files (layout in :mod:`safefilter.data.rollouts.format`, or plain robomimic / LIBERO).
 
 Two levels:
 
