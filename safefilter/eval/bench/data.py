@@ -33,7 +33,6 @@ def bench_data(episodes_per_family: int = 10, seed: int = 0, quick: bool = False
     Returns:
         A Markdown report (also printed by the CLI).
     """
-
     pace = get_profile(profile).name
     torch.set_num_threads(1)
     if quick:

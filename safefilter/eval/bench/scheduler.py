@@ -30,7 +30,6 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
     Returns:
         A Markdown report (also printed by the CLI).
     """
-
     if quick:
         n_states = 20
     verifier, source = bench_verifier_model(checkpoint)

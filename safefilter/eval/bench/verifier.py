@@ -32,7 +32,6 @@ def recorded_states(n_states: int, seed: int = 0, profile: str | None = None) ->
     The episodes' environments stay open (the scheduler bench reads their robots and scenes); close them with
     :func:`close_envs`.
     """
-
     out: list[Recorded] = []
     families = ("pick_place", "push", "reach", "two_stage")
     episode = 0
@@ -66,7 +65,6 @@ def bench_verifier_model(checkpoint: str) -> tuple[Any, str]:
     Returns:
         ``(verifier, source)``: the verifier and, for the report, where it came from.
     """
-
     torch.set_num_threads(1)
     if (Path(checkpoint) / "verifier.json").is_file():
         return LearnedVerifier.from_checkpoint(checkpoint), f"checkpoint {checkpoint}"
