@@ -16,7 +16,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from safefilter.core import InputError, as_float_array
+from safefilter.core import InputError, as_float_array, check_real
 
 ArrayOrMap = Sequence[float] | np.ndarray | Mapping[str, float] | float | None
 
@@ -91,8 +91,21 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-def _per_joint(value: ArrayOrMap, name: str, joint_names: Sequence[str], base: np.ndarray) -> np.ndarray:
-    """Override ``base`` by a scalar, a full array or a ``{joint_name: value}`` map."""
+def _limit_value(value: object, name: str, allow_inf: bool) -> float:
+    """One override value: a real number, never NaN; +inf only where it means "no limit" (``allow_inf``)."""
+    if allow_inf and isinstance(value, (float, np.floating)) and value == np.inf:
+        return float("inf")
+    return check_real(value, name)
+
+
+def _per_joint(
+    value: ArrayOrMap, name: str, joint_names: Sequence[str], base: np.ndarray, allow_inf: bool = False
+) -> np.ndarray:
+    """Override ``base`` by a scalar, a full array or a ``{joint_name: value}`` map.
+
+    Overrides must be real numbers: NaN compares False with everything and would switch a limit off, so it is
+    refused, and so is inf, except for velocity and acceleration limits (``allow_inf``), where +inf means none.
+    """
     out = base.astype(np.float64, copy=True)
     if value is None:
         return out
@@ -100,12 +113,17 @@ def _per_joint(value: ArrayOrMap, name: str, joint_names: Sequence[str], base: n
         for joint, v in value.items():
             if joint not in joint_names:
                 raise InputError(f"{name}: unknown joint {joint!r}; expected one of {list(joint_names)}")
-            out[list(joint_names).index(joint)] = float(v)
+            out[list(joint_names).index(joint)] = _limit_value(v, f"{name}[{joint!r}]", allow_inf)
         return out
     if np.isscalar(value):
-        out[:] = float(value)  # type: ignore[arg-type]
+        out[:] = _limit_value(value, name, allow_inf)
         return out
-    return as_float_array(value, name, (len(joint_names),))
+    if isinstance(value, (str, bytes)):
+        raise InputError(f"{name}: expected a number, an array of {len(joint_names)} or a joint -> value map")
+    values = np.asarray(value, dtype=object).ravel().tolist() if np.ndim(value) == 1 else None
+    if values is None or len(values) != len(joint_names):
+        return as_float_array(value, name, (len(joint_names),))  # raises, naming the expected shape
+    return np.array([_limit_value(v, f"{name}[{i}]", allow_inf) for i, v in enumerate(values)], dtype=np.float64)
 
 
 def _resolve_package_uris(urdf_text: str, package_dirs: Sequence[Path]) -> str:
@@ -189,9 +207,13 @@ class Robot:
 
         self.position_lower = _per_joint(position_lower, "position_lower", self.joint_names, model.lowerPositionLimit)
         self.position_upper = _per_joint(position_upper, "position_upper", self.joint_names, model.upperPositionLimit)
-        self.velocity_limit = _per_joint(velocity_limit, "velocity_limit", self.joint_names, model.velocityLimit)
+        self.velocity_limit = _per_joint(
+            velocity_limit, "velocity_limit", self.joint_names, model.velocityLimit, allow_inf=True
+        )
         default_acc = np.full(self.nq, np.inf)
-        self.acceleration_limit = _per_joint(acceleration_limit, "acceleration_limit", self.joint_names, default_acc)
+        self.acceleration_limit = _per_joint(
+            acceleration_limit, "acceleration_limit", self.joint_names, default_acc, allow_inf=True
+        )
         self.joint_margin = _per_joint(joint_margin, "joint_margin", self.joint_names, np.zeros(self.nq))
         for label, array in (("velocity_limit", self.velocity_limit), ("acceleration_limit", self.acceleration_limit)):
             if np.any(array <= 0) or np.any(np.isnan(array)):

@@ -236,6 +236,11 @@ def as_float_array(value: Any, name: str, shape: tuple[int | None, ...]) -> np.n
     return array
 
 
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
 @dataclass
 class State:
     """What the robot is doing now.
@@ -257,21 +262,40 @@ class State:
     t: int = 0
     obs: dict[str, np.ndarray] = field(default_factory=dict)
 
-    def __post_init__(self) -> None:
-        self.q = as_float_array(self.q, "state.q", (None,))
-        if self.dq is not None:
-            self.dq = as_float_array(self.dq, "state.dq", (self.q.shape[0],))
-        if self.image is not None:
-            image = np.asarray(self.image)
+    def __setattr__(self, name: str, value: Any) -> None:
+        # Every assignment, in __init__ and after it, goes through the field's validation, and the arrays a State
+        # holds are read-only copies: a State cannot be changed into an invalid one behind the checks' back.
+        object.__setattr__(self, name, self._validated(name, value))
+
+    def _validated(self, name: str, value: Any) -> Any:
+        if name == "q":
+            q = _read_only(as_float_array(value, "state.q", (None,)))
+            dq = self.__dict__.get("dq")
+            if dq is not None and dq.shape != q.shape:
+                raise InputError(f"state.q: expected shape {dq.shape} to match state.dq, got {q.shape}")
+            return q
+        if name == "dq":
+            return None if value is None else _read_only(as_float_array(value, "state.dq", (self.q.shape[0],)))
+        if name == "image":
+            if value is None:
+                return None
+            image = np.array(value)
             if image.ndim != 3 or image.shape[2] != 3:
                 raise InputError(f"state.image: expected shape (H, W, 3), got {image.shape}")
-            self.image = image
-        if self.instruction is not None and not isinstance(self.instruction, str):
-            raise InputError(f"state.instruction: expected str, got {type(self.instruction).__name__}")
-        self.t = check_int(self.t, "state.t", minimum=0)
-        if not isinstance(self.obs, Mapping):
-            raise InputError(f"state.obs: expected a mapping of name -> array, got {type(self.obs).__name__}")
-        self.obs = {
-            str(key): as_float_array(np.ravel(np.asarray(value, dtype=object)).tolist(), f"state.obs[{key!r}]", (None,))
-            for key, value in self.obs.items()
-        }
+            return _read_only(image)
+        if name == "instruction":
+            if value is not None and not isinstance(value, str):
+                raise InputError(f"state.instruction: expected str, got {type(value).__name__}")
+            return value
+        if name == "t":
+            return check_int(value, "state.t", minimum=0)
+        if name == "obs":
+            if not isinstance(value, Mapping):
+                raise InputError(f"state.obs: expected a mapping of name -> array, got {type(value).__name__}")
+            return {
+                str(key): _read_only(
+                    as_float_array(np.ravel(np.asarray(item, dtype=object)).tolist(), f"state.obs[{key!r}]", (None,))
+                )
+                for key, item in value.items()
+            }
+        raise AttributeError(f"State has no field {name!r}")

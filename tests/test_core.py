@@ -74,3 +74,36 @@ def test_state_obs_are_flat_float_arrays_and_malformed_ones_raise() -> None:
     for bad, needle in (({"goal": "abc"}, "state.obs['goal']"), ({"goal": [np.nan]}, "finite"), ([1.0], "mapping")):
         with pytest.raises(InputError, match=re.escape(needle)):
             State(q=np.zeros(3), obs=bad)
+
+
+def test_a_state_cannot_be_mutated_into_an_invalid_one() -> None:
+    state = sf.State(q=np.zeros(9), dq=np.zeros(9), image=np.zeros((4, 4, 3), np.uint8), obs={"goal": [1.0, 2.0, 3.0]})
+    for array in (state.q, state.dq, state.image, state.obs["goal"]):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = np.nan
+    with pytest.raises(sf.InputError, match="state.q: expected finite values"):
+        state.q = np.full(9, np.nan)
+    with pytest.raises(sf.InputError, match="state.dq: expected finite values"):
+        state.dq = np.full(9, np.nan)
+    with pytest.raises(sf.InputError, match=r"state.q: expected shape \(9,\) to match state.dq"):
+        state.q = np.zeros(7)
+    with pytest.raises(sf.InputError, match="state.t"):
+        state.t = -1
+    with pytest.raises(sf.InputError, match="state.obs"):
+        state.obs = {"goal": [np.inf]}
+    with pytest.raises(AttributeError, match="no field 'qq'"):
+        state.qq = np.zeros(9)
+    state.q = np.ones(9)  # a valid assignment is validated and stored read-only too
+    assert state.q.tolist() == [1.0] * 9 and not state.q.flags.writeable
+    assert state.dq is not None and state.dq.tolist() == [0.0] * 9
+
+
+def test_scheduler_refuses_a_chunk_from_a_state_set_to_nan() -> None:
+    robot = sf.Robot.from_preset("panda")
+    checker = sf.KinematicChecker(robot, sf.Scene(), sf.JointPosition(dt=0.05))
+    state = sf.State(q=robot.home.copy())
+    with pytest.raises(ValueError, match="read-only"):
+        state.q[0] = np.nan  # the mutation that used to pass silently
+    chunk = np.repeat(robot.home[None], 5, axis=0)
+    chunk[:, 0] += 0.3
+    assert not checker.check(chunk, state).passed  # 0.3 rad in one 50 ms step exceeds joint 1's velocity limit

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -104,3 +105,36 @@ def test_frame_pose_matches_pinocchio(panda: sf.Robot) -> None:
     data = panda.model.createData()
     pin.framesForwardKinematics(panda.model, data, panda.home)
     np.testing.assert_allclose(panda.frame_pose(panda.home), data.oMf[panda.ee_frame_id].homogeneous)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        ({"position_upper": float("nan")}, "position_upper"),
+        ({"position_lower": float("nan")}, "position_lower"),
+        ({"joint_margin": float("nan")}, "joint_margin"),
+        ({"position_upper": {"panda_joint1": float("nan")}}, "position_upper['panda_joint1']"),
+        ({"position_upper": float("inf")}, "position_upper"),
+        ({"position_lower": [-1.0] * 8 + [float("-inf")]}, "position_lower[8]"),
+        ({"velocity_limit": "fast"}, "velocity_limit"),
+        ({"velocity_limit": float("nan")}, "velocity_limit"),
+        ({"acceleration_limit": {"panda_joint2": float("-inf")}}, "acceleration_limit"),
+        ({"acceleration_limit": True}, "acceleration_limit"),
+    ],
+)
+def test_non_finite_or_non_numeric_limit_overrides_are_refused(overrides: dict, field: str) -> None:
+    with pytest.raises(sf.InputError, match=re.escape(field)):
+        sf.Robot.from_preset("panda", **overrides)
+
+
+def test_a_nan_limit_can_no_longer_let_a_chunk_past_joint_1() -> None:
+    # With position_upper=nan accepted, this chunk (joint 1 to 2.95 rad, past its 2.8973 rad limit) passed.
+    robot = sf.Robot.from_preset("panda", velocity_limit=float("inf"), acceleration_limit=float("inf"))
+    assert np.isinf(robot.velocity_limit).all()  # +inf stays allowed where it means "no limit"
+    checker = sf.KinematicChecker(robot, sf.Scene(), sf.JointPosition(dt=0.05))
+    start = robot.home.copy()
+    start[0] = 2.85
+    chunk = np.repeat(start[None], 5, axis=0)
+    chunk[-1, 0] = 2.95
+    verdict = checker.check(chunk, sf.State(q=start))
+    assert not verdict.passed and verdict.reasons[0].kind == sf.ViolationKind.JOINT_LIMIT
