@@ -209,9 +209,19 @@ class SafetyFilter:
                 waypoints=verdict.waypoints,
                 info={"repair_failure": "error", "repair_detail": f"{type(error).__name__}: {error}"},
             )
-        # The repair's contract: a repaired chunk has passed the full kinematic check. Hold it to that.
+        # The repair's contract: a repaired chunk has passed the full kinematic check. Hold it to that, and check
+        # it again here: a repair (or a subclass) that claims success for a chunk that fails is not believed.
         if repaired.status == Status.REPAIRED and (repaired.chunk is None or repaired.reasons or not repaired.passed):
             return Verdict.reject(list(verdict.reasons), chunk=verdict.chunk, info={"repair_failure": "contract"})
+        if repaired.passed:
+            recheck = self.checker.check(repaired.chunk, state)
+            if not recheck.passed:
+                return Verdict.reject(
+                    list(recheck.reasons),
+                    chunk=verdict.chunk,
+                    waypoints=verdict.waypoints,
+                    info={"repair_failure": "recheck", "repair_detail": "the repaired chunk fails the kinematic check"},
+                )
         return repaired
 
     def _score(
@@ -247,7 +257,12 @@ class SafetyFilter:
         try:
             if not isinstance(output, (tuple, list)) or len(output) != 2:
                 raise ValueError("expected a pair (p, a_hat)")
-            p, a_hat = (np.asarray(x, dtype=np.float64) for x in output)
+            p, a_hat = (np.asarray(x) for x in output)
+            for name, values in (("p", p), ("a_hat", a_hat)):
+                # Only real numbers count: a string "0.99" or a bool True is a fault, never coerced into a pass.
+                if values.dtype.kind not in "fiu":
+                    raise ValueError(f"expected real numbers for {name}, got dtype {values.dtype}")
+            p, a_hat = p.astype(np.float64), a_hat.astype(np.float64)
             if p.shape != (n,) or a_hat.shape != (n,):
                 raise ValueError(f"expected p and a_hat of shape ({n},), got {p.shape} and {a_hat.shape}")
         except (TypeError, ValueError, RuntimeError) as error:

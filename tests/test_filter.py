@@ -54,6 +54,12 @@ class BrokenVerifier:
             return np.full(n, 1.5), np.ones(n)
         if self.how == "not_a_pair":
             return np.ones(n)
+        if self.how == "string_p":
+            return np.full(n, "0.99"), np.ones(n)
+        if self.how == "bool_p":
+            return np.full(n, True), np.ones(n)
+        if self.how == "object_p":
+            return [0.99] * (n - 1) + [None], np.ones(n)
         raise AssertionError(self.how)
 
 
@@ -118,7 +124,9 @@ def test_kinematic_reject_never_reaches_the_verifier(setup: tuple) -> None:
     assert verdict.info["layer_reasons"]["kinematic"] == verdict.reasons
 
 
-@pytest.mark.parametrize("how", ["raise", "slow", "nan", "inf_a_hat", "shape", "range", "not_a_pair"])
+@pytest.mark.parametrize(
+    "how", ["raise", "slow", "nan", "inf_a_hat", "shape", "range", "not_a_pair", "string_p", "bool_p", "object_p"]
+)
 def test_faulty_verifier_rejects(setup: tuple, how: str) -> None:
     checker, repair, q0 = setup
     flt = SafetyFilter(checker, BrokenVerifier(how), repair, verifier_budget_s=0.01)
@@ -238,3 +246,21 @@ def test_hold_chunks(setup: tuple) -> None:
     # A command-driven grasp is held by repeating the last command, whatever the finger opening says.
     holding = hold_chunk(space, robot, sf.State(half_open, obs={"gripper_command": [1.0]}), 2)
     np.testing.assert_allclose(holding[:, 6], 1.0)
+
+
+class LyingRepair(Repair):
+    """Claims every chunk repaired and returns it unchanged (a repair that lies about its certificate)."""
+
+    def repair(self, chunk: object, state: sf.State, verdict: sf.Verdict | None = None) -> sf.Verdict:
+        return sf.Verdict(passed=True, status=sf.Status.REPAIRED, chunk=np.asarray(chunk, dtype=float).copy())
+
+
+def test_the_filter_rechecks_what_a_repair_returns(setup: tuple) -> None:
+    checker, _, q0 = setup
+    chunk, state = near_miss(checker.robot, q0), sf.State(q0)
+    flt = SafetyFilter(checker, FixedVerifier(0.9, 0.2), LyingRepair(checker))
+    verdict = flt.check(chunk, state)
+    assert not verdict.passed and verdict.info["repair_failure"] == "recheck"
+    assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.JOINT_LIMIT}
+    decision = sf.Scheduler(flt, n_max=2, warmup=0).step(lambda s, i: chunk, state)
+    assert not decision.used_repair and decision.used_hold  # the lie is never executed
