@@ -147,7 +147,12 @@ class SafetyFilter:
         out: list[Verdict | None] = [None] * len(verdicts)
         if self.repair is None:
             return out
-        indices = [i for i, v in enumerate(verdicts) if not v.info.get("kinematic_passed", True)]
+        # A candidate that could not be checked (no kinematic verdict) has nothing a repair could start from.
+        indices = [
+            i
+            for i, v in enumerate(verdicts)
+            if not v.info.get("kinematic_passed", True) and "kinematic_verdict" in v.info
+        ]
         kinematic = [verdicts[i].info["kinematic_verdict"] for i in indices]
         repaired = self._after_kinematics(kinematic, state, use_verifier, True, kinematic_counted=True)
         for i, verdict in zip(indices, repaired):

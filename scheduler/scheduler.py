@@ -36,7 +36,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from safefilter.core import InputError, State, Verdict, check_int, check_real
+from safefilter.core import InputError, State, Verdict, Violation, ViolationKind, check_int, check_real
 from safefilter.scheduler.world_model import GateCounter, WorldModel, gated_predict
 
 Sampler = Callable[[State, int], np.ndarray]
@@ -85,7 +85,8 @@ class CandidateLog:
         passed: The chunk passed every layer that ran.
         p: Safety confidence, or NaN when the verifier did not run or failed.
         a_hat: Predicted advantage, or NaN likewise.
-        fault: The verifier's fault, when it failed on this chunk.
+        fault: The verifier's fault, when it failed on this chunk, or why the candidate could not be drawn or
+            checked (the sampler raised, or returned a malformed chunk).
     """
 
     index: int
@@ -147,7 +148,7 @@ class Decision:
 
 
 def _log(index: int, verdict: Verdict) -> CandidateLog:
-    fault = None
+    fault = verdict.info.get("invalid_candidate")
     if verdict.info.get("verifier") == "fault":
         fault = verdict.reasons[0].detail if verdict.reasons else "fault"
     return CandidateLog(
@@ -159,6 +160,12 @@ def _log(index: int, verdict: Verdict) -> CandidateLog:
         a_hat=float("nan") if verdict.a_hat is None else float(verdict.a_hat),
         fault=fault,
     )
+
+
+def _invalid_candidate(detail: str) -> Verdict:
+    """The verdict of a candidate that could not be drawn or checked: rejected, and never repaired or chosen."""
+    reason = Violation(ViolationKind.INVALID_INPUT, step=0, detail=detail)
+    return Verdict.reject([reason], info={"kinematic_passed": False, "invalid_candidate": detail})
 
 
 def _certify(decision: Decision) -> Decision:
@@ -239,14 +246,7 @@ class Scheduler:
         verdicts: list[Verdict] = []
         accepted: int | None = None
         for i in range(self.n_max):
-            if draws is not None:
-                verdict = draws[i]
-            else:
-                t = time.perf_counter()
-                chunk = sample(state, i)  # type: ignore[call-arg]
-                timings["sample"] += time.perf_counter() - t
-                verdict = self.filter.check(chunk, state, use_verifier=use_verifier, use_repair=False)
-                _add_timings(timings, verdict)
+            verdict = draws[i] if draws is not None else self._candidate(sample, state, i, use_verifier, timings)
             verdicts.append(verdict)
             if verdict.passed:
                 accepted = i
@@ -274,15 +274,37 @@ class Scheduler:
         return decision
 
     # ------------------------------------------------------------------------------------------- parts
+    def _candidate(
+        self, sample: Sampler, state: State, i: int, use_verifier: bool, timings: dict[str, float]
+    ) -> Verdict:
+        """Draw candidate i and check it; a draw or a check that fails is a rejected candidate, not an abort."""
+        t = time.perf_counter()
+        try:
+            chunk = sample(state, i)
+        except Exception as error:
+            return _invalid_candidate(f"sample raised {type(error).__name__}: {error}")
+        finally:
+            timings["sample"] += time.perf_counter() - t
+        try:
+            verdict = self.filter.check(chunk, state, use_verifier=use_verifier, use_repair=False)
+        except Exception as error:  # InputError for a malformed chunk; anything else fails closed the same way
+            return _invalid_candidate(f"{type(error).__name__}: {error}")
+        _add_timings(timings, verdict)
+        return verdict
+
     def _draw_batched(
         self, sample_batch: BatchSampler, state: State, use_verifier: bool, timings: dict[str, float]
     ) -> list[Verdict]:
         t = time.perf_counter()
-        chunks = np.asarray(sample_batch(state, self.n_max))
-        timings["sample"] += time.perf_counter() - t
-        if chunks.ndim != 3 or chunks.shape[0] != self.n_max:
-            raise InputError(f"sample_batch: expected shape ({self.n_max}, K, action_dim), got {chunks.shape}")
-        verdicts = self.filter.check_many(chunks, state, use_verifier=use_verifier, use_repair=False)
+        try:
+            chunks = np.asarray(sample_batch(state, self.n_max), dtype=np.float64)
+            if chunks.ndim != 3 or chunks.shape[0] != self.n_max:
+                raise InputError(f"sample_batch: expected shape ({self.n_max}, K, action_dim), got {chunks.shape}")
+            verdicts = self.filter.check_many(chunks, state, use_verifier=use_verifier, use_repair=False)
+        except Exception as error:  # a failed batch is N rejected candidates: the step still decides (hold)
+            return [_invalid_candidate(f"{type(error).__name__}: {error}")] * self.n_max
+        finally:
+            timings["sample"] += time.perf_counter() - t
         for verdict in verdicts:
             _add_timings(timings, verdict)
         return verdicts
@@ -329,7 +351,8 @@ class Scheduler:
         )
 
     def _hold(self, verdicts: list[Verdict], state: State, timings: dict[str, float], common: dict) -> Decision:
-        n_steps = len(np.asarray(verdicts[0].chunk)) if verdicts and verdicts[0].chunk is not None else 1
+        lengths = [len(np.asarray(v.chunk)) for v in verdicts if v.chunk is not None]
+        n_steps = lengths[0] if lengths else 1  # no valid candidate: the shortest hold
         chunk = self.filter.hold(state, n_steps)
         t = time.perf_counter()
         verdict = self.filter.checker.check(chunk, state)

@@ -351,5 +351,34 @@ def test_bad_arguments(setup: tuple) -> None:
     for kwargs in ({"n_max": 0}, {"warmup": -1}, {"mode": "dream"}, {"tau_trunc": float("nan")}):
         with pytest.raises(sf.InputError):
             Scheduler(flt, **kwargs)  # type: ignore[arg-type]
-    with pytest.raises(sf.InputError, match="sample_batch"):
-        Scheduler(flt, batched=True).step(lambda s, n: np.zeros((2, K, 9)), sf.State(q0))
+    # A batch of the wrong shape is N rejected candidates: the step still decides, with the hold.
+    decision = Scheduler(flt, batched=True).step(lambda s, n: np.zeros((2, K, 9)), sf.State(q0))
+    assert decision.used_hold and decision.attempts == 5
+    assert [c.fault is not None and "sample_batch: expected shape" in c.fault for c in decision.candidates] == [
+        True
+    ] * 5
+
+
+def _bad_draws(i: int, good: np.ndarray) -> object:
+    """Candidate 0 raises, 1 is NaN, 2 is None, 3 has the wrong shape, 4 is a string; 5 on is fine."""
+    bad = [RuntimeError("sampler crashed"), np.full_like(good, np.nan), None, good[:, :4], "chunk"]
+    if i < len(bad):
+        if isinstance(bad[i], Exception):
+            raise bad[i]
+        return bad[i]
+    return good
+
+
+def test_one_bad_candidate_is_a_rejected_candidate_not_an_abort(setup: tuple) -> None:
+    checker, _, q0 = setup
+    good = np.repeat(q0[None], K, axis=0)
+    flt = SafetyFilter(checker)
+    decision = Scheduler(flt, n_max=6, warmup=0).step(lambda s, i: _bad_draws(i, good), sf.State(q0))
+    assert decision.attempts == 6 and decision.info["reason"] == "accepted" and not decision.used_fallback
+    np.testing.assert_array_equal(decision.chunk, good)
+    faults = [c.fault or "" for c in decision.candidates[:5]]
+    assert "sampler crashed" in faults[0] and "finite" in faults[1] and all(faults)
+    assert decision.candidates[5].fault is None and decision.candidates[5].passed
+    # Only bad candidates: the step ends in the hold, never in an exception.
+    held = Scheduler(flt, n_max=5, warmup=0).step(lambda s, i: _bad_draws(i, good), sf.State(q0))
+    assert held.used_hold and held.attempts == 5 and held.chunk.shape == (1, 9)
