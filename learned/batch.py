@@ -223,7 +223,8 @@ def batch_from_state(
         image = np.asarray(state.image)
         if image.dtype != np.uint8:
             raise InputError(f"state.image: expected dtype uint8, got {image.dtype}")
-        images = torch.from_numpy(np.ascontiguousarray(image))[None].expand(n, -1, -1, -1)
+        # A State's arrays are read-only; torch wants a tensor it may own, so the one image is copied.
+        images = torch.from_numpy(image.copy())[None].expand(n, -1, -1, -1)
     instruction = state.instruction if state.instruction is not None else ""
     return ContextBatch(
         instructions=[instruction] * n,
