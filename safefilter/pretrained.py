@@ -28,6 +28,20 @@ SCENE_NAME = "scene.toml"
 _REQUIRED_FIELDS = ("robot", "action_space", "margin", "self_margin", "repair", "verifier")
 
 
+def read_filter_config(path: str | Path) -> dict[str, Any]:
+    """The ``filter.json`` document of a pretrained filter folder, with its required fields present.
+
+    Raises:
+        CheckpointError: for a missing or malformed ``filter.json``, another format or version, or a missing field.
+    """
+    folder = Path(path)
+    config, _ = read_folder(folder, FILTER_FORMAT)
+    for key in _REQUIRED_FIELDS:
+        if key not in config:
+            raise CheckpointError(f"checkpoint: {folder / FILTER_FORMAT.config_file}: missing field {key!r}")
+    return config
+
+
 def filter_parts(path: str | Path) -> dict[str, Any]:
     """The :class:`~safefilter.filter.SafetyFilter` arguments a pretrained filter folder describes.
 
@@ -44,10 +58,7 @@ def filter_parts(path: str | Path) -> dict[str, Any]:
     """
     folder = Path(path)
     config_path = folder / FILTER_FORMAT.config_file
-    config, _ = read_folder(folder, FILTER_FORMAT)
-    for key in _REQUIRED_FIELDS:
-        if key not in config:
-            raise CheckpointError(f"checkpoint: {config_path}: missing field {key!r}")
+    config = read_filter_config(folder)
     robot = Robot.from_preset(str(config["robot"]))
     expected_hash = config.get("robot_hash")
     if expected_hash is not None and expected_hash != robot.model_hash():

@@ -80,6 +80,9 @@ def test_load_verifier_takes_the_deployed_tau_p_and_refuses_a_bad_one(tmp_path: 
         (folder / "filter.json").write_text(json.dumps({**document, "tau_p": bad}))
         with pytest.raises(CheckpointError, match="tau_p"):
             load_verifier(folder)
+    (folder / "filter.json").write_text(json.dumps({**document, "robot_hash": "0" * 64}))
+    with pytest.raises(CheckpointError, match="another robot"):
+        load_verifier(folder)  # the verifier was trained for another robot than the filter names
     (folder / "filter.json").write_text(json.dumps({**document, "verifier": False}))
     with pytest.raises(CheckpointError, match="without a learned verifier"):
         load_verifier(folder)

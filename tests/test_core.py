@@ -107,3 +107,37 @@ def test_scheduler_refuses_a_chunk_from_a_state_set_to_nan() -> None:
     chunk = np.repeat(robot.home[None], 5, axis=0)
     chunk[:, 0] += 0.3
     assert not checker.check(chunk, state).passed  # 0.3 rad in one 50 ms step exceeds joint 1's velocity limit
+
+
+def test_check_int_refuses_bools_floats_and_out_of_range_values() -> None:
+    from safefilter.core import check_int
+
+    assert check_int(np.int64(3), "n", minimum=1) == 3 and type(check_int(np.int64(3), "n")) is int
+    assert check_int(0, "n", minimum=0, maximum=0) == 0
+    for value, message in (
+        (True, "n: expected an int >= 1, got True"),
+        (2.0, "n: expected an int >= 1, got 2.0"),
+        ("3", "n: expected an int >= 1, got '3'"),
+        (0, "n: expected an int >= 1, got 0"),
+    ):
+        with pytest.raises(sf.InputError, match=re.escape(message)):
+            check_int(value, "n", minimum=1)
+    with pytest.raises(sf.InputError, match=re.escape("k: expected an int in [1, 5], got 6")):
+        check_int(6, "k", minimum=1, maximum=5)
+
+
+def test_check_real_and_check_probability_refuse_nan_inf_bools_and_open_bounds() -> None:
+    from safefilter.core import check_probability, check_real
+
+    assert check_real(np.float32(0.5), "x") == 0.5 and check_real(2, "x", 0.0) == 2.0
+    for value in (float("nan"), float("inf"), -float("inf"), True, "0.5", None):
+        with pytest.raises(sf.InputError, match="x: expected a finite number"):
+            check_real(value, "x")
+    with pytest.raises(sf.InputError, match=re.escape("lr: expected a finite number with 0.0 < lr, got 0.0")):
+        check_real(0.0, "lr", 0.0, open_minimum=True)
+    with pytest.raises(sf.InputError, match=re.escape("f: expected a finite number with 0.0 <= f < 1.0, got 1.0")):
+        check_real(1.0, "f", 0.0, 1.0, open_maximum=True)
+    assert check_probability(0, "p") == 0.0 and check_probability(1.0, "p") == 1.0
+    for value in (-1e-12, 1.0 + 1e-12, float("nan"), True):
+        with pytest.raises(sf.InputError, match="p: expected a finite number"):
+            check_probability(value, "p")

@@ -40,7 +40,7 @@ from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
 from safefilter.learned.checkpoint import read_checkpoint_json
 from safefilter.learned.verifier import LearnedVerifier
-from safefilter.pretrained import FILTER_FORMAT, filter_parts
+from safefilter.pretrained import FILTER_FORMAT, read_filter_config
 from safefilter.scheduler.scheduler import Scheduler
 
 METHODS = ("base", "random", "best_of_n", "verifier", "layered", "kinematic")
@@ -296,16 +296,21 @@ def load_verifier(checkpoint: str | Path) -> Any:
     folder = Path(checkpoint)
     if not (folder / FILTER_FORMAT.config_file).is_file():
         return LearnedVerifier.from_checkpoint(folder)
-    parts = filter_parts(folder)
-    verifier = parts["verifier"]
+    # Only filter.json's verifier fields are needed here: no checker or repair is built in every worker block.
+    config = read_filter_config(folder)
     where = folder / FILTER_FORMAT.config_file
-    if verifier is None:
+    if not config["verifier"]:
         raise CheckpointError(f"checkpoint: {where} describes a filter without a learned verifier")
-    if parts["tau_p"] is not None:
+    tau_p = config.get("tau_p")
+    if tau_p is not None:
         try:
-            verifier.tau_p = check_probability(parts["tau_p"], "tau_p")
+            tau_p = check_probability(tau_p, "tau_p")
         except InputError as error:
             raise CheckpointError(f"checkpoint: {where}: {error}") from None
+    # The verifier must have been trained for the robot the filter was written for.
+    verifier = LearnedVerifier.from_checkpoint(folder, robot_hash=config.get("robot_hash"))
+    if tau_p is not None:
+        verifier.tau_p = tau_p
     return verifier
 
 
