@@ -6,6 +6,7 @@ waypoints are what a position-controlled robot is commanded at t0 + k dt; every 
 
 from __future__ import annotations
 
+import threading
 import weakref
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -13,14 +14,42 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from safefilter.core import InputError, State, as_float_array
+from safefilter.core import InputError, State, as_float_array, check_int, check_real
 from safefilter.kinematic.robot import Robot
 
 
-def _check_dt(dt: float) -> float:
-    if not np.isfinite(dt) or dt <= 0:
-        raise InputError(f"dt: expected a positive control period [s], got {dt}")
-    return float(dt)
+def _check_dt(dt: object) -> float:
+    return check_real(dt, "dt", 0.0, open_minimum=True)
+
+
+def _check_factor(value: object, name: str, nonzero: bool) -> float | np.ndarray:
+    """A finite scalar or per-joint vector (a scale or an offset); a scale must have no zero entry.
+
+    Non-finite factors are refused here, at construction: NaN compares false with every limit, so a NaN scale
+    would otherwise be caught only by the waypoint guard of the checker.
+    """
+    if isinstance(value, (bool, np.bool_)):
+        raise InputError(f"{name}: expected a finite number or a per-joint vector, got {value!r}")
+    if np.ndim(value) == 0:
+        number = check_real(value, name)
+        if nonzero and number == 0.0:
+            raise InputError(f"{name}: expected a non-zero factor, got 0")
+        return number
+    vector = as_float_array(value, name, (None,))
+    if nonzero and np.any(vector == 0.0):
+        raise InputError(f"{name}: expected non-zero factors, got a zero entry")
+    vector.setflags(write=False)
+    return vector
+
+
+# The DLS steps per action: a few are what a real OSC controller takes per control period; a bound keeps a
+# mistyped value from turning one check into minutes of IK.
+_MAX_IK_ITERATIONS = 100
+
+
+# A configuration beyond this [rad] or [m] lies outside every supported joint's range (revolute joints span at most
+# a few turns, and continuous joints are not supported).
+_RUNAWAY = 100.0
 
 
 class ActionSpace(ABC):
@@ -46,7 +75,11 @@ class ActionSpace(ABC):
 
     def to_config(self) -> dict[str, object]:
         """A JSON-able description (for checkpoints)."""
-        return {"type": type(self).__name__, **{k: v for k, v in vars(self).items() if not k.startswith("_")}}
+        fields = {k: v for k, v in vars(self).items() if not k.startswith("_")}
+        return {
+            "type": type(self).__name__,
+            **{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in fields.items()},
+        }
 
 
 @dataclass
@@ -65,6 +98,8 @@ class JointPosition(ActionSpace):
 
     def __post_init__(self) -> None:
         self.dt = _check_dt(self.dt)
+        self.scale = _check_factor(self.scale, "scale", nonzero=True)
+        self.offset = _check_factor(self.offset, "offset", nonzero=False)
 
     def action_dim(self, robot: Robot) -> int:
         return robot.nq
@@ -87,6 +122,7 @@ class JointDelta(ActionSpace):
 
     def __post_init__(self) -> None:
         self.dt = _check_dt(self.dt)
+        self.scale = _check_factor(self.scale, "scale", nonzero=True)
 
     def action_dim(self, robot: Robot) -> int:
         return robot.nq
@@ -135,19 +171,33 @@ class EEDelta(ActionSpace):
 
     def __post_init__(self) -> None:
         self.dt = _check_dt(self.dt)
-        if self.damping < 0 or self.ik_iterations < 1:
-            raise InputError("EEDelta: expected damping >= 0 and ik_iterations >= 1")
-        # Keyed by the robot object itself (weakly): an id() could be reused by a later robot with another model.
-        self._data: weakref.WeakKeyDictionary[Robot, pin.Data] = weakref.WeakKeyDictionary()
+        self.translation_scale = check_real(self.translation_scale, "translation_scale")
+        self.rotation_scale = check_real(self.rotation_scale, "rotation_scale")
+        self.damping = check_real(self.damping, "damping", 0.0)
+        self.ik_iterations = check_int(self.ik_iterations, "ik_iterations", 1, _MAX_IK_ITERATIONS)
+        # One Data per thread and robot: two threads mapping chunks at once must not share forward kinematics.
+        self._local = threading.local()
 
     def action_dim(self, robot: Robot) -> int:
         return 7
 
     def _robot_data(self, robot: Robot) -> pin.Data:
-        # A private Data per robot, so that mapping a chunk never disturbs the checker's own kinematics.
-        if robot not in self._data:
-            self._data[robot] = robot.model.createData()
-        return self._data[robot]
+        # A private Data per robot, so that mapping a chunk never disturbs the checker's own kinematics. Keyed by
+        # the robot object itself (weakly): an id() could be reused by a later robot with another model.
+        cache: weakref.WeakKeyDictionary[Robot, pin.Data] | None = getattr(self._local, "data", None)
+        if cache is None:
+            cache = self._local.data = weakref.WeakKeyDictionary()
+        if robot not in cache:
+            cache[robot] = robot.model.createData()
+        return cache[robot]
+
+    def __getstate__(self) -> dict[str, object]:
+        # Pinocchio Data and thread-locals do not pickle; a copy builds its own on first use.
+        return {k: v for k, v in vars(self).items() if k != "_local"}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        vars(self).update(state)
+        self._local = threading.local()
 
     def gripper_step(self, robot: Robot, q_fingers: np.ndarray, v_fingers: np.ndarray, command: float) -> np.ndarray:
         """Next finger positions for a gripper command, within the finger velocity and acceleration limits."""
@@ -187,6 +237,11 @@ class EEDelta(ActionSpace):
                 q[idx] = self.gripper_step(robot, q_prev[idx], v_fingers, action[6])
                 v_fingers = (q[idx] - q_prev[idx]) / self.dt
             out[k] = q
+            if not np.all(np.abs(q) <= _RUNAWAY):
+                # The arm has left every joint's range (or the IK diverged): the position check rejects this step
+                # whatever follows, and the IK on such angles only costs time, so the rest holds this configuration.
+                out[k + 1 :] = q
+                break
         return out
 
 

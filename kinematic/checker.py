@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Sequence
 
@@ -15,13 +16,19 @@ from safefilter.core import (
     Violation,
     ViolationKind,
     as_float_array,
+    check_int,
+    check_real,
 )
 from safefilter.kinematic.action_space import ActionSpace, JointPosition
 from safefilter.kinematic.collision import CollisionModel
 from safefilter.kinematic.limits import AccelerationLimit, PositionLimit, VelocityLimit
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
-from safefilter.kinematic.sweep import SweepStats, sweep_segment
+from safefilter.kinematic.sweep import SweepBudget, SweepStats, sweep_segment
+
+# Exact pair-distance evaluations the sweep may spend per check. A typical 8-16 step chunk near obstacles needs a
+# few hundred; the bound stops a huge step (1e5 rad) from bisecting for minutes, and rejects it instead.
+DEFAULT_SWEEP_MAX_EVALUATIONS = 20_000
 
 
 class _StartState:
@@ -47,7 +54,16 @@ class KinematicChecker:
     - every collision pair keeps its clearance (``margin`` against the scene, ``self_margin`` between robot
       parts, plus per-link margins) at every waypoint;
     - every segment q_{k-1} -> q_k is certified free beyond that clearance by conservative advancement
-      (:mod:`safefilter.kinematic.sweep`), when ``sweep`` is on.
+      (:mod:`safefilter.kinematic.sweep`), when ``sweep`` is on, within ``sweep_max_evaluations`` exact distance
+      evaluations (a segment left open by the bound is rejected with a ``sweep_budget`` reason).
+
+    :meth:`check` stops at the limits: a chunk that breaks a joint, velocity or acceleration limit is rejected
+    without the collision stages (its ``flags`` are then all True: its collisions were not evaluated, and its
+    ``info["stopped_at"]`` is ``"limits"``), so a hopeless chunk costs microseconds. :meth:`check_path` and
+    ``check(..., complete=True)`` evaluate every stage, which is what labelling and cross-checks need.
+
+    Thread safety: the checker caches the start state's distances and owns one Pinocchio Data, so each call holds
+    the checker's :attr:`lock`; calls from several threads are serialized, never interleaved.
 
     Args:
         robot: The robot model.
@@ -57,6 +73,7 @@ class KinematicChecker:
         self_margin: Clearance to keep between robot parts [m].
         sweep: Certify the motion between waypoints.
         sweep_resolution_m: Smallest motion bound worth bisecting [m]; below it an unresolved pair is rejected.
+        sweep_max_evaluations: Work bound of the sweep per check, in exact pair-distance evaluations.
         attached_margin: Clearance of an attached (grasped) object from scene objects [m]; default ``margin``. A
             grasped object touches its support when it is picked up and put down, so a gripper application may
             want 0 here while the arm keeps ``margin``.
@@ -72,25 +89,31 @@ class KinematicChecker:
         sweep: bool = True,
         sweep_resolution_m: float = 1e-4,
         attached_margin: float | None = None,
+        sweep_max_evaluations: int = DEFAULT_SWEEP_MAX_EVALUATIONS,
     ) -> None:
-        for name, value in (
-            ("margin", margin),
-            ("self_margin", self_margin),
-            ("sweep_resolution_m", sweep_resolution_m),
-            ("attached_margin", margin if attached_margin is None else attached_margin),
+        margin = check_real(margin, "margin", 0.0)
+        self_margin = check_real(self_margin, "self_margin", 0.0)
+        sweep_resolution_m = check_real(sweep_resolution_m, "sweep_resolution_m", 0.0, open_minimum=True)
+        attached_margin = margin if attached_margin is None else check_real(attached_margin, "attached_margin", 0.0)
+        for name, value, kind in (
+            ("robot", robot, Robot),
+            ("scene", scene, (Scene, type(None))),
+            ("action_space", action_space, (ActionSpace, type(None))),
         ):
-            if not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
-                raise InputError(f"{name}: expected a finite value >= 0 [m], got {value!r}")
-        if sweep_resolution_m <= 0:
-            raise InputError("sweep_resolution_m: expected a value > 0 [m]")
+            if not isinstance(value, kind):
+                raise InputError(f"{name}: expected a safefilter {name} object, got {type(value).__name__}")
+        if not isinstance(sweep, (bool, np.bool_)):
+            raise InputError(f"sweep: expected True or False, got {sweep!r}")
         self.robot = robot
         self.scene = scene if scene is not None else Scene()
         self.action_space = action_space if action_space is not None else JointPosition()
         self.margin = float(margin)
         self.self_margin = float(self_margin)
-        self.attached_margin = float(margin if attached_margin is None else attached_margin)
+        self.attached_margin = attached_margin
         self.sweep = bool(sweep)
         self.sweep_resolution_m = float(sweep_resolution_m)
+        self.sweep_max_evaluations = check_int(sweep_max_evaluations, "sweep_max_evaluations", 1)
+        self.lock = threading.RLock()
         dt = self.action_space.dt
         names = robot.joint_names
         self.position_limit = PositionLimit(robot.lower, robot.upper, names)
@@ -127,45 +150,57 @@ class KinematicChecker:
     # ------------------------------------------------------------------------------------------- checking
     def waypoints(self, chunk: object, state: State) -> np.ndarray:
         """The joint waypoints q_1..q_K, shape (K, nq), that the action-space model predicts for ``chunk``."""
-        state = self._validate_state(state)
+        with self.lock:
+            state = self._validate_state(state)
+            array = self._validate_chunk(chunk)
+            return self.action_space.waypoints(array, state.q, self.robot, state.dq)
+
+    def _validate_chunk(self, chunk: object) -> np.ndarray:
         array = self.action_space.validate(chunk, self.robot)
         if array.shape[0] < 1:
             raise InputError("chunk: expected at least one action (K >= 1)")
-        return self.action_space.waypoints(array, state.q, self.robot, state.dq)
+        return array
 
-    def check(self, chunk: object, state: State) -> Verdict:
-        """Check one chunk from ``state``. Malformed input raises :class:`~safefilter.InputError`."""
-        timings: dict[str, float] = {}
-        t_start = time.perf_counter()
-        state = self._validate_state(state)
-        array = self.action_space.validate(chunk, self.robot)
-        if array.shape[0] < 1:
-            raise InputError("chunk: expected at least one action (K >= 1)")
-        t = time.perf_counter()
-        timings["validate"] = t - t_start
-        waypoints = self.action_space.waypoints(array, state.q, self.robot, state.dq)
-        timings["waypoints"] = time.perf_counter() - t
-        if not np.all(np.isfinite(waypoints)):
-            reason = Violation(
-                ViolationKind.INVALID_INPUT, step=0, detail="the action-space model gave non-finite joints"
-            )
-            return Verdict.reject([reason], flags=np.ones(len(array), dtype=bool), chunk=array, timings=timings)
-        return self._check_path(array, np.vstack([state.q, waypoints]), state.dq, timings, t_start)
+    def check(self, chunk: object, state: State, complete: bool = False) -> Verdict:
+        """Check one chunk from ``state``. Malformed input raises :class:`~safefilter.InputError`.
 
-    def check_many(self, chunks: Sequence[object] | np.ndarray, state: State) -> list[Verdict]:
+        Args:
+            chunk: The chunk, shape (K, action_dim).
+            state: The current state.
+            complete: Evaluate the collision stages even when a limit already fails (labels, cross-checks).
+        """
+        with self.lock:
+            timings: dict[str, float] = {}
+            t_start = time.perf_counter()
+            state = self._validate_state(state)
+            array = self._validate_chunk(chunk)
+            t = time.perf_counter()
+            timings["validate"] = t - t_start
+            waypoints = self.action_space.waypoints(array, state.q, self.robot, state.dq)
+            timings["waypoints"] = time.perf_counter() - t
+            if not np.all(np.isfinite(waypoints)):
+                reason = Violation(
+                    ViolationKind.INVALID_INPUT, step=0, detail="the action-space model gave non-finite joints"
+                )
+                return Verdict.reject([reason], flags=np.ones(len(array), dtype=bool), chunk=array, timings=timings)
+            path = np.vstack([state.q, waypoints])
+            return self._check_path(array, path, state.dq, timings, t_start, complete)
+
+    def check_many(self, chunks: Sequence[object] | np.ndarray, state: State, complete: bool = False) -> list[Verdict]:
         """Check several candidate chunks from one state; the start-state kinematics are computed once."""
         if isinstance(chunks, np.ndarray) and chunks.ndim != 3:
             raise InputError(f"chunks: expected shape (N, K, action_dim), got {chunks.shape}")
-        return [self.check(chunk, state) for chunk in chunks]
+        return [self.check(chunk, state, complete) for chunk in chunks]
 
     def check_path(self, path: np.ndarray, dq0: np.ndarray | None = None) -> Verdict:
-        """Check a joint path q_0..q_K directly (shape (K+1, nq)), bypassing the action space."""
+        """Check a joint path q_0..q_K directly (shape (K+1, nq)), bypassing the action space; every stage runs."""
         path = as_float_array(path, "path", (None, self.robot.nq))
         if path.shape[0] < 2:
             raise InputError("path: expected at least two configurations (q_0 and q_1)")
         if dq0 is not None:
             dq0 = as_float_array(dq0, "dq0", (self.robot.nq,))
-        return self._check_path(None, path, dq0, {}, time.perf_counter())
+        with self.lock:
+            return self._check_path(None, path, dq0, {}, time.perf_counter(), complete=True)
 
     def _check_path(
         self,
@@ -174,6 +209,7 @@ class KinematicChecker:
         dq0: np.ndarray | None,
         timings: dict[str, float],
         t_start: float,
+        complete: bool,
     ) -> Verdict:
         n_steps = path.shape[0] - 1
         t = time.perf_counter()
@@ -182,12 +218,28 @@ class KinematicChecker:
         reasons += self.acceleration_limit.violations(path, dq0)
         timings["limits"] = time.perf_counter() - t
 
+        if reasons and not complete:
+            # Rejected already: the collision stages could only add reasons. Their flags are unknown, so they
+            # are all set (a label read from this verdict never calls an unchecked step collision-free).
+            timings["total"] = time.perf_counter() - t_start
+            reasons.sort(key=lambda v: (v.step, v.segment, v.kind.value))
+            return Verdict.reject(
+                reasons,
+                flags=np.ones(n_steps, dtype=bool),
+                chunk=chunk,
+                timings=timings,
+                waypoints=path[1:],
+                info={"stopped_at": "limits"},
+            )
         t = time.perf_counter()
         collision = self.collision
         flags = np.zeros(n_steps, dtype=bool)
         min_distance = np.inf
         if collision.n_pairs:
-            collision_reasons, min_distance, sweep_time = self._check_collisions(collision, path, flags)
+            # Huge waypoints overflow the motion bounds to inf or NaN; the comparisons below treat those as open,
+            # so the warnings say nothing a caller can act on.
+            with np.errstate(over="ignore", invalid="ignore"):
+                collision_reasons, min_distance, sweep_time = self._check_collisions(collision, path, flags)
             reasons += collision_reasons
             timings["sweep"] = sweep_time
         timings["collision"] = time.perf_counter() - t - timings.get("sweep", 0.0)
@@ -224,14 +276,15 @@ class KinematicChecker:
             start = self._start = _StartState(key, distance[0], centers[:, :1], origins[:1])
         # The chain bounds first (one product); the start-tightened bounds only when they leave a segment open.
         motion = collision.pair_motion_bounds(collision.pair_coefficients_for_path(path), np.abs(np.diff(path, axis=0)))
-        if self.sweep and np.any(distance[:-1] + distance[1:] - motion <= 2.0 * margin):
+        # Comparisons are written as "not certified free" (not x > m): a NaN bound then opens, never clears.
+        if self.sweep and np.any(~(distance[:-1] + distance[1:] - motion > 2.0 * margin)):
             motion = np.minimum(motion, collision.segment_motion_bounds(path, centers, origins))  # (K, P)
 
         # Exact distances only where the sphere bounds cannot decide: the waypoint itself, or a segment into or
         # out of it.
-        need = distance < margin
+        need = ~(distance >= margin)
         if self.sweep:
-            segment_open = distance[:-1] + distance[1:] - motion <= 2.0 * margin
+            segment_open = ~(distance[:-1] + distance[1:] - motion > 2.0 * margin)
             need[:-1] |= segment_open
             need[1:] |= segment_open
         need[0] &= ~exact[0]
@@ -242,7 +295,7 @@ class KinematicChecker:
         start.distance, start.exact = distance[0], exact[0]
 
         reasons: list[Violation] = []
-        in_collision = distance < margin
+        in_collision = ~(distance >= margin)
         min_distance = float(distance[1:].min())
         if in_collision.any():
             for k, p in zip(*np.nonzero(in_collision)):
@@ -272,7 +325,8 @@ class KinematicChecker:
         t_sweep = time.perf_counter()
         if self.sweep:
             stats = SweepStats()
-            open_ = (distance[:-1] + distance[1:] - motion <= 2.0 * margin) & ~in_collision[:-1] & ~in_collision[1:]
+            budget = SweepBudget(self.sweep_max_evaluations)
+            open_ = ~(distance[:-1] + distance[1:] - motion > 2.0 * margin) & ~in_collision[:-1] & ~in_collision[1:]
             for s in np.nonzero(open_.any(axis=1))[0]:
                 pairs = np.nonzero(open_[s])[0]
                 hits = sweep_segment(
@@ -285,12 +339,17 @@ class KinematicChecker:
                     motion[s, pairs],
                     self.sweep_resolution_m,
                     stats,
+                    budget,
                 )
                 for hit in hits:
-                    detail = "" if hit.certified_collision else "not certified: lower bound"
+                    kind = ViolationKind.SWEEP_BUDGET if hit.budget_exhausted else collision.pair_kind[hit.pair]
+                    if hit.budget_exhausted:
+                        detail = f"not certified: the sweep's {self.sweep_max_evaluations} evaluations were spent"
+                    else:
+                        detail = "" if hit.certified_collision else "not certified: lower bound"
                     reasons.append(
                         Violation(
-                            collision.pair_kind[hit.pair],
+                            kind,
                             step=int(s) + 1,
                             pair=collision.pair_names[hit.pair],
                             amount=hit.distance,

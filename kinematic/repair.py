@@ -202,8 +202,17 @@ class Repair:
         """
         t_start = time.perf_counter()
         original = verdict if verdict is not None and verdict.waypoints is not None else None
+        if original is not None and original.info.get("stopped_at") == "limits":
+            # The check stopped at the limits; a limit far beyond its radius refuses the repair before the
+            # collision stages run (a 1e30 chunk costs microseconds), otherwise the rows need every reason.
+            far = self.beyond_radii(original)
+            if far:
+                return self._fail(
+                    original, "not a near-miss", f"{len(far)} violation(s) beyond the radii: {far[0]}", t_start
+                )
+            original = None
         if original is None or original.passed or original.chunk is None:
-            original = self.checker.check(chunk, state)
+            original = self.checker.check(chunk, state, complete=True)
         if original.passed:
             return original
         far = self.beyond_radii(original)
@@ -256,7 +265,7 @@ class Repair:
             x = solution.reshape(n_steps, nq)
             report.rows = rows
             candidate = self._candidate_chunk(x, state, original.chunk)
-            verdict = checker.check(candidate, state)
+            verdict = checker.check(candidate, state, complete=True)  # collision rows even past a limit
             braking = self.braking.violations(np.vstack([q0, verdict.waypoints]))
             if verdict.passed and not braking:
                 return self._repaired(

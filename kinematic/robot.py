@@ -6,6 +6,7 @@ The model, its data and its collision pairs are built once here; the checker cal
 from __future__ import annotations
 
 import hashlib
+import inspect
 import re
 import sysconfig
 from collections.abc import Mapping, Sequence
@@ -124,6 +125,31 @@ def _per_joint(
     if values is None or len(values) != len(joint_names):
         return as_float_array(value, name, (len(joint_names),))  # raises, naming the expected shape
     return np.array([_limit_value(v, f"{name}[{i}]", allow_inf) for i, v in enumerate(values)], dtype=np.float64)
+
+
+def _read_xml(path: Path, field: str) -> str:
+    """The text of a URDF or SRDF file, or an InputError naming the field and the file."""
+    if not path.is_file():
+        raise InputError(f"{field}: file not found: {path}")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise InputError(f"{field}: {path} is not a readable UTF-8 XML file: {error}") from None
+    if "<robot" not in text:
+        raise InputError(f"{field}: {path} has no <robot> element")
+    return text
+
+
+def _check_robot_keywords(kwargs: Mapping[str, object]) -> None:
+    """Refuse keywords that :class:`Robot` does not take, naming them and the ones it does."""
+    allowed = {
+        name
+        for name, parameter in inspect.signature(Robot.__init__).parameters.items()
+        if parameter.kind is inspect.Parameter.KEYWORD_ONLY
+    } - {"name", "urdf_path", "srdf_path", "package_dirs"}
+    unknown = sorted(set(kwargs) - allowed)
+    if unknown:
+        raise InputError(f"Robot: unknown keyword(s) {unknown}; expected some of {sorted(allowed)}")
 
 
 def _resolve_package_uris(urdf_text: str, package_dirs: Sequence[Path]) -> str:
@@ -317,15 +343,15 @@ class Robot:
             name: Model name; defaults to the URDF's.
             **kwargs: Keyword arguments of :class:`Robot`.
         """
+        _check_robot_keywords(kwargs)
         urdf = Path(urdf)
-        if not urdf.is_file():
-            raise InputError(f"urdf: file not found: {urdf}")
-        if srdf is not None and not Path(srdf).is_file():
-            raise InputError(f"srdf: file not found: {srdf}")
+        urdf_text = _read_xml(urdf, "urdf")
+        if srdf is not None:
+            _read_xml(Path(srdf), "srdf")
         dirs = [Path(p) for p in package_dirs] if package_dirs else [example_robot_data_share()]
         # Resolve every mesh up front so that a missing one fails with a clear message rather than inside Pinocchio.
-        _resolve_package_uris(urdf.read_text(), dirs)
-        for mesh in re.findall(r'<mesh[^>]*filename="([^"]+)"', urdf.read_text()):
+        _resolve_package_uris(urdf_text, dirs)
+        for mesh in re.findall(r'<mesh[^>]*filename="([^"]+)"', urdf_text):
             if not mesh.startswith("package://") and not (urdf.parent / mesh).exists() and not Path(mesh).exists():
                 raise InputError(f"urdf mesh: {mesh} was not found")
         try:
@@ -345,7 +371,10 @@ class Robot:
             geometry_object.geometry.computeLocalAABB()
         collision_model.addAllCollisionPairs()
         if srdf is not None:
-            pin.removeCollisionPairs(model, collision_model, str(srdf))
+            try:
+                pin.removeCollisionPairs(model, collision_model, str(srdf))
+            except (RuntimeError, ValueError) as error:
+                raise InputError(f"srdf: {srdf} could not be parsed: {error}") from None
             if "default" not in model.referenceConfigurations:
                 try:
                     pin.loadReferenceConfigurations(model, str(srdf), False)

@@ -13,6 +13,11 @@ A pair is certified on the segment when :math:`\\underline{d} > m` (its margin).
 midpoints first (level by level), each half with half the bound, until every pair is certified, a midpoint is found
 closer than m (a collision), or the bound falls below ``resolution_m`` (then the pair is reported as not certified,
 never passed).
+
+The bisection's work grows with the motion bound M (a step of 1e5 rad needs millions of midpoints), so each check
+carries a :class:`SweepBudget` of exact pair-distance evaluations. A pair still open when the budget is spent is
+reported as not certified (``budget_exhausted``), never passed: the sweep fails closed in bounded time. The bounds
+are compared as "not certified free" (``not d > m``), so a NaN bound opens a pair instead of clearing it.
 """
 
 from __future__ import annotations
@@ -33,13 +38,15 @@ class SegmentHit:
         s: Fraction along the segment where it was found, in (0, 1).
         distance: Exact signed distance there [m] when ``certified_collision``; else the certified lower bound.
         certified_collision: True when a configuration closer than the margin was found; False when the bound
-            could not be resolved above the margin within ``resolution_m``.
+            could not be resolved above the margin within ``resolution_m`` or the budget.
+        budget_exhausted: True when the pair was left open because the :class:`SweepBudget` was spent.
     """
 
     pair: int
     s: float
     distance: float
     certified_collision: bool
+    budget_exhausted: bool = False
 
 
 @dataclass
@@ -47,6 +54,24 @@ class SweepStats:
     """What the sweep saw across segments: the smallest distance evaluated at a midpoint [m]."""
 
     min_distance: float = np.inf
+
+
+@dataclass
+class SweepBudget:
+    """The sweep's work bound across the segments of one check.
+
+    Attributes:
+        max_evaluations: Exact pair-distance evaluations allowed (one pair at one midpoint counts one).
+        used: Evaluations spent so far.
+    """
+
+    max_evaluations: int
+    used: int = 0
+
+    @property
+    def exhausted(self) -> bool:
+        """True once no further evaluation is allowed."""
+        return self.used >= self.max_evaluations
 
 
 def sweep_segment(
@@ -59,6 +84,7 @@ def sweep_segment(
     motion: np.ndarray,
     resolution_m: float = 1e-4,
     stats: SweepStats | None = None,
+    budget: SweepBudget | None = None,
 ) -> list[SegmentHit]:
     """Certify ``pairs`` on the segment q_start -> q_end, or report where they may collide.
 
@@ -72,6 +98,7 @@ def sweep_segment(
         motion: Their motion bounds M over the whole segment [m].
         resolution_m: Smallest bound M worth bisecting [m].
         stats: Collects the smallest midpoint distance across calls.
+        budget: The work bound shared by the check's segments; unbounded when None.
 
     Returns:
         One :class:`SegmentHit` per pair that is not certified free; empty when the segment is certified.
@@ -88,22 +115,31 @@ def sweep_segment(
             keep = ~found[index]
             index, d_lo, d_hi = index[keep], d_lo[keep], d_hi[keep]
             bound = motion[index] * (s_hi - s_lo)
-            open_ = d_lo + d_hi - bound <= 2.0 * margin[index]
+            open_ = ~(d_lo + d_hi - bound > 2.0 * margin[index])
             if not open_.any():
                 continue
             unresolved = open_ & (bound < resolution_m)
+            s_mid = 0.5 * (s_lo + s_hi)
             for i in np.nonzero(unresolved)[0]:
                 lower = 0.5 * (d_lo[i] + d_hi[i] - bound[i])
-                hits.append(SegmentHit(int(pairs[index[i]]), 0.5 * (s_lo + s_hi), float(lower), False))
+                hits.append(SegmentHit(int(pairs[index[i]]), s_mid, float(lower), False))
                 found[index[i]] = True
             todo = open_ & ~unresolved
             if not todo.any():
                 continue
             index, d_lo, d_hi = index[todo], d_lo[todo], d_hi[todo]
-            s_mid = 0.5 * (s_lo + s_hi)
+            if budget is not None:
+                if budget.used + len(index) > budget.max_evaluations:
+                    for i in range(len(index)):
+                        lower = 0.5 * (d_lo[i] + d_hi[i] - motion[index[i]] * (s_hi - s_lo))
+                        hits.append(SegmentHit(int(pairs[index[i]]), s_mid, float(lower), False, True))
+                    found[index] = True
+                    budget.used = budget.max_evaluations
+                    continue
+                budget.used += len(index)
             d_mid = collision.distances(q_start + s_mid * (q_end - q_start), pairs[index])
             stats.min_distance = min(stats.min_distance, float(d_mid.min()))
-            colliding = d_mid < margin[index]
+            colliding = ~(d_mid >= margin[index])
             for i in np.nonzero(colliding)[0]:
                 hits.append(SegmentHit(int(pairs[index[i]]), s_mid, float(d_mid[i]), True))
                 found[index[i]] = True

@@ -111,6 +111,9 @@ class ViolationKind(str, enum.Enum):
     SELF_COLLISION = "self_collision"
     SCENE_COLLISION = "scene_collision"
     INVALID_INPUT = "invalid_input"
+    # The certified sweep between waypoints ran out of its work bound before it could clear a pair: the segment
+    # is not certified, so the chunk is rejected (a collision could not be ruled out).
+    SWEEP_BUDGET = "sweep_budget"
     # The learned layer: p below the threshold, or a verifier that raised, timed out or returned non-finite values.
     VERIFIER_REJECT = "verifier_reject"
     VERIFIER_FAULT = "verifier_fault"
@@ -119,7 +122,7 @@ class ViolationKind(str, enum.Enum):
         return self.value
 
 
-COLLISION_KINDS = frozenset({ViolationKind.SELF_COLLISION, ViolationKind.SCENE_COLLISION})
+COLLISION_KINDS = frozenset({ViolationKind.SELF_COLLISION, ViolationKind.SCENE_COLLISION, ViolationKind.SWEEP_BUDGET})
 
 
 @dataclass(frozen=True)
@@ -222,9 +225,12 @@ def as_float_array(value: Any, name: str, shape: tuple[int | None, ...]) -> np.n
     expected = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
     if isinstance(value, (str, bytes)) or value is None:
         raise InputError(f"{name}: expected a numeric array of shape {expected}, got {type(value).__name__}")
+    if getattr(value, "requires_grad", False):
+        # A torch tensor in an autograd graph: numpy cannot view it, and the filter must not keep the graph alive.
+        raise InputError(f"{name}: got a tensor that requires grad; pass tensor.detach() (or its .numpy())")
     try:
         array = np.asarray(value)
-    except (TypeError, ValueError) as error:
+    except (TypeError, ValueError, RuntimeError) as error:
         raise InputError(f"{name}: expected a numeric array of shape {expected}: {error}") from None
     if array.dtype == object or not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise InputError(f"{name}: expected a real numeric dtype, got {array.dtype}")

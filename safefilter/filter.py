@@ -14,7 +14,8 @@ For one chunk :math:`a^K` from state :math:`x_t`:
    once it has passed the full kinematic check; the repaired chunk then goes through the verifier too.
 
 The filter fails closed: a verifier that raises, returns the wrong shape, a non-finite value or a p outside [0, 1],
-or that takes longer than ``verifier_budget_s``, rejects the chunk with a ``verifier_fault`` reason. A repair that
+or that takes longer than ``verifier_budget_s``, rejects the chunk with a ``verifier_fault`` reason (with
+``verifier_deadline=True``, ``check`` returns at the budget instead of waiting for the late call). A repair that
 raises rejects the chunk as unrepaired.
 
 Every verdict's ``info`` says what each layer did (``info["kinematic_passed"]`` is True only when ``Verdict.chunk`` is
@@ -35,6 +36,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind, check_probability, check_real
+from safefilter.deadline import DeadlineRunner, Outcome
 from safefilter.kinematic.action_space import ActionSpace, hold_chunk
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
@@ -64,8 +66,13 @@ class SafetyFilter:
         verifier: The learned verifier (``score`` and ``tau_p``), or None for a model-based filter.
         repair: The repair of near-misses, or None. It must repair against ``checker``.
         tau_p: Acceptance threshold on p; defaults to ``verifier.tau_p``.
-        verifier_budget_s: Longest a verifier call may take [s]; a slower call rejects its chunks. The call is not
-            interrupted: its result is discarded once it returns late. None: no budget.
+        verifier_budget_s: Longest a verifier call may take [s]; a slower call rejects its chunks
+            (``verifier_fault``). None: no budget.
+        verifier_deadline: How the budget is enforced. False: the call runs in the caller's thread and its result
+            is discarded once it returns late, so ``check`` takes as long as the verifier does. True: the call
+            runs on a worker thread (:class:`~safefilter.deadline.DeadlineRunner`) and ``check`` stops waiting at
+            the budget, so the decision is on time; the late call runs on in the background, and until it ends
+            every further verifier call is refused at once (``verifier_fault``: busy).
     """
 
     def __init__(
@@ -75,6 +82,7 @@ class SafetyFilter:
         repair: Repair | None = None,
         tau_p: float | None = None,
         verifier_budget_s: float | None = None,
+        verifier_deadline: bool = False,
     ) -> None:
         if not isinstance(checker, KinematicChecker):
             raise InputError(f"checker: expected a KinematicChecker, got {type(checker).__name__}")
@@ -92,7 +100,12 @@ class SafetyFilter:
         self.checker = checker
         self.verifier = verifier
         self.repair = repair
+        if not isinstance(verifier_deadline, bool):
+            raise InputError(f"verifier_deadline: expected True or False, got {verifier_deadline!r}")
+        if verifier_deadline and verifier_budget_s is None:
+            raise InputError("verifier_deadline: needs verifier_budget_s, the deadline [s]")
         self.verifier_budget_s = verifier_budget_s
+        self._deadline = DeadlineRunner("safefilter-verifier") if verifier_deadline else None
         self.verifier_calls = 0
 
     @property
@@ -250,10 +263,21 @@ class SafetyFilter:
         n = len(batch)
         start = time.perf_counter()
         self.verifier_calls += 1
-        try:
-            output = self.verifier.score(batch.copy(), state)
-        except Exception as error:  # fail closed: any verifier error rejects its chunks
-            return [(None, None, f"verifier raised {type(error).__name__}: {error}")] * n
+        verifier = self.verifier
+        if self._deadline is not None:
+            assert self.verifier_budget_s is not None
+            outcome, output = self._deadline.run(lambda: verifier.score(batch.copy(), state), self.verifier_budget_s)
+            if outcome is Outcome.LATE:
+                return [(None, None, f"verifier missed its {self.verifier_budget_s * 1e3:.1f} ms deadline")] * n
+            if outcome is Outcome.BUSY:
+                return [(None, None, "verifier busy: a call that missed its deadline is still running")] * n
+            if outcome is Outcome.RAISED:
+                return [(None, None, f"verifier raised {type(output).__name__}: {output}")] * n
+        else:
+            try:
+                output = verifier.score(batch.copy(), state)
+            except Exception as error:  # fail closed: any verifier error rejects its chunks
+                return [(None, None, f"verifier raised {type(error).__name__}: {error}")] * n
         elapsed = time.perf_counter() - start
         if self.verifier_budget_s is not None and elapsed > self.verifier_budget_s:
             return [

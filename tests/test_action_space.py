@@ -7,6 +7,7 @@ import pinocchio as pin
 import pytest
 
 import safefilter as sf
+from safefilter.kinematic.action_space import action_space_from_config
 
 
 def test_joint_position_and_delta(panda: sf.Robot, rng: np.random.Generator) -> None:
@@ -87,3 +88,43 @@ def test_ee_delta_keeps_separate_kinematics_per_robot(panda: sf.Robot, ur5: sf.R
     on_ur5 = space.waypoints(action, ur5.home, ur5)
     assert on_panda.shape == (1, 9) and on_ur5.shape == (1, 6)
     np.testing.assert_allclose(on_panda, sf.EEDelta(dt=0.05).waypoints(action, panda.home, panda))
+
+
+@pytest.mark.parametrize(
+    ("build", "field"),
+    [
+        (lambda: sf.JointPosition(scale=float("inf")), "scale"),
+        (lambda: sf.JointPosition(offset=float("nan")), "offset"),
+        (lambda: sf.JointPosition(scale=[1.0, float("nan")]), "scale"),
+        (lambda: sf.JointPosition(scale=0.0), "scale"),
+        (lambda: sf.JointDelta(scale=float("nan")), "scale"),
+        (lambda: sf.JointDelta(scale=True), "scale"),
+        (lambda: sf.EEDelta(translation_scale=float("inf")), "translation_scale"),
+        (lambda: sf.EEDelta(damping=float("nan")), "damping"),
+        (lambda: sf.EEDelta(ik_iterations=2.5), "ik_iterations"),
+        (lambda: sf.EEDelta(ik_iterations=10**9), "ik_iterations"),
+        (lambda: sf.JointPosition(dt="0.05"), "dt"),
+        (lambda: sf.JointDelta(dt=None), "dt"),
+        (lambda: sf.EEDelta(dt=float("nan")), "dt"),
+    ],
+)
+def test_non_finite_or_mistyped_parameters_are_refused_at_construction(build, field: str) -> None:
+    with pytest.raises(sf.InputError, match=f"^{field}: "):
+        build()
+
+
+def test_per_joint_scale_is_kept_and_serialised(panda: sf.Robot) -> None:
+    space = sf.JointPosition(scale=[2.0] * panda.nq)
+    np.testing.assert_array_equal(space.waypoints(np.ones((1, panda.nq)), panda.home, panda), 2.0 * np.ones((1, 9)))
+    assert action_space_from_config(space.to_config()).to_config() == space.to_config()
+
+
+def test_ee_delta_copies_map_chunks_like_the_original(panda: sf.Robot) -> None:
+    import copy
+    import pickle
+
+    space = sf.EEDelta()
+    chunk = np.array([[0.01, 0.0, -0.01, 0.0, 0.0, 0.05, 1.0]] * 3)
+    expected = space.waypoints(chunk, panda.home, panda)
+    for clone in (copy.deepcopy(space), pickle.loads(pickle.dumps(space))):
+        np.testing.assert_array_equal(clone.waypoints(chunk, panda.home, panda), expected)

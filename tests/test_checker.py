@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -103,7 +105,7 @@ def test_bad_states_raise(table_checker: sf.KinematicChecker, panda: sf.Robot) -
 
 @pytest.mark.parametrize("field", ["margin", "self_margin"])
 def test_negative_margin_raises(panda: sf.Robot, field: str) -> None:
-    with pytest.raises(sf.InputError, match=f"{field}: expected a finite value >= 0"):
+    with pytest.raises(sf.InputError, match=f"{field}: expected a finite number with 0.0 <= {field}"):
         sf.KinematicChecker(panda, sf.Scene(), **{field: -0.01})
 
 
@@ -189,3 +191,139 @@ def test_attached_margin_applies_to_a_held_object_only(panda: sf.Robot) -> None:
     assert not any(r.pair == ("cube", "table") for r in verdict.reasons)
     with pytest.raises(sf.InputError, match="attached_margin"):
         sf.KinematicChecker(panda, scene, attached_margin=-1.0)
+
+
+HUGE = [1e6, 1e30, 1e300]
+
+
+def _median_seconds(call, repeats: int = 5) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+@pytest.mark.parametrize("factor", HUGE)
+@pytest.mark.parametrize("space", ["JointPosition", "JointDelta", "EEDelta"])
+def test_a_huge_chunk_is_rejected_at_the_limits_within_10_ms(panda: sf.Robot, space: str, factor: float) -> None:
+    action_space = getattr(sf, space)()
+    checker = sf.KinematicChecker(panda, sf.Scene.table_with_boxes(8, seed=0), action_space)
+    state = sf.State(panda.home)
+    if space == "JointPosition":
+        chunk = np.tile(panda.home * factor, (8, 1))
+    else:
+        chunk = np.zeros((8, action_space.action_dim(panda)))
+        chunk[:, 0] = factor  # a joint step of `factor` rad, or an end-effector step of `factor` m
+    verdict = checker.check(chunk, state)
+    assert not verdict.passed
+    assert {v.kind for v in verdict.reasons} <= {
+        sf.ViolationKind.JOINT_LIMIT,
+        sf.ViolationKind.VELOCITY_LIMIT,
+        sf.ViolationKind.ACCELERATION_LIMIT,
+    }
+    assert verdict.flags.all()  # collisions were not evaluated, so no step is called collision-free
+    assert _median_seconds(lambda: checker.check(chunk, state)) < 0.010
+
+
+def test_ee_delta_of_5000_m_is_rejected_within_10_ms(panda: sf.Robot) -> None:
+    checker = sf.KinematicChecker(panda, sf.Scene.table_with_boxes(8, seed=0), sf.EEDelta())
+    chunk = np.zeros((8, 7))
+    chunk[:, 0] = 5000.0
+    assert not checker.check(chunk, sf.State(panda.home)).passed
+    assert _median_seconds(lambda: checker.check(chunk, sf.State(panda.home))) < 0.010
+
+
+def test_a_complete_check_of_a_huge_ramp_stops_at_the_sweep_budget(panda: sf.Robot) -> None:
+    # A ramp of 1e5 rad per step took 37 s in the sweep before the work bound; now it is bounded and fails closed.
+    checker = sf.KinematicChecker(panda, sf.Scene.table_with_boxes(8, seed=0), sf.JointPosition())
+    chunk = panda.home + np.arange(1, 6)[:, None] * 1e5
+    start = time.perf_counter()
+    verdict = checker.check(chunk, sf.State(panda.home), complete=True)
+    assert time.perf_counter() - start < 5.0
+    assert not verdict.passed
+    assert sf.ViolationKind.SWEEP_BUDGET in {v.kind for v in verdict.reasons}
+
+
+def test_an_exhausted_sweep_budget_rejects_a_segment_the_full_sweep_decides(fast_panda: sf.Robot) -> None:
+    scene = sf.Scene().add_box("wall", (0.3, 0.004, 0.4), ((0.45, 0.0, 0.35), (0, 0, 0, 1)))
+    q_left, q_right = fast_panda.home.copy(), fast_panda.home.copy()
+    q_left[0], q_right[0] = -0.5, 0.5
+    tight = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(), margin=0.0, sweep_max_evaluations=1)
+    verdict = tight.check(q_right[None], sf.State(q_left))
+    assert not verdict.passed and verdict.flags.tolist() == [True]
+    budget = [v for v in verdict.reasons if v.kind == sf.ViolationKind.SWEEP_BUDGET]
+    assert budget and all(v.segment and "1 evaluations were spent" in v.detail for v in budget)
+    full = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(), margin=0.0)
+    reasons = full.check(q_right[None], sf.State(q_left)).reasons
+    assert reasons and sf.ViolationKind.SWEEP_BUDGET not in {v.kind for v in reasons}
+
+
+def test_a_complete_check_also_reports_collisions_of_a_limit_failing_chunk(panda: sf.Robot) -> None:
+    checker = sf.KinematicChecker(panda, sf.Scene(), sf.JointPosition(), margin=0.0)
+    chunk = SELF_COLLIDING.copy()[None]  # far from home: breaks the velocity limits too
+    fast = checker.check(chunk, sf.State(panda.home))
+    complete = checker.check(chunk, sf.State(panda.home), complete=True)
+    assert sf.ViolationKind.SELF_COLLISION not in {v.kind for v in fast.reasons}
+    assert sf.ViolationKind.SELF_COLLISION in {v.kind for v in complete.reasons}
+    assert {v.kind for v in fast.reasons} < {v.kind for v in complete.reasons}
+
+
+def test_a_tensor_that_requires_grad_is_an_input_error(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
+    import torch
+
+    chunk = torch.tensor(np.repeat(panda.home[None], 3, axis=0), requires_grad=True)
+    with pytest.raises(sf.InputError, match=r"chunk: got a tensor that requires grad; pass tensor\.detach\(\)"):
+        table_checker.check(chunk, sf.State(panda.home))
+    assert table_checker.check(chunk.detach(), sf.State(panda.home)).passed
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"margin": "0.01"}, "margin"),
+        ({"self_margin": None}, "self_margin"),
+        ({"margin": True}, "margin"),
+        ({"sweep": "yes"}, "sweep"),
+        ({"sweep_max_evaluations": 0}, "sweep_max_evaluations"),
+        ({"sweep_max_evaluations": 2.5}, "sweep_max_evaluations"),
+        ({"scene": "table"}, "scene"),
+        ({"action_space": "JointPosition"}, "action_space"),
+    ],
+)
+def test_bad_checker_arguments_name_the_field(panda: sf.Robot, kwargs: dict, field: str) -> None:
+    with pytest.raises(sf.InputError, match=f"^{field}: "):
+        sf.KinematicChecker(panda, **kwargs)
+
+
+def test_concurrent_checks_give_the_sequential_results(panda: sf.Robot) -> None:
+    # Under heavy thread switching, EEDelta checks that shared one Pinocchio Data returned other waypoints in 174 of
+    # 2,400 calls. Every call now holds the checker's lock and each thread maps chunks with its own Data.
+    import sys
+    import threading
+
+    checker = sf.KinematicChecker(panda, sf.Scene.table_with_boxes(4, seed=0), sf.EEDelta())
+    rng = np.random.default_rng(0)
+    chunks = rng.normal(0.0, 0.01, (24, 6, 7))
+    states = [sf.State(panda.home + rng.normal(0.0, 0.05, panda.nq)) for _ in range(4)]
+    expected = [[checker.check(c, s).waypoints for c in chunks] for s in states]
+    results: dict[int, list[np.ndarray]] = {}
+
+    def work(i: int) -> None:
+        results[i] = [checker.check(c, states[i]).waypoints for _ in range(5) for c in chunks]
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=120)
+    finally:
+        sys.setswitchinterval(interval)
+    assert sorted(results) == [0, 1, 2, 3]
+    for i in range(4):
+        for j, waypoints in enumerate(results[i]):
+            np.testing.assert_array_equal(waypoints, expected[i][j % len(chunks)])

@@ -264,3 +264,59 @@ def test_the_filter_rechecks_what_a_repair_returns(setup: tuple) -> None:
     assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.JOINT_LIMIT}
     decision = sf.Scheduler(flt, n_max=2, warmup=0).step(lambda s, i: chunk, state)
     assert not decision.used_repair and decision.used_hold  # the lie is never executed
+
+
+class SleepyVerifier:
+    """Sleeps ``seconds`` per call (a hung or overloaded model), then passes everything."""
+
+    tau_p = 0.5
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+        self.calls = 0
+
+    def score(self, chunks: np.ndarray, state: sf.State) -> tuple[np.ndarray, np.ndarray]:
+        self.calls += 1
+        time.sleep(self.seconds)
+        return np.ones(len(chunks)), np.ones(len(chunks))
+
+
+def test_a_budget_without_deadline_waits_for_the_late_call(setup: tuple) -> None:
+    checker, _, q0 = setup
+    flt = SafetyFilter(checker, SleepyVerifier(0.5), verifier_budget_s=0.05)
+    start = time.perf_counter()
+    verdict = flt.check(still(q0), sf.State(q0))
+    assert time.perf_counter() - start >= 0.5  # what the docstring says: the budget alone is not a deadline
+    assert not verdict.passed and "> budget 50.0 ms" in verdict.reasons[0].detail
+
+
+def test_the_deadline_returns_the_decision_on_time_and_refuses_while_the_late_call_runs(setup: tuple) -> None:
+    checker, _, q0 = setup
+    verifier = SleepyVerifier(1.0)
+    flt = SafetyFilter(checker, verifier, verifier_budget_s=0.05, verifier_deadline=True)
+    start = time.perf_counter()
+    late = flt.check(still(q0), sf.State(q0))
+    assert time.perf_counter() - start < 0.5  # the verifier sleeps 1 s; the decision came at the 50 ms deadline
+    assert not late.passed and [v.kind for v in late.reasons] == [sf.ViolationKind.VERIFIER_FAULT]
+    assert "missed its 50.0 ms deadline" in late.reasons[0].detail
+    busy = flt.check(still(q0), sf.State(q0))  # the late call still holds the worker: refused, nothing started
+    assert not busy.passed and "busy" in busy.reasons[0].detail and verifier.calls == 1
+    time.sleep(1.1)
+    verifier.seconds = 0.0
+    verdict = flt.check(still(q0), sf.State(q0))  # once it has ended, an on-time verifier is heard again
+    assert verdict.passed and verdict.p == 1.0 and verifier.calls == 2
+
+
+def test_the_deadline_worker_reports_a_raising_verifier(setup: tuple) -> None:
+    checker, _, q0 = setup
+    flt = SafetyFilter(checker, BrokenVerifier("raise"), verifier_budget_s=0.5, verifier_deadline=True)
+    verdict = flt.check(still(q0), sf.State(q0))
+    assert not verdict.passed and verdict.reasons[0].detail == "verifier raised RuntimeError: boom"
+
+
+def test_a_deadline_needs_a_budget(setup: tuple) -> None:
+    checker, _, _ = setup
+    with pytest.raises(sf.InputError, match="verifier_deadline: needs verifier_budget_s"):
+        SafetyFilter(checker, FixedVerifier(1, 1), verifier_deadline=True)
+    with pytest.raises(sf.InputError, match="verifier_deadline: expected True or False"):
+        SafetyFilter(checker, FixedVerifier(1, 1), verifier_budget_s=0.1, verifier_deadline="yes")

@@ -138,3 +138,27 @@ def test_a_nan_limit_can_no_longer_let_a_chunk_past_joint_1() -> None:
     chunk[-1, 0] = 2.95
     verdict = checker.check(chunk, sf.State(q=start))
     assert not verdict.passed and verdict.reasons[0].kind == sf.ViolationKind.JOINT_LIMIT
+
+
+def test_unknown_robot_keyword_is_named() -> None:
+    with pytest.raises(sf.InputError, match=r"unknown keyword\(s\) \['velocity_limt'\].*velocity_limit"):
+        sf.Robot.from_preset("panda", velocity_limt=2.0)
+
+
+def test_binary_or_malformed_robot_files_name_the_file(tmp_path: Path, panda: sf.Robot) -> None:
+    binary = tmp_path / "robot.urdf"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe" * 16)
+    with pytest.raises(sf.InputError, match=r"urdf: .*robot\.urdf is not a readable UTF-8 XML file"):
+        sf.Robot.from_urdf(binary)
+    not_urdf = tmp_path / "notes.urdf"
+    not_urdf.write_text("just some text\n")
+    with pytest.raises(sf.InputError, match=r"urdf: .*notes\.urdf has no <robot> element"):
+        sf.Robot.from_urdf(not_urdf)
+    srdf = tmp_path / "broken.srdf"
+    srdf.write_text('<robot name="panda"><disable_collisions link1="panda_link0"')  # truncated XML
+    with pytest.raises(sf.InputError, match=r"srdf: .*broken\.srdf could not be parsed"):
+        sf.Robot.from_urdf(panda.urdf_path, srdf, panda.package_dirs)
+    binary_srdf = tmp_path / "binary.srdf"
+    binary_srdf.write_bytes(b"\xff\xfe\x00\x01" * 8)
+    with pytest.raises(sf.InputError, match=r"srdf: .*binary\.srdf is not a readable UTF-8 XML file"):
+        sf.Robot.from_urdf(panda.urdf_path, binary_srdf, panda.package_dirs)

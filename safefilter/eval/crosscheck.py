@@ -222,7 +222,7 @@ def crosscheck(
                     if _collision_free(checker, q0):
                         break
                 t = time.perf_counter()
-                verdict = checker.check(path[1:], State(q=q0))
+                verdict = checker.check(path[1:], State(q=q0), complete=True)  # collisions even past a limit
                 sf_time += time.perf_counter() - t
                 truth = reference.check_path(path, resolution_m=resolution_m)
                 ref_time += truth.elapsed_s

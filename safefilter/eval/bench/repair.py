@@ -101,7 +101,7 @@ def near_miss_cases(repair: sf.Repair, n: int, K: int = 5, seed: int = 0) -> lis
                 continue
         place_obstacle(checker.scene, pose)
         state = sf.State(q0, dq=base.state.dq)
-        verdict = checker.check(chunk, state)
+        verdict = checker.check(chunk, state, complete=True)  # a near-miss in every reason, collisions too
         if not verdict.passed and not repair.beyond_radii(verdict):
             cases.append(NearMiss(kind, state, chunk, pose))
     place_obstacle(checker.scene, None)
