@@ -16,6 +16,7 @@ passes or M iterations are spent. See ``docs/repair.md``.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,13 +24,30 @@ import osqp
 import pinocchio as pin
 import scipy.sparse as sparse
 
-from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind
+from safefilter.core import (
+    InputError,
+    State,
+    Status,
+    Verdict,
+    Violation,
+    ViolationKind,
+    as_float_array,
+    check_int,
+    check_real,
+)
 from safefilter.kinematic.action_space import EEDelta
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.limits import BrakingLimit
+from safefilter.kinematic.repair_qp import QPWorkspace, check_osqp_settings
 
 # Joint-space slack kept inside every linear bound [rad] or [m], so that solver tolerance never breaks a limit.
 _BOUND_SLACK = 1e-6
+# The longest chunk repaired by default: above the chunk lengths policies emit, and short enough that a near-miss
+# repair of it, the first one of its length included (its workspace is built then), stays well under a second.
+_DEFAULT_MAX_CHUNK_LEN = 128
+# Upper bounds of the work settings: each multiplies the work of one repair.
+_MAX_ITERATIONS = 100
+_MAX_ROWS = 64
 
 
 @dataclass(frozen=True)
@@ -76,20 +94,26 @@ class RepairReport:
 class Repair:
     """Repairs near-miss chunks; never returns a repair that the full kinematic check has not passed.
 
+    Every call does a bounded amount of work: at most ``max_iterations`` QP solves of a chunk of at most
+    ``max_chunk_len`` steps, each solve within OSQP's ``max_iter`` and the time left of ``time_limit_s``.
+
     Args:
         checker: The kinematic checker whose verdict the repair must satisfy.
         joint_radius: Largest joint-limit overshoot that is repaired, :math:`\\delta_q` [rad] or [m].
         velocity_fraction: Largest velocity overshoot repaired, as a fraction of the limit.
         acceleration_fraction: Largest acceleration overshoot repaired, as a fraction of the limit.
         distance_radius: Largest clearance shortfall repaired, :math:`\\delta_d` [m] (penetration included).
-        max_iterations: M, the SQP iterations.
-        weights: Per-joint weights W of the deviation (default 1).
+        max_iterations: M, the SQP iterations (at most 100).
+        weights: Per-joint weights W of the deviation (default 1), positive and finite.
         smoothness: :math:`\\lambda_s`, weight of the correction's second differences.
         activation_m: Pairs closer than margin + this are linearised [m].
         linearization_buffer_m: :math:`\\beta`, extra clearance asked of the linearisation [m].
         max_rows_per_step: Distance rows per waypoint (fixed, so that the QP's sparsity never changes).
         max_segment_rows: Distance rows per segment, for the sweep's between-waypoint hits.
-        osqp_settings: Extra OSQP settings.
+        osqp_settings: Extra OSQP settings (known keys only, see :func:`check_osqp_settings`).
+        max_chunk_len: Longest chunk K the repair takes; a longer one raises :class:`~safefilter.InputError`.
+        workspace_cache: How many QP workspaces (one per chunk length) are kept, least recently used dropped.
+        time_limit_s: Wall-clock budget of one repair's QP solves [s]; when it is spent the repair fails.
     """
 
     def __init__(
@@ -107,36 +131,31 @@ class Repair:
         max_rows_per_step: int = 8,
         max_segment_rows: int = 4,
         osqp_settings: dict[str, object] | None = None,
+        max_chunk_len: int = _DEFAULT_MAX_CHUNK_LEN,
+        workspace_cache: int = 4,
+        time_limit_s: float = 1.0,
     ) -> None:
-        for name, value in (
-            ("joint_radius", joint_radius),
-            ("velocity_fraction", velocity_fraction),
-            ("acceleration_fraction", acceleration_fraction),
-            ("distance_radius", distance_radius),
-            ("smoothness", smoothness),
-            ("activation_m", activation_m),
-            ("linearization_buffer_m", linearization_buffer_m),
-        ):
-            if not np.isfinite(value) or value < 0:
-                raise InputError(f"{name}: expected a finite value >= 0, got {value}")
-        if max_iterations < 1 or max_rows_per_step < 1 or max_segment_rows < 0:
-            raise InputError("max_iterations and max_rows_per_step: expected >= 1; max_segment_rows >= 0")
+        if not isinstance(checker, KinematicChecker):
+            raise InputError(f"checker: expected a KinematicChecker, got {type(checker).__name__}")
         self.checker = checker
         self.robot = checker.robot
-        self.joint_radius = float(joint_radius)
-        self.velocity_fraction = float(velocity_fraction)
-        self.acceleration_fraction = float(acceleration_fraction)
-        self.distance_radius = float(distance_radius)
-        self.max_iterations = int(max_iterations)
+        self.joint_radius = check_real(joint_radius, "joint_radius", 0.0)
+        self.velocity_fraction = check_real(velocity_fraction, "velocity_fraction", 0.0)
+        self.acceleration_fraction = check_real(acceleration_fraction, "acceleration_fraction", 0.0)
+        self.distance_radius = check_real(distance_radius, "distance_radius", 0.0)
+        self.smoothness = check_real(smoothness, "smoothness", 0.0)
+        self.activation_m = check_real(activation_m, "activation_m", 0.0)
+        self.linearization_buffer_m = check_real(linearization_buffer_m, "linearization_buffer_m", 0.0)
+        self.max_iterations = check_int(max_iterations, "max_iterations", 1, _MAX_ITERATIONS)
+        self.max_rows_per_step = check_int(max_rows_per_step, "max_rows_per_step", 1, _MAX_ROWS)
+        self.max_segment_rows = check_int(max_segment_rows, "max_segment_rows", 0, _MAX_ROWS)
+        self.max_chunk_len = check_int(max_chunk_len, "max_chunk_len", 1)
+        self.workspace_cache = check_int(workspace_cache, "workspace_cache", 1)
+        self.time_limit_s = check_real(time_limit_s, "time_limit_s", 0.0, open_minimum=True)
         nq = self.robot.nq
-        self.weights = np.ones(nq) if weights is None else np.asarray(weights, dtype=np.float64)
-        if self.weights.shape != (nq,) or np.any(self.weights <= 0):
-            raise InputError(f"weights: expected {nq} positive values")
-        self.smoothness = float(smoothness)
-        self.activation_m = float(activation_m)
-        self.linearization_buffer_m = float(linearization_buffer_m)
-        self.max_rows_per_step = int(max_rows_per_step)
-        self.max_segment_rows = int(max_segment_rows)
+        self.weights = np.ones(nq) if weights is None else as_float_array(weights, "weights", (nq,))
+        if np.any(self.weights <= 0):
+            raise InputError(f"weights: expected {nq} positive values, got {self.weights.tolist()}")
         self.osqp_settings = {
             "verbose": False,
             # Polishing recovers the active set's exact solution; the certificate check decides in any case.
@@ -146,7 +165,7 @@ class Repair:
             "max_iter": 4000,
             "warm_starting": True,
         }
-        self.osqp_settings.update(osqp_settings or {})
+        self.osqp_settings.update(check_osqp_settings(osqp_settings))
         robot = self.robot
         self.braking = BrakingLimit(
             robot.lower,
@@ -156,8 +175,8 @@ class Repair:
             checker.action_space.dt,
             robot.joint_names,
         )
-        self._workspaces: dict[tuple[int, bool], _Workspace] = {}
-        self._limit_matrices: dict[tuple[int, bool], np.ndarray] = {}
+        # Least recently used first; a workspace holds a factorised QP, so only a few are kept.
+        self._workspaces: OrderedDict[tuple[int, bool], QPWorkspace] = OrderedDict()
 
     # ------------------------------------------------------------------------------------------- near-miss
     def beyond_radii(self, verdict: Verdict) -> list[Violation]:
@@ -198,12 +217,24 @@ class Repair:
             ``status="pass"`` with the chunk unchanged when it is already admissible; ``status="repaired"`` with
             the repaired chunk in ``.chunk`` once the repair has passed the full kinematic check; otherwise a
             rejection whose ``info["repair_failure"]`` says why (``not a near-miss``, ``infeasible``,
-            ``not converged``, ``failed re-check`` or ``solver error``) and whose reasons are the original ones.
+            ``not converged``, ``failed re-check``, ``time limit`` or ``solver error``) and whose reasons are the
+            original ones.
+
+        Raises:
+            InputError: for a malformed chunk or state, or a chunk longer than ``max_chunk_len`` (naming both).
         """
         t_start = time.perf_counter()
+        array = self.checker.action_space.validate(chunk, self.robot)
+        if array.shape[0] > self.max_chunk_len:
+            raise InputError(
+                f"chunk: length K={array.shape[0]} exceeds the repair's max_chunk_len={self.max_chunk_len}"
+            )
         original = verdict if verdict is not None and verdict.waypoints is not None else None
         if original is None or original.passed or original.chunk is None:
-            original = self.checker.check(chunk, state)
+            # The limits alone refuse a chunk far from feasible, before the collision check and its sweep.
+            original = self._limit_screen(array, state)
+            if original is None or not self.beyond_radii(original):
+                original = self.checker.check(array, state)
         if original.passed:
             return original
         far = self.beyond_radii(original)
@@ -213,8 +244,24 @@ class Repair:
             )
         try:
             return self._repair(original, state, t_start)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as error:
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError, osqp.OSQPException) as error:
             return self._fail(original, "solver error", f"{type(error).__name__}: {error}", t_start)
+
+    def _limit_screen(self, array: np.ndarray, state: State) -> Verdict | None:
+        """The limit part of the check only (no collision, no sweep): a rejection, or None within every limit."""
+        checker = self.checker
+        with np.errstate(over="ignore", invalid="ignore"):
+            waypoints = checker.waypoints(array, state)
+            if not np.all(np.isfinite(waypoints)):
+                detail = "the action-space model gave non-finite joints"
+                return Verdict.reject([Violation(ViolationKind.INVALID_INPUT, step=0, detail=detail)], chunk=array)
+            path = np.vstack([state.q, waypoints])
+            reasons = checker.position_limit.violations(path)
+            reasons += checker.velocity_limit.violations(path)
+            reasons += checker.acceleration_limit.violations(path, state.dq)
+        if not reasons:
+            return None
+        return Verdict.reject(reasons, flags=np.zeros(len(array), dtype=bool), chunk=array, waypoints=waypoints)
 
     def _fail(self, original: Verdict, reason: str, detail: str, t_start: float, **info: object) -> Verdict:
         timings = dict(original.timings)
@@ -237,20 +284,25 @@ class Repair:
         n_steps, nq = target.shape
         workspace = self._workspace(n_steps, dq0 is not None)
         fixed = robot.gripper_indices if isinstance(checker.action_space, EEDelta) else np.zeros(0, dtype=int)
-        linear_a, linear_l, linear_u = self.linear_rows(q0, dq0, n_steps, target, fixed)
+        linear_a, linear_l, linear_u = self._linear_rows(q0, dq0, n_steps, target, fixed)
         segment_rows: list[tuple[int, float, int]] = []  # (segment end k, s, pair), kept across iterations
         x = np.clip(target, robot.lower, robot.upper)
         report = RepairReport()
         verdict = original
         for iteration in range(1, self.max_iterations + 1):
             report.iterations = iteration
+            remaining_s = self.time_limit_s - (time.perf_counter() - t_start)
+            if remaining_s <= 0:
+                return self._fail(original, "time limit", f"time_limit_s={self.time_limit_s} spent", t_start)
             distance_a, distance_l, distance_u, rows = self._distance_rows(q0, x, segment_rows, n_steps)
-            a_matrix = np.vstack([linear_a, distance_a])
+            a_matrix = sparse.vstack([linear_a, distance_a], format="csr")
             lower = np.concatenate([linear_l, distance_l])
             upper = np.concatenate([linear_u, distance_u])
-            solution, status = workspace.solve(target.ravel(), a_matrix, lower, upper, x.ravel())
+            solution, status = workspace.solve(target.ravel(), a_matrix, lower, upper, x.ravel(), remaining_s)
             if status == "infeasible":
                 return self._fail(original, "infeasible", "the linearised QP has no solution", t_start)
+            if status == "time limit":
+                return self._fail(original, "time limit", f"OSQP stopped at time_limit_s={self.time_limit_s}", t_start)
             if solution is None:
                 return self._fail(original, "not converged", f"OSQP status: {status}", t_start)
             x = solution.reshape(n_steps, nq)
@@ -339,40 +391,45 @@ class Repair:
     def hessian(self, n_steps: int) -> np.ndarray:
         """P of the QP objective :math:`\\tfrac12 c^\\top P c` in the correction c = x - x̂: P = 2 (W + λ_s DᵀD).
 
-        D takes the second differences of the correction, with q_0 (and q_{-1}) fixed at zero correction.
+        D takes the second differences of the correction, with q_0 (and q_{-1}) fixed at zero correction. Dense,
+        for references and tests; the QP itself uses :meth:`_hessian`.
         """
-        nq = self.robot.nq
-        n = n_steps * nq
-        difference = np.zeros((n, n))
-        for k in range(n_steps):
-            for offset, weight in ((0, 1.0), (1, -2.0), (2, 1.0)):
-                index = k - offset
-                if index >= 0:
-                    difference[k * nq : (k + 1) * nq, index * nq : (index + 1) * nq] = weight * np.eye(nq)
-        return 2.0 * (np.diag(np.tile(self.weights, n_steps)) + self.smoothness * difference.T @ difference)
+        return self._hessian(n_steps).toarray()
 
-    def _limit_rows(
+    def _hessian(self, n_steps: int) -> sparse.csc_matrix:
+        """:meth:`hessian`, sparse."""
+        steps = sparse.diags([1.0, -2.0, 1.0], [0, -1, -2], shape=(n_steps, n_steps))
+        difference = sparse.kron(steps, sparse.identity(self.robot.nq), format="csc")
+        weights = sparse.diags(np.tile(self.weights, n_steps))
+        return sparse.csc_matrix(2.0 * (weights + self.smoothness * (difference.T @ difference)))
+
+    def _limit_blocks(
         self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The limit classes' rows, bounds tightened by the slack. A depends on the shape only, so it is cached."""
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Rows (A, l, u) of the limit classes, in assembly order."""
         checker = self.checker
-        blocks = [
+        return [
             checker.position_limit.qp_rows(q0, dq0, n_steps),
             checker.velocity_limit.qp_rows(q0, dq0, n_steps),
             checker.acceleration_limit.qp_rows(q0, dq0, n_steps),
             self.braking.qp_rows(q0, dq0, n_steps),
         ]
-        key = (n_steps, dq0 is not None)
-        if key not in self._limit_matrices:
-            self._limit_matrices[key] = np.vstack([b[0] for b in blocks])
-        lower = np.concatenate([b[1] for b in blocks]) + _BOUND_SLACK
-        upper = np.concatenate([b[2] for b in blocks]) - _BOUND_SLACK
-        return self._limit_matrices[key].copy(), lower, upper
 
     def linear_rows(
         self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int, target: np.ndarray, fixed: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        a_matrix, lower, upper = self._limit_rows(q0, dq0, n_steps)
+        """The limit and braking rows (A, l, u) of the QP, A dense (for references and tests)."""
+        a_matrix, lower, upper = self._linear_rows(q0, dq0, n_steps, target, fixed)
+        return a_matrix.toarray(), lower, upper
+
+    def _linear_rows(
+        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int, target: np.ndarray, fixed: np.ndarray
+    ) -> tuple[sparse.csr_matrix, np.ndarray, np.ndarray]:
+        """:meth:`linear_rows`, A sparse; A depends on the shape only and comes from the workspace."""
+        blocks = self._limit_blocks(q0, dq0, n_steps)
+        a_matrix = self._workspace(n_steps, dq0 is not None).limit_matrix
+        lower = np.concatenate([b[1] for b in blocks]) + _BOUND_SLACK
+        upper = np.concatenate([b[2] for b in blocks]) - _BOUND_SLACK
         lower, upper = np.minimum(lower, upper), np.maximum(lower, upper)
         if len(fixed):
             # EEDelta drives the fingers from the gripper command, not from the joints: keep them as commanded, and
@@ -382,7 +439,10 @@ class Repair:
             for k in range(n_steps):
                 columns[k * nq + fixed] = True
                 lower[k * nq + fixed] = upper[k * nq + fixed] = target[k, fixed]
-            only_fixed = ~np.any(a_matrix[:, ~columns] != 0, axis=1) & np.any(a_matrix[:, columns] != 0, axis=1)
+            magnitude = abs(a_matrix)
+            outside = np.asarray(magnitude[:, ~columns].sum(axis=1)).ravel()
+            inside = np.asarray(magnitude[:, columns].sum(axis=1)).ravel()
+            only_fixed = (outside == 0) & (inside > 0)
             value = a_matrix[only_fixed] @ target.ravel()
             lower[only_fixed] = np.minimum(lower[only_fixed], value)
             upper[only_fixed] = np.maximum(upper[only_fixed], value)
@@ -390,17 +450,17 @@ class Repair:
 
     def _distance_rows(
         self, q0: np.ndarray, x: np.ndarray, segment_rows: list[tuple[int, float, int]], n_steps: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[DistanceRow]]:
-        """Fixed-size block of linearised clearance rows; unused rows are left free (l = -inf)."""
+    ) -> tuple[sparse.csr_matrix, np.ndarray, np.ndarray, list[DistanceRow]]:
+        """Fixed-size block of linearised clearance rows, sparse; unused rows are left free (l = -inf)."""
         collision = self.checker.collision
         nq = self.robot.nq
         n_rows = n_steps * (self.max_rows_per_step + self.max_segment_rows)
-        a_matrix = np.zeros((n_rows, n_steps * nq))
+        a_matrix = sparse.lil_matrix((n_rows, n_steps * nq))
         lower = np.full(n_rows, -np.inf)
         upper = np.full(n_rows, np.inf)
         rows: list[DistanceRow] = []
         if collision.n_pairs == 0:
-            return a_matrix, lower, upper, rows
+            return a_matrix.tocsr(), lower, upper, rows
         path = np.vstack([q0, x])
         bounds = collision.sphere_lower_bounds(x)
         reach = collision.pair_margin + self.activation_m
@@ -441,7 +501,7 @@ class Repair:
                 constant -= (1.0 - s) * gradient[0] @ q0
             lower[row] = required - d[0] + constant
             rows.append(record)
-        return a_matrix, lower, upper, rows
+        return a_matrix.tocsr(), lower, upper, rows
 
     def _row(self, step: int, s: float, pair: int, distance: float, required: float, witness: object) -> DistanceRow:
         """Record a row; the collision model's data still holds the kinematics of its linearisation point."""
@@ -511,11 +571,40 @@ class Repair:
                 slots[index] = f"clearance {name} step {row.step} s={row.s:.3f}"
         return labels + slots
 
-    def _workspace(self, n_steps: int, has_dq0: bool) -> _Workspace:
+    def _workspace(self, n_steps: int, has_dq0: bool) -> QPWorkspace:
+        """The workspace of this shape, built on first use; the least recently used one beyond the cache is freed."""
         key = (n_steps, has_dq0)
-        if key not in self._workspaces:
-            self._workspaces[key] = _Workspace(self, n_steps, has_dq0)
-        return self._workspaces[key]
+        workspace = self._workspaces.pop(key, None)
+        if workspace is None:
+            workspace = self._new_workspace(n_steps, has_dq0)
+        self._workspaces[key] = workspace
+        while len(self._workspaces) > self.workspace_cache:
+            self._workspaces.popitem(last=False)
+        return workspace
+
+    def _new_workspace(self, n_steps: int, has_dq0: bool) -> QPWorkspace:
+        """The QP of one (K, dq0-known) shape: its sparsity never changes, so OSQP is set up once per shape."""
+        nq = self.robot.nq
+        probe_dq0 = np.zeros(nq) if has_dq0 else None
+        limit_matrix = sparse.csr_matrix(
+            np.vstack([b[0] for b in self._limit_blocks(self.robot.home, probe_dq0, n_steps)])
+        )
+        # Distance rows may touch the whole block of their waypoint (and, for a segment row, the one before it).
+        row_ids, column_ids = [], []
+        columns = np.arange(nq)
+        for k in range(n_steps):
+            for j in range(self.max_rows_per_step):
+                row_ids.append(np.full(nq, k * self.max_rows_per_step + j))
+                column_ids.append(k * nq + columns)
+            span = np.arange(max(0, k - 1) * nq, (k + 1) * nq)
+            for j in range(self.max_segment_rows):
+                row_ids.append(np.full(len(span), n_steps * self.max_rows_per_step + k * self.max_segment_rows + j))
+                column_ids.append(span)
+        n_distance = n_steps * (self.max_rows_per_step + self.max_segment_rows)
+        rows, cols = np.concatenate(row_ids), np.concatenate(column_ids)
+        distance_pattern = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_distance, n_steps * nq))
+        pattern = sparse.vstack([limit_matrix != 0, distance_pattern != 0], format="csc")
+        return QPWorkspace(self._hessian(n_steps), limit_matrix, pattern, self.osqp_settings)
 
 
 def ee_deltas_from_waypoints(
@@ -533,61 +622,3 @@ def ee_deltas_from_waypoints(
         actions[k, 3:6] = pin.log3(after[:3, :3] @ before[:3, :3].T) / space.rotation_scale
         actions[k, 6] = gripper[k]
     return actions
-
-
-class _Workspace:
-    """An OSQP workspace for one (K, dq0-known) shape: its sparsity never changes, so it is set up once."""
-
-    def __init__(self, repair: Repair, n_steps: int, has_dq0: bool) -> None:
-        nq = repair.robot.nq
-        n = n_steps * nq
-        self.hessian = repair.hessian(n_steps)
-        probe_q0 = repair.robot.home
-        probe_dq0 = np.zeros(nq) if has_dq0 else None
-        linear_a, _, _ = repair.linear_rows(probe_q0, probe_dq0, n_steps, np.zeros((n_steps, nq)), np.zeros(0, int))
-        n_distance = n_steps * (repair.max_rows_per_step + repair.max_segment_rows)
-        pattern = np.vstack([linear_a != 0, np.zeros((n_distance, n), dtype=bool)])
-        # Distance rows may touch the whole block of their waypoint and the one before it.
-        for k in range(n_steps):
-            for j in range(repair.max_rows_per_step):
-                pattern[len(linear_a) + k * repair.max_rows_per_step + j, k * nq : (k + 1) * nq] = True
-            for j in range(repair.max_segment_rows):
-                row = len(linear_a) + n_steps * repair.max_rows_per_step + k * repair.max_segment_rows + j
-                pattern[row, max(0, k - 1) * nq : (k + 1) * nq] = True
-        self.pattern = pattern
-        rows, columns = np.nonzero(pattern.T)  # column-major: CSC order
-        self._columns, self._rows = rows, columns
-        self.settings = repair.osqp_settings
-        self.solver: osqp.OSQP | None = None
-        self.n = n
-
-    def _csc(self, a_matrix: np.ndarray) -> sparse.csc_matrix:
-        data = a_matrix[self._rows, self._columns]
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(self._columns, minlength=self.n))])
-        return sparse.csc_matrix((data, self._rows, indptr), shape=a_matrix.shape)
-
-    def solve(
-        self, target: np.ndarray, a_matrix: np.ndarray, lower: np.ndarray, upper: np.ndarray, warm: np.ndarray
-    ) -> tuple[np.ndarray | None, str]:
-        """Solve; returns (x or None, status) with status ``solved``, ``infeasible`` or OSQP's own."""
-        if a_matrix.shape != self.pattern.shape or np.any(a_matrix[~self.pattern] != 0):
-            raise ValueError("the QP's sparsity changed; the workspace cannot be reused")
-        linear = -self.hessian @ target
-        lower = np.where(np.isfinite(lower), lower, -np.inf)
-        if self.solver is None:
-            self.solver = osqp.OSQP()
-            self.solver.setup(
-                sparse.csc_matrix(np.triu(self.hessian)), linear, self._csc(a_matrix), lower, upper, **self.settings
-            )
-        else:
-            self.solver.update(q=linear, Ax=a_matrix[self._rows, self._columns], l=lower, u=upper)
-        self.solver.warm_start(x=warm)
-        result = self.solver.solve(raise_error=False)
-        status = int(result.info.status_val)
-        if status in (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
-            return None, "infeasible"
-        solved = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
-        if status not in solved or result.x is None or not np.all(np.isfinite(result.x)):
-            return None, str(result.info.status)
-        # An inaccurate solution is still only a candidate: the full kinematic check decides.
-        return np.asarray(result.x, dtype=np.float64), "solved"

@@ -109,7 +109,7 @@ def test_solver_failures_never_pass(setup: tuple, monkeypatch: pytest.MonkeyPatc
     def explode(*args: object, **kwargs: object) -> None:
         raise RuntimeError("solver crashed")
 
-    monkeypatch.setattr("safefilter.kinematic.repair._Workspace.solve", explode)
+    monkeypatch.setattr("safefilter.kinematic.repair_qp.QPWorkspace.solve", explode)
     verdict = broken.repair(case.chunk, case.state)
     assert not verdict.passed and verdict.info["repair_failure"] == "solver error"
     assert "solver crashed" in verdict.info["repair_detail"]
