@@ -8,9 +8,9 @@ detached (``Scene.structure_version`` changes).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import coal
@@ -86,54 +86,113 @@ def _positive(value: Any, name: str, shape: tuple[int, ...] = ()) -> np.ndarray:
     return array
 
 
-@dataclass
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """A read-only view of ``array``, itself made read-only: the view's write flag cannot be turned back on."""
+    array.setflags(write=False)
+    return array.view()
+
+
+def _frozen_params(params: Mapping[str, Any]) -> Mapping[str, Any]:
+    """Shape parameters as a read-only mapping, lists as tuples: a size cannot be edited behind the model's back."""
+    return MappingProxyType({key: tuple(value) if isinstance(value, list) else value for key, value in params.items()})
+
+
+def _update(obj: SceneObject, **fields: Any) -> None:
+    """The Scene's own way to change an object; every other assignment raises."""
+    for key, value in fields.items():
+        object.__setattr__(obj, key, value)
+
+
 class SceneObject:
-    """One collision object.
+    """One collision object. Read-only: the Scene's methods are the one way to change it.
 
     Attributes:
         name: Unique name.
         shape: ``box``, ``sphere``, ``cylinder``, ``capsule`` or ``mesh``.
-        params: Shape parameters in metres (``size`` full extents, ``radius``, ``length``, ``path`` and ``scale``).
-        pose: World pose (4x4), or the pose in the attachment link's frame when ``attached_to`` is set.
-        geometry: The coal collision geometry, built once.
+        params: Shape parameters in metres (``size`` full extents, ``radius``, ``length``, ``path`` and ``scale``),
+            a read-only mapping.
+        pose: World pose (4x4, read-only), or the pose in the attachment link's frame when ``attached_to`` is set.
+        geometry: A copy of the coal collision geometry, built once (a copy: editing it changes nothing).
         attached_to: Robot link that carries the object (a grasped object), or None for a static object.
         touch_links: Robot links allowed to touch the object while it is attached.
         version: Increases on every pose change of this object.
     """
 
+    __slots__ = ("_geometry", "attached_to", "name", "params", "pose", "shape", "touch_links", "version")
     name: str
     shape: str
-    params: dict[str, Any]
+    params: Mapping[str, Any]
     pose: np.ndarray
-    geometry: coal.CollisionGeometry
-    attached_to: str | None = None
-    touch_links: tuple[str, ...] = ()
-    version: int = 0
+    _geometry: coal.CollisionGeometry
+    attached_to: str | None
+    touch_links: tuple[str, ...]
+    version: int
+
+    def __init__(
+        self, name: str, shape: str, params: Mapping[str, Any], pose: np.ndarray, geometry: coal.CollisionGeometry
+    ) -> None:
+        _update(
+            self,
+            name=name,
+            shape=shape,
+            params=_frozen_params(params),
+            pose=_read_only(pose),
+            _geometry=geometry,
+            attached_to=None,
+            touch_links=(),
+            version=0,
+        )
+
+    @property
+    def geometry(self) -> coal.CollisionGeometry:
+        return self._geometry.clone()
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise InputError(f"scene object {self.name!r}: {name} is read-only; move objects with Scene.set_pose")
+
+    def __delattr__(self, name: str) -> None:
+        raise InputError(f"scene object {self.name!r}: {name} is read-only")
+
+    def __repr__(self) -> str:
+        where = f", attached_to={self.attached_to!r}" if self.attached_to is not None else ""
+        return f"SceneObject({self.name!r}, {self.shape!r}, {dict(self.params)}{where})"
 
 
-@dataclass
 class Scene:
-    """Collision objects around the robot.
+    """Collision objects around the robot. Objects change only through its methods (``set_pose``, ``attach``, ...).
 
     Attributes:
-        objects: The objects, by name, in insertion order.
+        objects: The objects, by name, in insertion order (a read-only view).
         structure_version: Increases when objects are added, removed, attached or detached.
         pose_version: Increases on every pose change.
     """
 
-    objects: dict[str, SceneObject] = field(default_factory=dict)
-    structure_version: int = 0
-    pose_version: int = 0
+    def __init__(self) -> None:
+        self._objects: dict[str, SceneObject] = {}
+        self._structure_version = 0
+        self._pose_version = 0
+
+    @property
+    def objects(self) -> Mapping[str, SceneObject]:
+        return MappingProxyType(self._objects)
+
+    @property
+    def structure_version(self) -> int:
+        return self._structure_version
+
+    @property
+    def pose_version(self) -> int:
+        return self._pose_version
 
     # ------------------------------------------------------------------------------------------- building
     def _add(self, name: str, shape: str, params: dict[str, Any], geometry: coal.CollisionGeometry, pose: Any) -> None:
         if not isinstance(name, str) or not name:
             raise InputError(f"scene object name: expected a non-empty str, got {name!r}")
-        if name in self.objects:
+        if name in self._objects:
             raise InputError(f"scene object {name!r}: the name is already used")
         geometry.computeLocalAABB()
-        self.objects[name] = SceneObject(name, shape, params, as_pose(pose, f"{name}.pose"), geometry)
-        self.structure_version += 1
+        self._objects[name] = SceneObject(name, shape, params, as_pose(pose, f"{name}.pose"), geometry)
+        self._structure_version += 1
 
     def add_box(self, name: str, size: Sequence[float], pose: Pose) -> Scene:
         """Add a box of full extents ``size`` = (x, y, z) [m]."""
@@ -178,15 +237,14 @@ class Scene:
     def set_pose(self, name: str, pose: Pose) -> None:
         """Move an object (world pose, or link-frame pose if attached). Never rebuilds a collision model."""
         obj = self[name]
-        obj.pose = as_pose(pose, f"{name}.pose")
-        obj.version += 1
-        self.pose_version += 1
+        _update(obj, pose=_read_only(as_pose(pose, f"{name}.pose")), version=obj.version + 1)
+        self._pose_version += 1
 
     def remove(self, name: str) -> None:
         """Remove an object."""
         self[name]
-        del self.objects[name]
-        self.structure_version += 1
+        del self._objects[name]
+        self._structure_version += 1
 
     def attach(self, name: str, link: str, pose_in_link: Pose, touch_links: Sequence[str] = ()) -> None:
         """Attach an object to a robot link (a grasped object): it then moves with the link.
@@ -198,39 +256,37 @@ class Scene:
             touch_links: Links allowed to touch it (for example the fingers); the carrying link always is.
         """
         obj = self[name]
-        obj.pose = as_pose(pose_in_link, f"{name}.pose_in_link")
-        obj.attached_to = str(link)
-        obj.touch_links = tuple(touch_links)
-        self.structure_version += 1
+        pose = _read_only(as_pose(pose_in_link, f"{name}.pose_in_link"))
+        _update(obj, pose=pose, attached_to=str(link), touch_links=tuple(str(t) for t in touch_links))
+        self._structure_version += 1
 
     def detach(self, name: str, world_pose: Pose) -> None:
         """Detach an object and leave it at ``world_pose``."""
         obj = self[name]
-        obj.pose = as_pose(world_pose, f"{name}.pose")
-        obj.attached_to = None
-        obj.touch_links = ()
-        self.structure_version += 1
+        _update(obj, pose=_read_only(as_pose(world_pose, f"{name}.pose")), attached_to=None, touch_links=())
+        self._structure_version += 1
 
     # -------------------------------------------------------------------------------------------- access
     def __getitem__(self, name: str) -> SceneObject:
-        if name not in self.objects:
-            raise InputError(f"scene: no object named {name!r}; the scene holds {list(self.objects)}")
-        return self.objects[name]
+        if not isinstance(name, str) or name not in self._objects:
+            raise InputError(f"scene: no object named {name!r}; the scene holds {list(self._objects)}")
+        return self._objects[name]
 
     def __contains__(self, name: object) -> bool:
-        return name in self.objects
+        return name in self._objects
 
     def __iter__(self) -> Iterator[SceneObject]:
-        return iter(self.objects.values())
+        return iter(list(self._objects.values()))
 
     def __len__(self) -> int:
-        return len(self.objects)
+        return len(self._objects)
 
     # ------------------------------------------------------------------------------------------- file I/O
     def to_dict(self) -> dict[str, Any]:
         entries = []
         for obj in self:
-            entry: dict[str, Any] = {"name": obj.name, "type": obj.shape, **obj.params}
+            params = {key: list(value) if isinstance(value, tuple) else value for key, value in obj.params.items()}
+            entry: dict[str, Any] = {"name": obj.name, "type": obj.shape, **params}
             entry["xyz"] = obj.pose[:3, 3].tolist()
             entry["quat_xyzw"] = matrix_to_quat_xyzw(obj.pose[:3, :3]).tolist()
             if obj.attached_to is not None:

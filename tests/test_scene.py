@@ -106,3 +106,60 @@ def test_malformed_scene_files(tmp_path: Path, text: str, suffix: str, message: 
 def test_missing_scene_file(tmp_path: Path) -> None:
     with pytest.raises(sf.InputError, match="not found"):
         sf.Scene.load(tmp_path / "none.toml")
+
+
+def _wall_and_hand(panda: sf.Robot) -> tuple[sf.KinematicChecker, np.ndarray, np.ndarray]:
+    """A checker with a wall 1 m away from the hand, a hold chunk, and a pose that puts the wall on the hand."""
+    hand = panda.frame_pose(panda.home, "panda_hand")
+    away = hand.copy()
+    away[:3, 3] += (0.0, 1.0, 0.0)
+    scene = sf.Scene().add_box("wall", (0.05, 0.3, 0.3), away)
+    checker = sf.KinematicChecker(panda, scene, sf.JointPosition(0.05), margin=0.01)
+    return checker, np.repeat(panda.home[None], 5, axis=0), hand
+
+
+def test_scene_edited_in_place_raises_and_set_pose_moves_the_wall(panda: sf.Robot) -> None:
+    """Issue 12, item 6: a pose edited in place used to move the wall unseen; only set_pose moves it now."""
+    checker, chunk, hand = _wall_and_hand(panda)
+    scene, state = checker.scene, sf.State(panda.home)
+    assert checker.check(chunk, state).passed
+    wall = scene["wall"]
+    with pytest.raises(ValueError, match="read-only"):
+        wall.pose[:3, 3] = hand[:3, 3]
+    with pytest.raises(ValueError, match="read-only"):
+        wall.pose[0, 3] = np.nan
+    with pytest.raises(ValueError, match="WRITEABLE"):
+        wall.pose.setflags(write=True)
+    with pytest.raises(sf.InputError, match="'wall': pose is read-only; move objects with Scene.set_pose"):
+        wall.pose = hand  # type: ignore[misc]
+    with pytest.raises(sf.InputError, match="version is read-only"):
+        wall.version = 99  # type: ignore[misc]
+    assert checker.check(chunk, state).passed
+    np.testing.assert_array_equal(wall.pose[:3, 3], hand[:3, 3] + (0.0, 1.0, 0.0))
+    scene.set_pose("wall", hand)
+    verdict = checker.check(chunk, state)
+    assert not verdict.passed
+    assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.SCENE_COLLISION}
+    with pytest.raises(ValueError, match="read-only"):
+        scene["wall"].pose[:3, 3] = 0.0  # the pose set_pose stored is read-only too
+
+
+def test_scene_sizes_and_object_table_cannot_be_edited(panda: sf.Robot) -> None:
+    checker, chunk, _ = _wall_and_hand(panda)
+    scene, state = checker.scene, sf.State(panda.home)
+    wall = scene["wall"]
+    with pytest.raises(TypeError, match="does not support item assignment"):
+        wall.params["size"] = [5.0, 5.0, 5.0]  # type: ignore[index]
+    assert wall.params["size"] == (0.05, 0.3, 0.3)
+    # The geometry handed out is a copy: growing it does not grow the wall the checker sees.
+    copy = wall.geometry
+    copy.halfSide = np.array([5.0, 5.0, 5.0])
+    np.testing.assert_allclose(wall.geometry.halfSide, [0.025, 0.15, 0.15])
+    assert checker.check(chunk, state).passed
+    with pytest.raises(TypeError, match="does not support item assignment"):
+        scene.objects["wall"] = wall  # type: ignore[index]
+    with pytest.raises(AttributeError):
+        scene.pose_version = 0  # type: ignore[misc]
+    with pytest.raises(AttributeError):
+        scene.structure_version = 0  # type: ignore[misc]
+    assert scene.to_dict()["objects"][0]["size"] == [0.05, 0.3, 0.3]
