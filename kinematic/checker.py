@@ -213,9 +213,10 @@ class KinematicChecker:
     ) -> Verdict:
         n_steps = path.shape[0] - 1
         t = time.perf_counter()
-        reasons = self.position_limit.violations(path)
-        reasons += self.velocity_limit.violations(path)
-        reasons += self.acceleration_limit.violations(path, dq0)
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge path overflows to inf / NaN: both violate
+            reasons = self.position_limit.violations(path)
+            reasons += self.velocity_limit.violations(path)
+            reasons += self.acceleration_limit.violations(path, dq0)
         timings["limits"] = time.perf_counter() - t
 
         if reasons and not complete:

@@ -24,7 +24,8 @@ _TOLERANCE = 1e-9
 
 
 def _collect(excess: np.ndarray, kind: ViolationKind, joint_names: list[str], first_step: int) -> list[Violation]:
-    over = excess > _TOLERANCE
+    # "Not within tolerance" rather than "over it": a NaN excess (inf - inf from an overflowing path) is a violation.
+    over = ~(excess <= _TOLERANCE)
     if not over.any():
         return []
     steps, joints = np.nonzero(over)

@@ -42,3 +42,15 @@ def test_acceleration_limit_uses_current_velocity() -> None:
     assert limit.violations(path, None) == []
     accelerations, first = limit.accelerations(np.array([[0.0, 0.0], [0.1, 0.0], [0.3, 0.0]]), None)
     assert first == 2 and np.allclose(accelerations, [[10.0, 0.0]])
+
+
+def test_an_overflowing_path_violates_instead_of_comparing_false() -> None:
+    # 1e308 - (-1e308) overflows to inf and inf - inf is NaN; every comparison with NaN is false, so a limit
+    # written as "excess > tolerance" would let such a step through.
+    names = ["j0"]
+    path = np.array([[0.0], [1e308], [-1e308], [1e308]])
+    with np.errstate(over="ignore", invalid="ignore"):
+        velocity = VelocityLimit(np.array([np.inf]), 0.05, names).violations(path)
+        acceleration = AccelerationLimit(np.array([np.inf]), 0.05, names).violations(path, None)
+    assert [v.step for v in velocity] == [1, 2, 3]  # |v| = inf: inf - inf is NaN, a violation, even with no limit
+    assert [v.step for v in acceleration] == [2, 3]
