@@ -344,13 +344,14 @@ class Scene:
         path = Path(path)
         if not path.is_file():
             raise InputError(f"scene file: not found: {path}")
+        if path.suffix not in (".toml", ".yaml", ".yml"):
+            raise InputError(f"scene file: expected a .toml, .yaml or .yml file, got {path}")
         try:
-            if path.suffix == ".toml":
-                content = tomllib.loads(path.read_text())
-            elif path.suffix in (".yaml", ".yml"):
-                content = yaml.safe_load(path.read_text())
-            else:
-                raise InputError(f"scene file: expected a .toml, .yaml or .yml file, got {path}")
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as error:
+            raise InputError(f"scene file {path}: not a readable UTF-8 text file: {error}") from None
+        try:
+            content = tomllib.loads(text) if path.suffix == ".toml" else yaml.safe_load(text)
         except (tomllib.TOMLDecodeError, yaml.YAMLError) as error:
             raise InputError(f"scene file {path}: malformed: {error}") from None
         return cls.from_dict(content, source=f"scene file {path}")

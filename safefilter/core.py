@@ -9,6 +9,7 @@ import enum
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -259,6 +260,9 @@ class State:
         t: Time step of the episode [control steps] (the scheduler's warm-up T_w counts it, as in the paper).
         obs: Further named observations for the learned layer (e.g. ``ee_pose`` (7,), ``object_poses`` [m, xyzw],
             ``goal`` [m]), each a flat numeric array; empty when absent. Keys follow the rollout files' ``obs``.
+
+    Every assignment is validated, the arrays are read-only copies and ``obs`` is a read-only mapping: a State
+    cannot be changed into an invalid one after it was built (assign a new field value, or build a new State).
     """
 
     q: np.ndarray
@@ -266,12 +270,20 @@ class State:
     image: np.ndarray | None = None
     instruction: str | None = None
     t: int = 0
-    obs: dict[str, np.ndarray] = field(default_factory=dict)
+    obs: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     def __setattr__(self, name: str, value: Any) -> None:
         # Every assignment, in __init__ and after it, goes through the field's validation, and the arrays a State
         # holds are read-only copies: a State cannot be changed into an invalid one behind the checks' back.
         object.__setattr__(self, name, self._validated(name, value))
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A mapping proxy does not pickle; a copy (pickle, deepcopy, worker processes) goes through validation.
+        return {**self.__dict__, "obs": dict(self.__dict__["obs"])}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        for name in ("q", "dq", "image", "instruction", "t", "obs"):
+            setattr(self, name, state[name])
 
     def _validated(self, name: str, value: Any) -> Any:
         if name == "q":
@@ -298,10 +310,15 @@ class State:
         if name == "obs":
             if not isinstance(value, Mapping):
                 raise InputError(f"state.obs: expected a mapping of name -> array, got {type(value).__name__}")
-            return {
-                str(key): _read_only(
-                    as_float_array(np.ravel(np.asarray(item, dtype=object)).tolist(), f"state.obs[{key!r}]", (None,))
-                )
-                for key, item in value.items()
-            }
+            # A read-only view: a key added or replaced after the checks would reach the verifier unvalidated.
+            return MappingProxyType(
+                {
+                    str(key): _read_only(
+                        as_float_array(
+                            np.ravel(np.asarray(item, dtype=object)).tolist(), f"state.obs[{key!r}]", (None,)
+                        )
+                    )
+                    for key, item in value.items()
+                }
+            )
         raise AttributeError(f"State has no field {name!r}")

@@ -96,6 +96,24 @@ def test_a_state_cannot_be_mutated_into_an_invalid_one() -> None:
     state.q = np.ones(9)  # a valid assignment is validated and stored read-only too
     assert state.q.tolist() == [1.0] * 9 and not state.q.flags.writeable
     assert state.dq is not None and state.dq.tolist() == [0.0] * 9
+    with pytest.raises(TypeError, match="does not support item assignment"):
+        state.obs["goal"] = np.full(3, np.nan)  # the obs mapping itself is read-only: no key added or replaced
+    with pytest.raises(TypeError, match="does not support item assignment"):
+        state.obs["object_poses"] = np.zeros(7)
+    assert list(state.obs) == ["goal"]
+
+
+def test_a_state_copies_and_pickles_through_validation() -> None:
+    import copy
+    import pickle
+
+    state = sf.State(q=np.zeros(3), dq=np.ones(3), instruction="pick", t=4, obs={"goal": [1.0, 2.0]})
+    for clone in (copy.deepcopy(state), pickle.loads(pickle.dumps(state))):
+        assert clone.q.tolist() == [0.0] * 3 and clone.dq.tolist() == [1.0] * 3 and clone.t == 4
+        assert clone.instruction == "pick" and clone.obs["goal"].tolist() == [1.0, 2.0]
+        assert not clone.q.flags.writeable and not clone.obs["goal"].flags.writeable
+        with pytest.raises(TypeError):
+            clone.obs["goal"] = np.zeros(2)  # type: ignore[index]
 
 
 def test_scheduler_refuses_a_chunk_from_a_state_set_to_nan() -> None:

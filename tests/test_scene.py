@@ -103,6 +103,14 @@ def test_malformed_scene_files(tmp_path: Path, text: str, suffix: str, message: 
         sf.Scene.load(path)
 
 
+@pytest.mark.parametrize("suffix", [".toml", ".yaml"])
+def test_a_binary_scene_file_names_the_file(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"scene{suffix}"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe\x00" * 8)
+    with pytest.raises(sf.InputError, match=rf"scene file .*scene\{suffix}: not a readable UTF-8 text file"):
+        sf.Scene.load(path)
+
+
 def test_missing_scene_file(tmp_path: Path) -> None:
     with pytest.raises(sf.InputError, match="not found"):
         sf.Scene.load(tmp_path / "none.toml")
