@@ -4,23 +4,27 @@ A verifier checkpoint is a :mod:`safefilter.io` checkpoint folder of format :dat
 
     {
       "format": "safefilter-verifier",
-      "format_version": 1,
+      "format_version": 2,
       "backbone": {"kind": ..., "hidden_dim": ...},   # summary for humans; the full config is in "model"
       "model": <VerifierConfig.to_dict()>,            # backbone config (type and dimensions), state keys, K, A, ...
       "weights": {"file": "verifier.safetensors", "sha256": ...},
-      "meta": {                                       # free-form, by convention:
+      "meta": {                                       # a mapping; by convention:
         "thresholds": {"tau_p": ..., "tau_A": ..., ...},
         "calibration": {"kind": ..., ...} | absent,
         "action_space": {...},
         "tasks": [...],
         "robot_hash": <Robot.model_hash()> | null,
         ...
-      }
+      },
+      "document_sha256": ...                          # over every other field (safefilter.io.document_sha256)
     }
 
 :func:`safefilter.io.write_folder` writes both files atomically, the weights first, and the JSON records their
-SHA-256; :func:`safefilter.io.read_folder` refuses weights whose hash is missing or does not match, so a JSON never
-loads the weights of another save.
+SHA-256 and its own; :func:`safefilter.io.read_folder` refuses weights or a document whose hash is missing or does
+not match, so a JSON never loads the weights of another save and an edited JSON is refused. The hashes detect
+corruption and naive edits, not a forger who recomputes them, so :func:`load_checkpoint` also checks the structure
+it relies on (``model`` and ``meta`` mappings, ``meta.robot_hash`` a str or null), and
+:meth:`~safefilter.learned.verifier.LearnedVerifier.from_checkpoint` the values a deployed verifier uses.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from safefilter.core import CheckpointError, InputError
 from safefilter.io import FolderFormat, check_json_finite, read_folder, read_json_document, write_folder
 from safefilter.learned.model import VerifierConfig, VerifierModel
 
-VERIFIER_FORMAT = FolderFormat("safefilter-verifier", 1, "verifier.json", "verifier.safetensors")
+VERIFIER_FORMAT = FolderFormat("safefilter-verifier", 2, "verifier.json", "verifier.safetensors")
 
 
 def save_checkpoint(
@@ -78,6 +82,25 @@ def read_checkpoint_json(directory: str | Path) -> dict[str, Any]:
         CheckpointError: when the file is missing, not JSON, of another format, or of another format version.
     """
     return read_json_document(Path(directory) / VERIFIER_FORMAT.config_file, VERIFIER_FORMAT)
+
+
+def _checked_parts(directory: Path, document: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(model, meta)`` of a document, each a mapping, and ``meta.robot_hash`` a str or null."""
+    where = directory / VERIFIER_FORMAT.config_file
+    parts = []
+    for field in ("model", "meta"):
+        value = document.get(field)
+        if not isinstance(value, dict):
+            found = "missing" if value is None else f"got {type(value).__name__}"
+            raise CheckpointError(f"checkpoint: {where}: {field}: expected a mapping, {found}")
+        parts.append(value)
+    model, meta = parts
+    recorded = meta.get("robot_hash")
+    if recorded is not None and not (isinstance(recorded, str) and recorded):
+        raise CheckpointError(
+            f"checkpoint: {where}: meta.robot_hash: expected a non-empty str or null, got {recorded!r}"
+        )
+    return model, meta
 
 
 def _check_robot(directory: Path, meta: dict[str, Any], robot_hash: str) -> None:
@@ -124,13 +147,14 @@ def load_checkpoint(
         ``(model, meta)``.
 
     Raises:
-        CheckpointError: on a format or version mismatch, a robot mismatch (or no recorded robot when one is
-            required), weights that do not belong to the JSON, or missing / unexpected / mis-shaped tensors.
+        CheckpointError: on a format or version mismatch, a document or weights hash that is missing or does not
+            match, a ``model`` or ``meta`` that is not a mapping, a robot mismatch (or no recorded robot when one
+            is required), or missing / unexpected / mis-shaped tensors.
     """
     directory = Path(directory)
     document, payload = read_folder(directory, VERIFIER_FORMAT)
     assert payload is not None  # the format has a weights file
-    meta = document.get("meta") or {}
+    model_config, meta = _checked_parts(directory, document)
     if robot_hash is not None:
         _check_robot(directory, meta, robot_hash)
     weights_path = directory / str(VERIFIER_FORMAT.weights_file)
@@ -139,7 +163,7 @@ def load_checkpoint(
     except (safetensors.SafetensorError, ValueError) as error:
         raise CheckpointError(f"checkpoint: {weights_path} is not a valid safetensors file: {error}") from None
     try:
-        model = VerifierModel(VerifierConfig.from_dict(document.get("model")), **backbone_runtime)
+        model = VerifierModel(VerifierConfig.from_dict(model_config), **backbone_runtime)
     except InputError as error:  # the JSON's model configuration cannot be built
         raise CheckpointError(f"checkpoint: {directory / VERIFIER_FORMAT.config_file}: model: {error}") from None
     _check_tensors(weights_path, tensors, model.state_dict())

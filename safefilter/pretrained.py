@@ -22,7 +22,7 @@ from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 
-FILTER_FORMAT = FolderFormat("safefilter-filter", 1, "filter.json")
+FILTER_FORMAT = FolderFormat("safefilter-filter", 2, "filter.json")
 SCENE_NAME = "scene.toml"
 #: The fields every ``filter.json`` holds besides its format.
 _REQUIRED_FIELDS = ("robot", "action_space", "margin", "self_margin", "repair", "verifier")

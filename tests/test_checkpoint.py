@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 import transformers
+from _checkpoint_edit import rewrite
 
 from safefilter.core import CheckpointError, InputError
 from safefilter.learned import (
@@ -72,7 +73,7 @@ def test_roundtrip_gives_identical_outputs_and_meta(saved: tuple[Path, VerifierM
             assert torch.equal(mine, theirs)
     assert torch.equal(loaded.state_mean, model.state_mean)
     document = read_checkpoint_json(directory)
-    assert document["format"] == "safefilter-verifier" and document["format_version"] == VERIFIER_FORMAT.version == 1
+    assert document["format"] == "safefilter-verifier" and document["format_version"] == VERIFIER_FORMAT.version == 2
     weights = (directory / "verifier.safetensors").read_bytes()
     assert document["weights"] == {"file": "verifier.safetensors", "sha256": hashlib.sha256(weights).hexdigest()}
     assert document["backbone"] == {"kind": "embedded", "hidden_dim": 32}
@@ -98,12 +99,12 @@ def test_format_mismatch_raises(saved: tuple[Path, VerifierModel]) -> None:
     directory, _ = saved
     path = directory / "verifier.json"
     document = json.loads(path.read_text())
-    document["format_version"] = 2
-    path.write_text(json.dumps(document))
-    with pytest.raises(CheckpointError, match="format_version: this safefilter reads 1, got 2"):
+    document["format_version"] = 3
+    rewrite(path, document)
+    with pytest.raises(CheckpointError, match="format_version: this safefilter reads 2, got 3"):
         load_checkpoint(directory)
     document["format"] = "something-else"
-    path.write_text(json.dumps(document))
+    rewrite(path, document)
     with pytest.raises(CheckpointError, match="format: expected 'safefilter-verifier', got 'something-else'"):
         load_checkpoint(directory)
 
@@ -138,7 +139,7 @@ def test_weights_without_a_recorded_hash_are_refused(saved: tuple[Path, Verifier
     path = directory / "verifier.json"
     document = json.loads(path.read_text())
     del document["weights"]["sha256"]
-    path.write_text(json.dumps(document))
+    rewrite(path, document)
     with pytest.raises(CheckpointError, match="weights.sha256: missing"):
         load_checkpoint(directory)
 
@@ -148,7 +149,7 @@ def test_tensor_set_mismatch_is_refused(saved: tuple[Path, VerifierModel]) -> No
     path = directory / "verifier.json"
     document = json.loads(path.read_text())
     document["model"]["backbone"]["n_layers"] = 2  # the config now wants tensors the file lacks
-    path.write_text(json.dumps(document))
+    rewrite(path, document)
     with pytest.raises(CheckpointError, match="missing"):
         load_checkpoint(directory)
 
@@ -203,6 +204,6 @@ def test_interrupted_save_never_leaves_a_loadable_mismatched_pair(
 
 def test_the_shipped_verifier_loads() -> None:
     document = read_checkpoint_json(DEFAULT_FILTER)
-    assert document["format_version"] == 1 and set(document["weights"]) == {"file", "sha256"}
+    assert document["format_version"] == 2 and set(document["weights"]) == {"file", "sha256"}
     model, meta = load_checkpoint(DEFAULT_FILTER, robot_hash=document["meta"]["robot_hash"])
     assert not model.training and meta == document["meta"]

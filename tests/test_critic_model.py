@@ -11,6 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
+from _checkpoint_edit import rewrite  # noqa: E402
 from _critic_data import N_JOINTS, N_TASKS, T, episodes, one_torch_thread  # noqa: E402
 
 from safefilter.core import CheckpointError, InputError  # noqa: E402
@@ -18,6 +19,7 @@ from safefilter.data.critic.features import feature_dim  # noqa: E402
 from safefilter.data.critic.model import CRITIC_FORMAT, Critic  # noqa: E402
 from safefilter.data.critic.network import CriticConfig  # noqa: E402
 from safefilter.data.critic.train import train_critic  # noqa: E402
+from safefilter.io import document_sha256  # noqa: E402
 
 _one_thread = pytest.fixture(autouse=True, scope="module")(one_torch_thread)
 
@@ -53,12 +55,12 @@ def test_save_load_round_trip_and_format_refusal(tmp_path: Path, trained: Critic
     assert loaded(batch).dtype == np.float64 and loaded(batch).shape == (T + 1,)
     meta = json.loads((out / "critic.json").read_text())
     assert meta["feature_dim"] == feature_dim(N_JOINTS, N_TASKS) and meta["gamma"] == 0.99
-    assert (meta["format"], meta["format_version"]) == ("safefilter-critic", 1)
+    assert (meta["format"], meta["format_version"]) == ("safefilter-critic", 2)
     assert meta["weights"]["file"] == "critic.safetensors" and len(meta["weights"]["sha256"]) == 64
     torch.testing.assert_close(loaded.network.feat_std, critic.network.feat_std, rtol=0, atol=0)
 
     meta["format_version"] = 999
-    (out / "critic.json").write_text(json.dumps(meta))
+    rewrite(out / "critic.json", meta)
     with pytest.raises(CheckpointError, match="format_version"):
         Critic.load(out)
     with pytest.raises(InputError):
@@ -82,12 +84,12 @@ def test_tampered_or_inconsistent_checkpoints_are_refused(tmp_path: Path, traine
         ("config", {**document["config"], "batch_size": 0}, "CriticConfig.batch_size"),
         ("n_tasks", "many", "malformed critic config"),
     ):
-        (out / "critic.json").write_text(json.dumps({**document, field: value}))
+        rewrite(out / "critic.json", {**document, field: value})
         with pytest.raises(CheckpointError, match=message) as caught:
             Critic.load(out)
         assert "critic.json" in str(caught.value)
     old = {k: v for k, v in document.items() if k not in ("format_version", "weights")}
-    (out / "critic.json").write_text(json.dumps({**old, "format": "safefilter.data.critic", "schema_version": 1}))
+    rewrite(out / "critic.json", {**old, "format": "safefilter.data.critic", "schema_version": 1})
     with pytest.raises(CheckpointError, match="format: expected 'safefilter-critic'"):
         Critic.load(out)
 
@@ -108,7 +110,7 @@ def test_critics_saved_before_the_velocity_option_load_with_velocities(tmp_path:
     critic.save(tmp_path / "old")
     document = json.loads((tmp_path / "old" / "critic.json").read_text())
     del document["config"]["joint_velocity"]  # the v1 critic's file has no such field
-    (tmp_path / "old" / "critic.json").write_text(json.dumps(document))
+    rewrite(tmp_path / "old" / "critic.json", document)
     assert Critic.load(tmp_path / "old").config.joint_velocity is True
 
 
@@ -126,8 +128,12 @@ def test_the_shipped_critic_is_the_default_architecture(tmp_path: Path) -> None:
     env.close()
     values = shipped({key: value[None] for key, value in obs.items()}, task_id=env.task_id)
     assert values.shape == (1,) and np.all(np.isfinite(values))
-    # Saving it again writes the shipped document (only the weights' bytes, and so their hash, may differ).
+    # Saving it again writes the shipped document (only the weights' bytes, and so the weights' hash and the
+    # document's hash over it, may differ).
     shipped.save(tmp_path / "again")
     again = json.loads((tmp_path / "again" / "critic.json").read_text())
     document = json.loads((DEFAULT_CRITIC / "critic.json").read_text())
-    assert {**again, "weights": None} == {**document, "weights": None}
+    for sealed in (again, document):
+        assert sealed["document_sha256"] == document_sha256(sealed)
+    unhashed = {"weights": None, "document_sha256": None}
+    assert {**again, **unhashed} == {**document, **unhashed}

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _checkpoint_edit import rewrite
 from _dynamics_data import CONSTANT_ACTION, K, episode, step
 
 from safefilter.core import CheckpointError, InputError, State
@@ -160,13 +161,13 @@ def test_save_load_round_trip(tmp_path: Path, random_file: Path, trained: Learne
         np.testing.assert_array_equal(a.obs[key], b.obs[key])
     assert loaded.meta["val_episodes"] == trained.meta["val_episodes"]
     # Foreign or mismatched files are refused.
-    (folder / CONFIG_FILE).write_text(json.dumps({**document, "config": {**document["config"], "hidden": 65}}))
+    rewrite(folder / CONFIG_FILE, {**document, "config": {**document["config"], "hidden": 65}})
     with pytest.raises(InputError, match="weights do not fit"):
         LearnedDynamics.load(folder)
-    (folder / CONFIG_FILE).write_text(json.dumps({**document, "format": "other"}))
+    rewrite(folder / CONFIG_FILE, {**document, "format": "other"})
     with pytest.raises(InputError, match="format"):
         LearnedDynamics.load(folder)
-    (folder / CONFIG_FILE).write_text(json.dumps(document))
+    rewrite(folder / CONFIG_FILE, document)
     (folder / WEIGHTS_FILE).write_bytes((folder / WEIGHTS_FILE).read_bytes()[:-1])  # one byte short
     with pytest.raises(CheckpointError, match="SHA-256"):
         LearnedDynamics.load(folder)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _checkpoint_edit import rewrite
 
 import safefilter as sf
 from safefilter.filter import SafetyFilter
@@ -28,7 +29,7 @@ def test_config_round_trip_and_from_pretrained(tmp_path: Path, monkeypatch: pyte
     scene = sf.Scene.table_with_boxes(2, seed=1)
     write_filter_config(tmp_path, "panda", space, scene, margin=0.02, tau_p=0.3, repair={"max_iterations": 3})
     config = json.loads((tmp_path / "filter.json").read_text())
-    assert config["format"] == "safefilter-filter" and config["format_version"] == 1
+    assert config["format"] == "safefilter-filter" and config["format_version"] == 2
     assert config["scene"] == "scene.toml" and (tmp_path / "scene.toml").is_file()
     assert sorted(os.listdir(tmp_path)) == ["filter.json", "scene.toml"]  # no temporary file left
     assert config["robot_hash"] == robot.model_hash() and config["action_space"]["type"] == "EEDelta"
@@ -62,16 +63,16 @@ def test_config_round_trip_and_from_pretrained(tmp_path: Path, monkeypatch: pyte
 
     config = json.loads((tmp_path / "filter.json").read_text())
     config["robot_hash"] = "0" * 64
-    (tmp_path / "filter.json").write_text(json.dumps(config))
+    rewrite(tmp_path / "filter.json", config)
     with pytest.raises(sf.CheckpointError, match="robot_hash"):
         SafetyFilter.from_pretrained(tmp_path)
     with pytest.raises(sf.CheckpointError, match="filter.json"):
         SafetyFilter.from_pretrained(tmp_path / "missing")
     del config["margin"]
-    (tmp_path / "filter.json").write_text(json.dumps(config))
+    rewrite(tmp_path / "filter.json", config)
     with pytest.raises(sf.CheckpointError, match="missing field 'margin'"):
         SafetyFilter.from_pretrained(tmp_path)
-    (tmp_path / "filter.json").write_text(json.dumps({**config, "format": "safefilter.filter/1"}))
+    rewrite(tmp_path / "filter.json", {**config, "format": "safefilter.filter/1"})
     with pytest.raises(sf.CheckpointError, match="format: expected 'safefilter-filter'"):
         SafetyFilter.from_pretrained(tmp_path)
     with pytest.raises(sf.InputError, match="tau_p"):

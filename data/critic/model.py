@@ -27,7 +27,7 @@ from safefilter.io import FolderFormat, read_folder, write_folder
 __all__ = ["CRITIC_FORMAT", "Critic"]
 
 #: The checkpoint folder of a critic: :meth:`Critic.save` writes it, :meth:`Critic.load` refuses any other.
-CRITIC_FORMAT = FolderFormat("safefilter-critic", 1, "critic.json", "critic.safetensors")
+CRITIC_FORMAT = FolderFormat("safefilter-critic", 2, "critic.json", "critic.safetensors")
 
 
 class Critic:

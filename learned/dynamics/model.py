@@ -30,7 +30,7 @@ from safefilter.learned.dynamics.features import (
     valid_quaternions,
 )
 
-FORMAT = FolderFormat("safefilter-dynamics", 1, "dynamics.json", "dynamics.safetensors")
+FORMAT = FolderFormat("safefilter-dynamics", 2, "dynamics.json", "dynamics.safetensors")
 
 
 def build_network(config: DynamicsConfig) -> torch.nn.Sequential:
