@@ -49,6 +49,15 @@ TAU_CRITERIA = ("f1_at_false_pass", "f1", "youden")
 
 #: Search interval of log T for temperature scaling: T in [e^-6, e^6] covers every useful temperature.
 _LOG_T_BOUNDS = (-6.0, 6.0)
+#: The temperatures the fit can produce; a loaded calibration outside them was not fitted here (corrupt or edited).
+_T_BOUNDS = (math.exp(_LOG_T_BOUNDS[0]), math.exp(_LOG_T_BOUNDS[1]))
+#: Bound of |b| for Platt scaling, in the fit and on load. b undoes a shift of class priors between the training
+#: batches and the validation split: b = logit(rate_val) - logit(rate_train). For class rates anywhere in
+#: [1e-6, 1 - 1e-6] that is at most 2 ln(1e6 - 1) < 28, so |b| <= 30 admits every real prior correction, while a
+#: larger bias no longer reflects the data but would push every p to 0 or 1 (bias = 1e6 passes everything).
+_BIAS_BOUND = 30.0
+#: Most isotonic knots kept: the fit has one per distinct validation logit; a checkpoint's split is far smaller.
+_MAX_KNOTS = 1_000_000
 
 
 def _finite_vector(value: Any, name: str) -> np.ndarray:
@@ -130,8 +139,9 @@ class Calibration:
         method: ``"identity"`` (:math:`p = \sigma(\ell)`, the raw score), ``"temperature"``
             (:math:`p = \sigma(\ell / T)`), ``"platt"`` (:math:`p = \sigma(\ell / T + b)`) or ``"isotonic"``
             (:math:`p = g(\ell)`, see :func:`isotonic_fit`).
-        temperature: T > 0 of temperature / Platt scaling (1 for the other methods).
-        bias: b of Platt scaling (0 for the other methods).
+        temperature: T of temperature / Platt scaling, in [e^-6, e^6] (the fit's search interval); exactly 1 for
+            the other methods.
+        bias: b of Platt scaling, |b| <= 30 (see ``_BIAS_BOUND``); exactly 0 for the other methods.
         knots_x: Isotonic knots (sorted logits); empty for the other methods.
         knots_y: Fitted probabilities at the knots (non-decreasing, in [0, 1]).
         fit_info: Diagnostics of the fit (validation NLL before / after, number of chunks).
@@ -147,12 +157,19 @@ class Calibration:
     def __post_init__(self) -> None:
         if self.method not in CALIBRATION_METHODS:
             raise InputError(f"method: expected one of {list(CALIBRATION_METHODS)}, got {self.method!r}")
-        self.temperature = check_real(self.temperature, "temperature", 0.0, open_minimum=True)
-        self.bias = check_real(self.bias, "bias")
+        self.temperature = check_real(self.temperature, "temperature", *_T_BOUNDS)
+        self.bias = check_real(self.bias, "bias", -_BIAS_BOUND, _BIAS_BOUND)
         if self.bias != 0.0 and self.method != "platt":
             raise InputError(f"bias: non-zero only for method 'platt', got {self.bias!r} for {self.method!r}")
+        # apply() divides by T for every non-isotonic method, so an identity map with T != 1 would scale silently.
+        if self.temperature != 1.0 and self.method in ("identity", "isotonic"):
+            raise InputError(f"temperature: 1 for method {self.method!r}, got {self.temperature!r}")
         self.knots_x = np.asarray(self.knots_x, dtype=np.float64).reshape(-1)
         self.knots_y = np.asarray(self.knots_y, dtype=np.float64).reshape(-1)
+        if self.method != "isotonic" and (self.knots_x.size or self.knots_y.size):
+            raise InputError(f"knots_x / knots_y: only for method 'isotonic', got knots for {self.method!r}")
+        if self.knots_x.size > _MAX_KNOTS:
+            raise InputError(f"knots_x: expected at most {_MAX_KNOTS} knots, got {self.knots_x.size}")
         if self.method == "isotonic":
             ok = (
                 self.knots_x.size > 0
@@ -193,25 +210,38 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Calibration:
-        """Rebuild from :meth:`to_dict` output; raises InputError on a malformed dict."""
+        """Rebuild from :meth:`to_dict` output.
+
+        Every parameter must be what :func:`fit_calibration` can produce: finite numbers (never strings or bools),
+        T in [e^-6, e^6], |b| <= 30, valid knots, and ``fit_info`` a mapping of names to finite numbers.
+
+        Raises:
+            InputError: naming the field of a malformed or implausible dict.
+        """
         if not isinstance(data, dict) or "kind" not in data:
             raise InputError("calibration: expected a dict with a 'kind' key (the method)")
         unknown = set(data) - {"kind", "temperature", "bias", "knots_x", "knots_y", "fit_info"}
         if unknown:
             raise InputError(f"calibration: unknown keys {sorted(unknown)}")
-        try:
-            return cls(
-                method=str(data["kind"]),
-                temperature=float(data.get("temperature", 1.0)),
-                bias=float(data.get("bias", 0.0)),
-                knots_x=np.asarray(data.get("knots_x", []), dtype=np.float64),
-                knots_y=np.asarray(data.get("knots_y", []), dtype=np.float64),
-                fit_info=dict(data.get("fit_info", {})),
-            )
-        except (TypeError, ValueError) as error:
-            if isinstance(error, InputError):
-                raise
-            raise InputError(f"calibration: malformed values ({error})") from error
+        if not isinstance(data["kind"], str):
+            raise InputError(f"calibration.kind: expected a method name, got {data['kind']!r}")
+        knots = {}
+        for name in ("knots_x", "knots_y"):
+            values = data.get(name, [])
+            if not isinstance(values, list):
+                raise InputError(f"calibration.{name}: expected a list of numbers, got {type(values).__name__}")
+            knots[name] = [check_real(value, f"calibration.{name}[{i}]") for i, value in enumerate(values)]
+        fit_info = data.get("fit_info", {})
+        if not isinstance(fit_info, dict):
+            raise InputError(f"calibration.fit_info: expected a mapping, got {type(fit_info).__name__}")
+        return cls(
+            method=data["kind"],
+            temperature=check_real(data.get("temperature", 1.0), "calibration.temperature"),
+            bias=check_real(data.get("bias", 0.0), "calibration.bias"),
+            knots_x=np.asarray(knots["knots_x"], dtype=np.float64),
+            knots_y=np.asarray(knots["knots_y"], dtype=np.float64),
+            fit_info={str(k): check_real(v, f"calibration.fit_info[{k!r}]") for k, v in fit_info.items()},
+        )
 
 
 def calibration_from_dict(data: dict[str, Any]) -> Calibration:
@@ -239,7 +269,7 @@ def fit_calibration(logits_val: Any, valid_val: Any, method: str = "temperature"
                  + (1 - y_i) \log\left(1 - \sigma(\ell_i / T)\right) \right]
 
     Platt scaling minimises the same NLL of :math:`\sigma(\ell / T + b)` over (log T, b) (L-BFGS-B, log T in
-    [-6, 6]). Isotonic regression fits :func:`isotonic_fit` of y on ℓ.
+    [-6, 6], b in [-30, 30]). Isotonic regression fits :func:`isotonic_fit` of y on ℓ.
 
     Args:
         logits_val: (n,) finite validation logits.
@@ -276,7 +306,11 @@ def fit_calibration(logits_val: Any, valid_val: Any, method: str = "temperature"
             return value, np.array([float(np.mean(g * -(u - b))), float(np.mean(g))])
 
         fitted = minimize(
-            platt_objective, x0=np.zeros(2), jac=True, method="L-BFGS-B", bounds=[_LOG_T_BOUNDS, (None, None)]
+            platt_objective,
+            x0=np.zeros(2),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[_LOG_T_BOUNDS, (-_BIAS_BOUND, _BIAS_BOUND)],
         )
         calibration = Calibration(method="platt", temperature=float(math.exp(fitted.x[0])), bias=float(fitted.x[1]))
     else:

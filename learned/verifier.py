@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
-from safefilter.core import CheckpointError, InputError, State, check_probability
+from safefilter.core import CheckpointError, InputError, State, check_probability, check_real
 from safefilter.learned.batch import ContextBatch, StateSpec, batch_from_state
-from safefilter.learned.checkpoint import load_checkpoint
+from safefilter.learned.checkpoint import VERIFIER_FORMAT, load_checkpoint
 from safefilter.learned.model import VerifierModel
 
 
@@ -19,6 +20,30 @@ class CalibrationLike(Protocol):
     """What the verifier needs from a calibration: logits (N,) -> pass probabilities (N,) in [0, 1]."""
 
     def apply(self, logits: np.ndarray) -> np.ndarray: ...
+
+
+def _deployed_meta(meta: dict[str, Any]) -> tuple[float, CalibrationLike | None, dict[str, Any] | None]:
+    """``(tau_p, calibration, action_space)`` of a checkpoint's meta; InputError names the bad field."""
+    thresholds = meta.get("thresholds")
+    if not isinstance(thresholds, dict) or "tau_p" not in thresholds:
+        raise InputError("meta.thresholds.tau_p: missing; a deployed verifier must record its pass threshold")
+    # Open interval: tau_p = 0 passes every chunk (p >= 0 always), tau_p = 1 passes almost none.
+    tau_p = check_real(thresholds["tau_p"], "meta.thresholds.tau_p", 0.0, 1.0, open_minimum=True, open_maximum=True)
+    calibration = None
+    recorded = meta.get("calibration")
+    if recorded is not None:
+        if not isinstance(recorded, dict) or "kind" not in recorded:
+            raise InputError(f"meta.calibration: expected a mapping with 'kind', got {recorded!r}")
+        from safefilter.learned.calibrate import calibration_from_dict  # lazy: scipy loads only when calibrated
+
+        try:
+            calibration = calibration_from_dict(recorded)
+        except InputError as error:
+            raise InputError(f"meta.calibration: {error}") from None
+    action_space = meta.get("action_space")
+    if action_space is not None and not isinstance(action_space, dict):
+        raise InputError(f"meta.action_space: expected a mapping or null, got {type(action_space).__name__}")
+    return tau_p, calibration, copy.deepcopy(action_space)
 
 
 def _sigmoid(logits: np.ndarray) -> np.ndarray:
@@ -31,6 +56,10 @@ class LearnedVerifier:
 
     Fail closed: a non-finite logit gives p = 0 (rejected) and a non-finite Â gives −inf (never picked by the
     fallback); calibrated probabilities outside [0, 1] are clipped and NaN ones become 0.
+
+    What the verifier was trained for is exposed read-only, so that a filter can refuse an incompatible one at
+    construction: :attr:`robot_hash`, :attr:`action_space`, :attr:`chunk_len`, :attr:`action_dim` and
+    :attr:`required_obs_keys`.
 
     Args:
         model: The trained model (set to eval mode here).
@@ -59,6 +88,8 @@ class LearnedVerifier:
         self.calibration = calibration
         self.tau_p = tau_p
         self.meta: dict[str, Any] = {}
+        self._robot_hash: str | None = None
+        self._action_space: dict[str, Any] | None = None
 
     @classmethod
     def from_checkpoint(
@@ -70,37 +101,63 @@ class LearnedVerifier:
     ) -> LearnedVerifier:
         """Load a checkpoint: its model, state spec, calibration (``meta["calibration"]``) and ``tau_p``.
 
-        ``tau_p`` is ``meta["thresholds"]["tau_p"]`` (0.5 when the checkpoint records none). The calibration is
-        rebuilt by ``safefilter.learned.calibrate.calibration_from_dict``; without one, p = σ(logit).
+        ``tau_p`` is ``meta["thresholds"]["tau_p"]``, required and in the open interval (0, 1): 0 would pass
+        every chunk and 1 none. The calibration, when recorded, is rebuilt by
+        ``safefilter.learned.calibrate.calibration_from_dict`` (which refuses implausible parameters); without one,
+        p = σ(logit). ``meta["robot_hash"]`` and ``meta["action_space"]`` become :attr:`robot_hash` and
+        :attr:`action_space`.
+
+        Args:
+            directory: The checkpoint folder.
+            robot_hash: When given, the checkpoint must record this ``Robot.model_hash()``. Without it any robot's
+                verifier loads: compare :attr:`robot_hash` with your robot's before use.
+            device: Torch device of the forward pass.
+            **backbone_runtime: Objects the backbone config cannot carry (e.g. ``tokenizer=``).
 
         Raises:
-            CheckpointError: on every refusal of :func:`load_checkpoint`, or a calibration without a ``kind``.
-            InputError: on an unreadable calibration or threshold.
+            CheckpointError: on every refusal of :func:`load_checkpoint`, and for a missing or malformed
+                ``meta.thresholds`` / ``meta.thresholds.tau_p``, ``meta.calibration`` or ``meta.action_space``,
+                each named in the message.
         """
         model, meta = load_checkpoint(directory, robot_hash=robot_hash, **backbone_runtime)
-        calibration = None
-        if meta.get("calibration") is not None:
-            calibration_dict = meta["calibration"]
-            if not isinstance(calibration_dict, dict) or "kind" not in calibration_dict:
-                raise CheckpointError(
-                    f"checkpoint meta.calibration: expected a dict with 'kind', got {calibration_dict!r}"
-                )
-            from safefilter.learned.calibrate import calibration_from_dict
-
-            calibration = calibration_from_dict(calibration_dict)
-        thresholds = meta.get("thresholds") or {}
-        tau_p = thresholds.get("tau_p", 0.5)
+        where = Path(directory) / VERIFIER_FORMAT.config_file
+        try:
+            tau_p, calibration, action_space = _deployed_meta(meta)
+        except InputError as error:
+            raise CheckpointError(f"checkpoint: {where}: {error}") from None
         verifier = cls(model, model.config.state_spec, calibration=calibration, tau_p=tau_p, device=device)
         verifier.meta = meta
+        verifier._robot_hash = meta.get("robot_hash")
+        verifier._action_space = action_space
         return verifier
 
     @property
+    def robot_hash(self) -> str | None:
+        """``Robot.model_hash()`` of the robot the checkpoint was trained for; None when it records none or the
+        verifier was built in memory."""
+        return self._robot_hash
+
+    @property
+    def action_space(self) -> dict[str, Any] | None:
+        """The action-space description the checkpoint records (``meta["action_space"]``, a copy), or None."""
+        return copy.deepcopy(self._action_space)
+
+    @property
     def chunk_len(self) -> int:
+        """K: the number of actions (control steps) in each chunk the verifier scores."""
         return self.model.config.chunk_len
 
     @property
     def action_dim(self) -> int:
+        """A: the width of one action, in the units of the action space the verifier was trained on."""
         return self.model.config.action_dim
+
+    @property
+    def required_obs_keys(self) -> tuple[str, ...]:
+        """The observations the state spec reads from every :class:`State`, in order: ``"joint_pos"`` is
+        ``State.q`` [rad], ``"joint_vel"`` is ``State.dq`` [rad/s] (or ``obs["joint_vel"]``), every other key is
+        ``State.obs[key]``."""
+        return tuple(self.state_spec.keys)
 
     def make_batch(
         self,

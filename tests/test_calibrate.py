@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -112,3 +114,32 @@ def test_platt_fit_recovers_temperature_and_bias() -> None:
     assert again.bias == calibration.bias and again.method == "platt"
     with pytest.raises(InputError, match="bias"):
         Calibration(method="temperature", bias=0.3)
+
+
+def test_platt_fit_stays_within_the_bounds_a_loader_accepts() -> None:
+    # Separable labels drive the unconstrained NLL to T -> 0, b -> -inf; the fit stops at the bounds it can reload.
+    logits = np.linspace(-3.0, 3.0, 400)
+    calibration = fit_calibration(logits, logits > 2.5, "platt")
+    assert abs(calibration.bias) <= 30.0 and math.exp(-6) <= calibration.temperature <= math.exp(6)
+    assert calibration_from_dict(calibration.to_dict()).bias == calibration.bias
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"bias": 1e6}, r"bias: expected a finite number with -30\.0 <= bias <= 30\.0"),
+        ({"temperature": 0.0}, "temperature: expected"),
+        ({"temperature": "2"}, r"calibration\.temperature: expected a finite number"),
+        ({"bias": None}, r"calibration\.bias"),
+        ({"kind": 3}, r"calibration\.kind"),
+        ({"kind": "identity", "bias": 0.0, "temperature": 0.5}, "temperature: 1 for method 'identity'"),
+        ({"knots_x": [0.0], "knots_y": [0.5]}, "only for method 'isotonic'"),
+        ({"knots_x": "0"}, r"calibration\.knots_x: expected a list"),
+        ({"fit_info": {"n": "ten"}}, r"calibration\.fit_info\['n'\]"),
+    ],
+)
+def test_an_implausible_calibration_dict_is_refused_naming_the_field(changes: dict, message: str) -> None:
+    recorded = {"kind": "platt", "temperature": 0.55, "bias": 1.7, "knots_x": [], "knots_y": [], "fit_info": {}}
+    assert calibration_from_dict(recorded).bias == 1.7
+    with pytest.raises(InputError, match=message):
+        calibration_from_dict({**recorded, **changes})

@@ -10,8 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from _checkpoint_edit import read, rewrite
 
-from safefilter.core import InputError, State
+from safefilter.core import CheckpointError, InputError, State
 from safefilter.learned import LearnedVerifier, StateSpec, VerifierConfig, build_model, save_checkpoint
 from safefilter.learned.backbones.hidden_states import HiddenStatesBackbone
 from safefilter.learned.model import VerifierModel
@@ -186,3 +187,95 @@ def test_hidden_states_backbone_takes_the_callers_states() -> None:
         verifier.score(np.zeros((3, 5, 7)), state)
     with pytest.raises(InputError, match="3 chunks"):
         verifier.score(np.zeros((3, 5, 7)), state, hidden_states=hidden[:2], masks=masks)
+
+
+def _tampered(verifier: LearnedVerifier, folder: Path, change: Any) -> Path:
+    """A checkpoint whose document ``change(document)`` edits, re-hashed as a forger would."""
+    meta = {"thresholds": {"tau_p": 0.6}, "robot_hash": "r" * 64, "calibration": PLATT}
+    save_checkpoint(folder, verifier.model, verifier.model.config, meta)
+    document = read(folder / "verifier.json")
+    change(document)
+    rewrite(folder / "verifier.json", document)
+    return folder
+
+
+PLATT = {"kind": "platt", "temperature": 0.55, "bias": 1.7, "knots_x": [], "knots_y": [], "fit_info": {"n": 10.0}}
+
+
+def _set(path: str, value: Any) -> Any:
+    def change(document: dict) -> None:
+        *parents, leaf = path.split(".")
+        for key in parents:
+            document = document[key]
+        if value is _DELETE:
+            del document[leaf]
+        else:
+            document[leaf] = value
+
+    return change
+
+
+_DELETE = object()
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "message"),
+    [
+        ("meta.thresholds", _DELETE, r"meta\.thresholds\.tau_p: missing"),
+        ("meta.thresholds.tau_p", _DELETE, r"meta\.thresholds\.tau_p: missing"),
+        ("meta.thresholds", 0.5, r"meta\.thresholds\.tau_p: missing"),
+        ("meta.thresholds.tau_p", 0, r"meta\.thresholds\.tau_p: expected a finite number with 0\.0 < "),
+        ("meta.thresholds.tau_p", 1.0, r"meta\.thresholds\.tau_p: expected"),
+        ("meta.thresholds.tau_p", "0.9", r"meta\.thresholds\.tau_p: expected"),
+        ("meta.thresholds.tau_p", True, r"meta\.thresholds\.tau_p: expected"),
+        ("meta.calibration.bias", 1e6, r"meta\.calibration: bias: expected a finite number with -30"),
+        ("meta.calibration.bias", -31.0, r"meta\.calibration: bias"),
+        ("meta.calibration.bias", "1.7", r"meta\.calibration: calibration\.bias: expected a finite number"),
+        ("meta.calibration.temperature", 1e-9, r"meta\.calibration: temperature: expected"),
+        ("meta.calibration.temperature", 1e6, r"meta\.calibration: temperature: expected"),
+        ("meta.calibration.kind", "identity", r"meta\.calibration: bias: non-zero only for method 'platt'"),
+        ("meta.calibration.knots_x", [0.0, "x"], r"meta\.calibration: calibration\.knots_x\[1\]"),
+        ("meta.calibration.fit_info", {"n": [1]}, r"meta\.calibration: calibration\.fit_info\['n'\]"),
+        ("meta.calibration", "platt", r"meta\.calibration: expected a mapping with 'kind'"),
+        ("meta.action_space", [1, 2], r"meta\.action_space: expected a mapping or null"),
+        ("meta.robot_hash", 5, r"meta\.robot_hash: expected a non-empty str or null"),
+        ("meta", 5, r"verifier\.json: meta: expected a mapping, got int"),
+        ("meta", _DELETE, r"verifier\.json: meta: expected a mapping, missing"),
+        ("model", _DELETE, r"verifier\.json: model: expected a mapping, missing"),
+        ("model", [1], r"verifier\.json: model: expected a mapping, got list"),
+    ],
+)
+def test_a_hash_consistent_but_unsafe_checkpoint_is_refused_naming_the_field(
+    verifier: LearnedVerifier, tmp_path: Path, path: str, value: Any, message: str
+) -> None:
+    folder = _tampered(verifier, tmp_path / "ckpt", _set(path, value))
+    with pytest.raises(CheckpointError, match=message) as caught:
+        LearnedVerifier.from_checkpoint(folder)
+    assert "verifier.json" in str(caught.value)
+
+
+def test_an_unhashed_edit_of_the_threshold_is_refused(verifier: LearnedVerifier, tmp_path: Path) -> None:
+    save_checkpoint(tmp_path, verifier.model, verifier.model.config, {"thresholds": {"tau_p": 0.6}})
+    path = tmp_path / "verifier.json"
+    path.write_text(path.read_text().replace('"tau_p": 0.6', '"tau_p": 0.0001'))
+    with pytest.raises(CheckpointError, match=r"verifier\.json: document_sha256 does not match"):
+        LearnedVerifier.from_checkpoint(tmp_path)
+
+
+def test_the_recorded_training_context_is_exposed_read_only(verifier: LearnedVerifier, tmp_path: Path) -> None:
+    space = {"type": "EEDelta", "dt": 0.05}
+    meta = {"thresholds": {"tau_p": 0.6}, "robot_hash": "r" * 64, "action_space": space}
+    save_checkpoint(tmp_path, verifier.model, verifier.model.config, meta)
+    loaded = LearnedVerifier.from_checkpoint(tmp_path)  # no robot_hash asked: the caller compares it
+    assert loaded.robot_hash == "r" * 64 and loaded.action_space == space
+    assert (loaded.chunk_len, loaded.action_dim) == (5, 7)
+    assert loaded.required_obs_keys == ("joint_pos", "ee_pose", "goal")
+    loaded.action_space["dt"] = 1.0  # a copy: the recorded value does not change
+    loaded.meta["robot_hash"] = "x" * 64
+    assert loaded.action_space == space and loaded.robot_hash == "r" * 64
+    for name in ("robot_hash", "action_space", "chunk_len", "action_dim", "required_obs_keys"):
+        with pytest.raises(AttributeError):
+            setattr(loaded, name, None)
+    with pytest.raises(CheckpointError, match="another robot"):
+        LearnedVerifier.from_checkpoint(tmp_path, robot_hash="s" * 64)
+    assert (verifier.robot_hash, verifier.action_space) == (None, None)  # built in memory: nothing recorded
