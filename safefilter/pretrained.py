@@ -9,12 +9,14 @@ back for :meth:`SafetyFilter.from_pretrained <safefilter.filter.SafetyFilter.fro
 
 from __future__ import annotations
 
+import inspect
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safefilter.core import CheckpointError, check_probability
+from safefilter.core import CheckpointError, InputError, check_real
 from safefilter.io import FolderFormat, read_folder, write_bytes, write_folder
 from safefilter.kinematic.action_space import ActionSpace, EEDelta, action_space_from_config
 from safefilter.kinematic.checker import KinematicChecker
@@ -26,20 +28,126 @@ FILTER_FORMAT = FolderFormat("safefilter-filter", 2, "filter.json")
 SCENE_NAME = "scene.toml"
 #: The fields every ``filter.json`` holds besides its format.
 _REQUIRED_FIELDS = ("robot", "action_space", "margin", "self_margin", "repair", "verifier")
+#: The optional fields, with the value their absence means.
+_OPTIONAL_FIELDS: dict[str, Any] = {
+    "robot_hash": None,
+    "scene": None,
+    "sweep": True,
+    "tau_p": None,
+    "verifier_budget_s": None,
+}
+#: Written by safefilter.io around the filter's own fields.
+_ENVELOPE_FIELDS = ("format", "format_version", "document_sha256")
+
+
+def check_tau_p(value: Any, name: str = "tau_p") -> float:
+    """A deployed pass threshold: a finite number in the open interval (0, 1).
+
+    τ_p = 0 would pass every chunk (p >= 0 always) and τ_p = 1 almost none, so neither is a threshold.
+
+    Raises:
+        InputError: naming ``name``.
+    """
+    return check_real(value, name, 0.0, 1.0, open_minimum=True, open_maximum=True)
+
+
+def _check_bool(value: Any, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise InputError(f"{name}: expected true or false, got {value!r}")
+    return value
+
+
+def _check_optional_str(value: Any, name: str) -> str | None:
+    if value is not None and not (isinstance(value, str) and value):
+        raise InputError(f"{name}: expected a non-empty string or null, got {value!r}")
+    return value
+
+
+def _check_robot(value: Any, name: str) -> str:
+    if value not in Robot.available_presets():
+        raise InputError(f"{name}: expected one of {Robot.available_presets()}, got {value!r}")
+    return str(value)
+
+
+def _check_action_space(value: Any, name: str) -> dict[str, Any]:
+    try:
+        action_space_from_config(value)
+    except InputError as error:  # the action space names its own field (damping, dt, ...), not this one
+        raise InputError(str(error) if str(error).startswith(name) else f"{name}: {error}") from None
+    return dict(value)
+
+
+def _check_scene(value: Any, name: str) -> str | dict[str, Any] | None:
+    # A scene file lives in the checkpoint folder: a bare file name, never a path out of it.
+    if isinstance(value, str) and value and Path(value).name == value and value not in (".", ".."):
+        return value
+    if value is None or isinstance(value, dict):
+        return value
+    raise InputError(f"{name}: expected null, a file name in the folder or a mapping, got {value!r}")
+
+
+def _check_repair(value: Any, name: str) -> bool | dict[str, Any]:
+    if isinstance(value, bool):
+        return value
+    if not isinstance(value, dict):
+        raise InputError(f"{name}: expected true, false or a mapping of Repair arguments, got {value!r}")
+    accepted = set(inspect.signature(Repair).parameters) - {"checker"}
+    unknown = sorted(set(value) - accepted)
+    if unknown:
+        raise InputError(f"{name}: unknown Repair arguments {unknown}; expected some of {sorted(accepted)}")
+    return dict(value)
+
+
+def _check_margin(value: Any, name: str) -> float:
+    return check_real(value, name + " [m]", 0.0)
+
+
+def _check_budget(value: Any, name: str) -> float | None:
+    return None if value is None else check_real(value, name + " [s]", 0.0, open_minimum=True)
+
+
+#: How each field of ``filter.json`` is checked: ``check(value, name) -> value``, raising InputError.
+_CHECKS: dict[str, Callable[[Any, str], Any]] = {
+    "robot": _check_robot,
+    "robot_hash": _check_optional_str,
+    "action_space": _check_action_space,
+    "scene": _check_scene,
+    "margin": _check_margin,
+    "self_margin": _check_margin,
+    "sweep": _check_bool,
+    "tau_p": lambda value, name: None if value is None else check_tau_p(value, name),  # null: the verifier's own
+    "repair": _check_repair,
+    "verifier": _check_bool,
+    "verifier_budget_s": _check_budget,
+}
 
 
 def read_filter_config(path: str | Path) -> dict[str, Any]:
-    """The ``filter.json`` document of a pretrained filter folder, with its required fields present.
+    """The ``filter.json`` document of a pretrained filter folder, every field checked.
+
+    The document hash (:mod:`safefilter.io`) catches corruption and naive edits; these checks catch a
+    hash-consistent document that is still wrong. Optional fields that are absent get their default.
 
     Raises:
-        CheckpointError: for a missing or malformed ``filter.json``, another format or version, or a missing field.
+        CheckpointError: for a missing or malformed ``filter.json``, another format or version, a missing or
+            unknown field, or a field of the wrong type or out of range, naming the file and the field.
     """
     folder = Path(path)
+    where = folder / FILTER_FORMAT.config_file
     config, _ = read_folder(folder, FILTER_FORMAT)
+    unknown = sorted(set(config) - set(_CHECKS) - set(_ENVELOPE_FIELDS))
+    if unknown:
+        raise CheckpointError(f"checkpoint: {where}: unknown fields {unknown}")
     for key in _REQUIRED_FIELDS:
         if key not in config:
-            raise CheckpointError(f"checkpoint: {folder / FILTER_FORMAT.config_file}: missing field {key!r}")
-    return config
+            raise CheckpointError(f"checkpoint: {where}: missing field {key!r}")
+    checked = {key: config[key] for key in _ENVELOPE_FIELDS}
+    for key, check in _CHECKS.items():
+        try:
+            checked[key] = check(config.get(key, _OPTIONAL_FIELDS.get(key)), key)
+        except InputError as error:
+            raise CheckpointError(f"checkpoint: {where}: {error}") from None
+    return checked
 
 
 def filter_parts(path: str | Path) -> dict[str, Any]:
@@ -59,22 +167,25 @@ def filter_parts(path: str | Path) -> dict[str, Any]:
     folder = Path(path)
     config_path = folder / FILTER_FORMAT.config_file
     config = read_filter_config(folder)
-    robot = Robot.from_preset(str(config["robot"]))
-    expected_hash = config.get("robot_hash")
+    robot = Robot.from_preset(config["robot"])
+    expected_hash = config["robot_hash"]
     if expected_hash is not None and expected_hash != robot.model_hash():
         raise CheckpointError(f"checkpoint: {config_path}: robot_hash does not match the installed {robot.name} model")
     checker = KinematicChecker(
         robot,
-        _scene_from_config(config.get("scene"), folder),
+        _scene_from_config(config["scene"], folder),
         action_space_from_config(config["action_space"]),
-        margin=float(config["margin"]),
-        self_margin=float(config["self_margin"]),
-        sweep=bool(config.get("sweep", True)),
+        margin=config["margin"],
+        self_margin=config["self_margin"],
+        sweep=config["sweep"],
     )
     repair_config = config["repair"]
     repair = None
     if repair_config:
-        repair = Repair(checker, **(repair_config if isinstance(repair_config, dict) else {}))
+        try:
+            repair = Repair(checker, **(repair_config if isinstance(repair_config, dict) else {}))
+        except (InputError, TypeError, ValueError) as error:  # a value Repair refuses (or cannot take)
+            raise CheckpointError(f"checkpoint: {config_path}: repair: {error}") from None
     verifier = None
     if config["verifier"]:
         from safefilter.learned.verifier import LearnedVerifier  # lazy: torch loads only when a verifier is used
@@ -84,20 +195,18 @@ def filter_parts(path: str | Path) -> dict[str, Any]:
         "checker": checker,
         "verifier": verifier,
         "repair": repair,
-        "tau_p": config.get("tau_p"),
-        "verifier_budget_s": config.get("verifier_budget_s"),
+        "tau_p": config["tau_p"],
+        "verifier_budget_s": config["verifier_budget_s"],
     }
 
 
-def _scene_from_config(value: object, folder: Path) -> Scene:
+def _scene_from_config(value: str | dict[str, Any] | None, folder: Path) -> Scene:
     """None: an empty scene; a file name: a scene file in the checkpoint folder; a mapping: an inline scene."""
     if value is None:
         return Scene()
     if isinstance(value, str):
         return Scene.load(folder / value)
-    if isinstance(value, dict):
-        return Scene.from_dict(value, source="filter.json scene")
-    raise CheckpointError(f"scene: expected null, a file name or a mapping, got {type(value).__name__}")
+    return Scene.from_dict(value, source="filter.json scene")  # read_filter_config checked it is a mapping
 
 
 def _jsonable(value: object) -> object:
@@ -135,7 +244,7 @@ def write_filter_config(
         margin: Scene clearance [m].
         self_margin: Self clearance [m].
         sweep: Certify the motion between waypoints.
-        tau_p: Acceptance threshold; None takes the verifier's own.
+        tau_p: Acceptance threshold, in (0, 1); None takes the verifier's own.
         repair: False for no repair, True for the default one, or a mapping of :class:`~safefilter.Repair` keyword
             arguments.
         verifier: Whether the directory holds a learned verifier to load.
@@ -145,12 +254,13 @@ def write_filter_config(
         The path of ``filter.json``.
 
     Raises:
-        InputError: for a ``tau_p`` outside [0, 1] or values JSON cannot hold (nothing is written then).
+        InputError: for a ``tau_p`` outside (0, 1), a field :func:`read_filter_config` would refuse, or values
+            JSON cannot hold (nothing is written then).
     """
     folder = Path(path)
     robot = Robot.from_preset(robot_preset)
     if tau_p is not None:
-        tau_p = check_probability(tau_p, "tau_p")
+        tau_p = check_tau_p(tau_p)
     action_config = {k: _jsonable(v) for k, v in action_space.to_config().items()}
     action_space_from_config(action_config)  # what is written must load back
     scene_entry: str | None
@@ -172,6 +282,8 @@ def write_filter_config(
         "verifier": bool(verifier),
         "verifier_budget_s": verifier_budget_s,
     }
+    for key, check in _CHECKS.items():  # what is written must load back
+        check(config[key], key)
     return write_folder(folder, FILTER_FORMAT, config)
 
 

@@ -116,3 +116,55 @@ def test_ship_filter_copies_the_verifier_and_writes_filter_json(tmp_path: Path) 
     with pytest.raises(sf.CheckpointError, match="not found"):
         ship_filter(tmp_path / "nowhere", tmp_path / "never", criterion="checkpoint")
     assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("self_margin", None, r"self_margin \[m\]: expected a finite number"),
+        ("self_margin", -0.01, r"self_margin \[m\]: expected a finite number with 0\.0 <="),
+        ("margin", "0.01", r"margin \[m\]: expected a finite number"),
+        ("repair", {"bogus": 1}, r"repair: unknown Repair arguments \['bogus'\]"),
+        ("repair", "yes", "repair: expected true, false or a mapping"),
+        ("action_space", {"type": "EEDelta", "dt": 0.05, "damping": -1.0}, "action_space.*damping"),
+        ("action_space", {"type": "Teleport"}, "action_space: expected a mapping with type"),
+        ("robot", "nope", r"robot: expected one of \["),
+        ("robot_hash", 5, "robot_hash: expected a non-empty string or null"),
+        ("scene", "../elsewhere.toml", "scene: expected null, a file name in the folder"),
+        ("scene", 5, "scene: expected null"),
+        ("sweep", "yes", "sweep: expected true or false"),
+        ("verifier", 1, "verifier: expected true or false"),
+        ("tau_p", 0.0, r"tau_p: expected a finite number with 0\.0 < tau_p < 1\.0"),
+        ("tau_p", 1.0, "tau_p: expected"),
+        ("verifier_budget_s", 0.0, r"verifier_budget_s \[s\]: expected a finite number with 0\.0 <"),
+        ("extra", 1, r"unknown fields \['extra'\]"),
+    ],
+)
+def test_every_filter_json_field_is_checked_naming_it(tmp_path: Path, field: str, value: object, message: str) -> None:
+    write_filter_config(tmp_path, "panda", sf.JointPosition(), None, verifier=False)
+    path = tmp_path / "filter.json"
+    rewrite(path, {**json.loads(path.read_text()), field: value})  # hash-consistent: only the field check can refuse
+    with pytest.raises(sf.CheckpointError, match=message) as caught:
+        SafetyFilter.from_pretrained(tmp_path)
+    assert "filter.json" in str(caught.value)
+
+
+def test_a_nan_in_filter_json_is_refused_naming_the_field(tmp_path: Path) -> None:
+    write_filter_config(tmp_path, "panda", sf.EEDelta(dt=0.05), None, verifier=False)
+    path = tmp_path / "filter.json"
+    path.write_text(path.read_text().replace('"damping": 0.01', '"damping": NaN'))
+    with pytest.raises(sf.CheckpointError, match=r"filter\.json: document\['action_space'\]\['damping'\]: .*finite"):
+        SafetyFilter.from_pretrained(tmp_path)
+
+
+def test_a_repair_value_that_repair_refuses_names_the_repair_field(tmp_path: Path) -> None:
+    write_filter_config(tmp_path, "panda", sf.JointPosition(), None, repair={"joint_radius": 0.05}, verifier=False)
+    path = tmp_path / "filter.json"
+    rewrite(path, {**json.loads(path.read_text()), "repair": {"joint_radius": -1.0}})
+    with pytest.raises(sf.CheckpointError, match=r"filter\.json: repair: joint_radius"):
+        SafetyFilter.from_pretrained(tmp_path)
+    with pytest.raises(sf.InputError, match=r"repair: unknown Repair arguments \['bogus'\]"):
+        write_filter_config(tmp_path / "bad", "panda", sf.JointPosition(), repair={"bogus": 1})
+    with pytest.raises(sf.InputError, match="tau_p"):
+        write_filter_config(tmp_path / "bad", "panda", sf.JointPosition(), tau_p=0.0)
+    assert not (tmp_path / "bad").exists()
