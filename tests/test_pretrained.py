@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _checkpoint_edit import rewrite
 
 import safefilter as sf
 from safefilter.filter import SafetyFilter
@@ -28,7 +29,7 @@ def test_config_round_trip_and_from_pretrained(tmp_path: Path, monkeypatch: pyte
     scene = sf.Scene.table_with_boxes(2, seed=1)
     write_filter_config(tmp_path, "panda", space, scene, margin=0.02, tau_p=0.3, repair={"max_iterations": 3})
     config = json.loads((tmp_path / "filter.json").read_text())
-    assert config["format"] == "safefilter-filter" and config["format_version"] == 1
+    assert config["format"] == "safefilter-filter" and config["format_version"] == 2
     assert config["scene"] == "scene.toml" and (tmp_path / "scene.toml").is_file()
     assert sorted(os.listdir(tmp_path)) == ["filter.json", "scene.toml"]  # no temporary file left
     assert config["robot_hash"] == robot.model_hash() and config["action_space"]["type"] == "EEDelta"
@@ -62,16 +63,16 @@ def test_config_round_trip_and_from_pretrained(tmp_path: Path, monkeypatch: pyte
 
     config = json.loads((tmp_path / "filter.json").read_text())
     config["robot_hash"] = "0" * 64
-    (tmp_path / "filter.json").write_text(json.dumps(config))
+    rewrite(tmp_path / "filter.json", config)
     with pytest.raises(sf.CheckpointError, match="robot_hash"):
         SafetyFilter.from_pretrained(tmp_path)
     with pytest.raises(sf.CheckpointError, match="filter.json"):
         SafetyFilter.from_pretrained(tmp_path / "missing")
     del config["margin"]
-    (tmp_path / "filter.json").write_text(json.dumps(config))
+    rewrite(tmp_path / "filter.json", config)
     with pytest.raises(sf.CheckpointError, match="missing field 'margin'"):
         SafetyFilter.from_pretrained(tmp_path)
-    (tmp_path / "filter.json").write_text(json.dumps({**config, "format": "safefilter.filter/1"}))
+    rewrite(tmp_path / "filter.json", {**config, "format": "safefilter.filter/1"})
     with pytest.raises(sf.CheckpointError, match="format: expected 'safefilter-filter'"):
         SafetyFilter.from_pretrained(tmp_path)
     with pytest.raises(sf.InputError, match="tau_p"):
@@ -115,3 +116,55 @@ def test_ship_filter_copies_the_verifier_and_writes_filter_json(tmp_path: Path) 
     with pytest.raises(sf.CheckpointError, match="not found"):
         ship_filter(tmp_path / "nowhere", tmp_path / "never", criterion="checkpoint")
     assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("self_margin", None, r"self_margin \[m\]: expected a finite number"),
+        ("self_margin", -0.01, r"self_margin \[m\]: expected a finite number with 0\.0 <="),
+        ("margin", "0.01", r"margin \[m\]: expected a finite number"),
+        ("repair", {"bogus": 1}, r"repair: unknown Repair arguments \['bogus'\]"),
+        ("repair", "yes", "repair: expected true, false or a mapping"),
+        ("action_space", {"type": "EEDelta", "dt": 0.05, "damping": -1.0}, "action_space.*damping"),
+        ("action_space", {"type": "Teleport"}, "action_space: expected a mapping with type"),
+        ("robot", "nope", r"robot: expected one of \["),
+        ("robot_hash", 5, "robot_hash: expected a non-empty string or null"),
+        ("scene", "../elsewhere.toml", "scene: expected null, a file name in the folder"),
+        ("scene", 5, "scene: expected null"),
+        ("sweep", "yes", "sweep: expected true or false"),
+        ("verifier", 1, "verifier: expected true or false"),
+        ("tau_p", 0.0, r"tau_p: expected a finite number with 0\.0 < tau_p < 1\.0"),
+        ("tau_p", 1.0, "tau_p: expected"),
+        ("verifier_budget_s", 0.0, r"verifier_budget_s \[s\]: expected a finite number with 0\.0 <"),
+        ("extra", 1, r"unknown fields \['extra'\]"),
+    ],
+)
+def test_every_filter_json_field_is_checked_naming_it(tmp_path: Path, field: str, value: object, message: str) -> None:
+    write_filter_config(tmp_path, "panda", sf.JointPosition(), None, verifier=False)
+    path = tmp_path / "filter.json"
+    rewrite(path, {**json.loads(path.read_text()), field: value})  # hash-consistent: only the field check can refuse
+    with pytest.raises(sf.CheckpointError, match=message) as caught:
+        SafetyFilter.from_pretrained(tmp_path)
+    assert "filter.json" in str(caught.value)
+
+
+def test_a_nan_in_filter_json_is_refused_naming_the_field(tmp_path: Path) -> None:
+    write_filter_config(tmp_path, "panda", sf.EEDelta(dt=0.05), None, verifier=False)
+    path = tmp_path / "filter.json"
+    path.write_text(path.read_text().replace('"damping": 0.01', '"damping": NaN'))
+    with pytest.raises(sf.CheckpointError, match=r"filter\.json: document\['action_space'\]\['damping'\]: .*finite"):
+        SafetyFilter.from_pretrained(tmp_path)
+
+
+def test_a_repair_value_that_repair_refuses_names_the_repair_field(tmp_path: Path) -> None:
+    write_filter_config(tmp_path, "panda", sf.JointPosition(), None, repair={"joint_radius": 0.05}, verifier=False)
+    path = tmp_path / "filter.json"
+    rewrite(path, {**json.loads(path.read_text()), "repair": {"joint_radius": -1.0}})
+    with pytest.raises(sf.CheckpointError, match=r"filter\.json: repair: joint_radius"):
+        SafetyFilter.from_pretrained(tmp_path)
+    with pytest.raises(sf.InputError, match=r"repair: unknown Repair arguments \['bogus'\]"):
+        write_filter_config(tmp_path / "bad", "panda", sf.JointPosition(), repair={"bogus": 1})
+    with pytest.raises(sf.InputError, match="tau_p"):
+        write_filter_config(tmp_path / "bad", "panda", sf.JointPosition(), tau_p=0.0)
+    assert not (tmp_path / "bad").exists()
