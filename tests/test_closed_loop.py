@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from _checkpoint_edit import rewrite
 
 from safefilter.cli import main
 from safefilter.core import CheckpointError, InputError
@@ -74,16 +75,19 @@ def test_load_verifier_takes_the_deployed_tau_p_and_refuses_a_bad_one(tmp_path: 
     shutil.copytree(DEFAULT_FILTER, folder)
     document = json.loads((folder / "filter.json").read_text())
     assert load_verifier(folder).tau_p == document["tau_p"]
-    (folder / "filter.json").write_text(json.dumps({**document, "tau_p": 0.42}))
+    rewrite(folder / "filter.json", {**document, "tau_p": 0.42})
     assert load_verifier(str(folder)).tau_p == 0.42
     for bad in (float("nan"), 1.5, "high"):
-        (folder / "filter.json").write_text(json.dumps({**document, "tau_p": bad}))
+        if bad == bad:
+            rewrite(folder / "filter.json", {**document, "tau_p": bad})
+        else:  # NaN cannot be hashed; the reader refuses it by field name before any hash
+            (folder / "filter.json").write_text(json.dumps({**document, "tau_p": bad}))
         with pytest.raises(CheckpointError, match="tau_p"):
             load_verifier(folder)
-    (folder / "filter.json").write_text(json.dumps({**document, "robot_hash": "0" * 64}))
+    rewrite(folder / "filter.json", {**document, "robot_hash": "0" * 64})
     with pytest.raises(CheckpointError, match="another robot"):
         load_verifier(folder)  # the verifier was trained for another robot than the filter names
-    (folder / "filter.json").write_text(json.dumps({**document, "verifier": False}))
+    rewrite(folder / "filter.json", {**document, "verifier": False})
     with pytest.raises(CheckpointError, match="without a learned verifier"):
         load_verifier(folder)
     (folder / "filter.json").write_text("{not json")
@@ -104,6 +108,6 @@ def test_the_policy_profile_follows_the_checkpoint(tmp_path: Path) -> None:
     assert resolved_profile(ClosedLoopConfig(methods=("base",))) == "slow"
     document = json.loads((DEFAULT_FILTER / "verifier.json").read_text())
     document["meta"]["data"]["profile"] = "medium"
-    (tmp_path / "verifier.json").write_text(json.dumps(document))
+    rewrite(tmp_path / "verifier.json", document)
     with pytest.raises(InputError, match="profile"):
         checkpoint_profile(tmp_path)
