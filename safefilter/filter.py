@@ -42,6 +42,7 @@ from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
 from safefilter.pretrained import filter_parts
+from safefilter.scheduler.compatibility import check_chunk_len, check_state_has, check_verifier_fits, required_obs
 
 
 class Verifier(Protocol):
@@ -63,7 +64,9 @@ class SafetyFilter:
 
     Args:
         checker: The kinematic precheck.
-        verifier: The learned verifier (``score`` and ``tau_p``), or None for a model-based filter.
+        verifier: The learned verifier (``score`` and ``tau_p``), or None for a model-based filter. It must fit
+            the checker (:func:`~safefilter.scheduler.compatibility.check_verifier_fits`: robot, action space, dt,
+            action width); when it runs, each State must carry the observations it reads and each chunk its K.
         repair: The repair of near-misses, or None. It must repair against ``checker``.
         tau_p: Acceptance threshold on p; defaults to ``verifier.tau_p``.
         verifier_budget_s: Longest a verifier call may take [s]; a slower call rejects its chunks
@@ -90,6 +93,8 @@ class SafetyFilter:
             raise InputError("repair: expected a Repair built on this filter's checker")
         if verifier is not None and not callable(getattr(verifier, "score", None)):
             raise InputError(f"verifier: expected an object with score(chunks, state), got {type(verifier).__name__}")
+        if verifier is not None:
+            check_verifier_fits(checker, verifier)
         if tau_p is None and verifier is not None:
             if not hasattr(verifier, "tau_p"):
                 raise InputError("tau_p: not given, and the verifier has no tau_p attribute")
@@ -107,6 +112,8 @@ class SafetyFilter:
         self.verifier_budget_s = verifier_budget_s
         self._deadline = DeadlineRunner("safefilter-verifier") if verifier_deadline else None
         self.verifier_calls = 0
+        self._verifier_obs = required_obs(verifier) if verifier is not None else ()
+        self._verifier_chunk_len = getattr(verifier, "chunk_len", None)
 
     @property
     def robot(self) -> Robot:
@@ -181,6 +188,12 @@ class SafetyFilter:
         use_repair: bool,
         kinematic_counted: bool = False,
     ) -> list[Verdict]:
+        if use_verifier and self.verifier is not None:
+            # Input the verifier cannot read is malformed input, said plainly, not a verifier_fault on every call.
+            check_state_has(state, self._verifier_obs)
+            for verdict in kinematic:
+                if verdict.chunk is not None:
+                    check_chunk_len(self._verifier_chunk_len, len(verdict.chunk), "the verifier")
         n = len(kinematic)
         repairs: list[Verdict | None] = [None] * n
         repair_time = np.zeros(n)

@@ -37,6 +37,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from safefilter.core import InputError, State, Verdict, Violation, ViolationKind, check_int, check_real
+from safefilter.scheduler.compatibility import check_world_model_fits
 from safefilter.scheduler.world_model import GateCounter, WorldModel, gated_predict
 
 Sampler = Callable[[State, int], np.ndarray]
@@ -216,6 +217,8 @@ class Scheduler:
             raise InputError(f"mode: expected one of {MODES}, got {mode!r}")
         if world_model is not None and not callable(getattr(world_model, "predict", None)):
             raise InputError(f"world_model: expected an object with predict(state, chunk), got {type(world_model)}")
+        if world_model is not None:
+            check_world_model_fits(filter.checker, filter.verifier, world_model)
         if tau_trunc is not None:
             tau_trunc = check_real(tau_trunc, "tau_trunc")
         self.filter = filter

@@ -100,6 +100,11 @@ class StaticWorldModel:
         self.K = check_int(K, "K", minimum=1)
         self.action_dim = check_int(action_dim, "action_dim", minimum=1)
 
+    @property
+    def chunk_len(self) -> int:
+        """K, the chunk length this model takes (checked against the verifier's by the scheduler)."""
+        return self.K
+
     def predict(self, state: State, chunk: np.ndarray) -> State:
         as_float_array(chunk, "chunk", (self.K, self.action_dim))
         return State(

@@ -81,6 +81,16 @@ class LearnedDynamics:
             raise InputError("stats: expected standard deviations > 0")
         self.meta: dict[str, Any] = dict(meta or {})
 
+    @property
+    def chunk_len(self) -> int:
+        """K, the number of actions per chunk the model predicts from."""
+        return self.config.K
+
+    @property
+    def action_dim(self) -> int:
+        """The width of one action (7-D EEDelta)."""
+        return ACTION_DIM
+
     # -------------------------------------------------------------------------------------------- prediction
     def predict_arrays(
         self,

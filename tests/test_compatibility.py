@@ -1,0 +1,102 @@
+"""SafetyFilter and Scheduler refuse layers that do not fit together, at construction, naming both sides."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import safefilter as sf
+from safefilter.filter import SafetyFilter
+from safefilter.learned.verifier import LearnedVerifier
+from safefilter.paths import DEFAULT_FILTER
+from safefilter.scheduler.scheduler import Scheduler
+from safefilter.scheduler.compatibility import describe_action_space
+from safefilter.scheduler.world_model import StaticWorldModel
+
+
+@pytest.fixture(scope="module")
+def shipped() -> LearnedVerifier:
+    return LearnedVerifier.from_checkpoint(DEFAULT_FILTER)
+
+
+@pytest.fixture(scope="module")
+def ee_checker(panda: sf.Robot) -> sf.KinematicChecker:
+    return sf.KinematicChecker(panda, sf.Scene(), sf.EEDelta(dt=0.05))
+
+
+def task_state(panda: sf.Robot, shipped: LearnedVerifier, **obs_overrides: object) -> sf.State:
+    """A State at home with every observation the shipped verifier reads, at plausible values."""
+    obs = {"ee_pose": np.r_[panda.frame_pose(panda.home)[:3, 3], 0.0, 0.0, 0.0, 1.0], "goal": [0.5, 0.0, 0.1]}
+    n_objects = (shipped.model.config.state_dim - panda.nq - 7 - 3) // 7  # joint_pos, ee_pose, goal, 7 per object
+    obs["object_poses"] = np.tile([0.5, 0.1, 0.02, 0.0, 0.0, 0.0, 1.0], n_objects)
+    obs.update(obs_overrides)
+    return sf.State(panda.home, dq=np.zeros(panda.nq), obs={k: v for k, v in obs.items() if v is not None})
+
+
+def test_the_shipped_verifier_records_what_it_was_trained_on(shipped: LearnedVerifier, panda: sf.Robot) -> None:
+    assert shipped.robot_hash == panda.model_hash()
+    assert shipped.action_space is not None and shipped.action_space["type"] == "EEDelta"
+    assert (shipped.chunk_len, shipped.action_dim) == (5, 7)
+    assert set(shipped.required_obs_keys) == {"joint_pos", "ee_pose", "object_poses", "goal"}
+
+
+def test_a_joint_position_checker_with_the_shipped_verifier_names_both_action_spaces(
+    shipped: LearnedVerifier, panda: sf.Robot
+) -> None:
+    checker = sf.KinematicChecker(panda, sf.Scene(), sf.JointPosition(dt=0.05))
+    with pytest.raises(
+        sf.InputError,
+        match=r"verifier: trained on EEDelta \(dt=0.05 s, 7-D actions\) chunks, the checker's action space is "
+        r"JointPosition \(dt=0.05 s, 9-D actions\)",
+    ):
+        SafetyFilter(checker, shipped)
+
+
+def test_another_control_period_or_robot_is_refused(shipped: LearnedVerifier, panda: sf.Robot, ur5: sf.Robot) -> None:
+    with pytest.raises(sf.InputError, match=r"EEDelta \(dt=0.05 s.*EEDelta \(dt=0.1 s"):
+        SafetyFilter(sf.KinematicChecker(panda, sf.Scene(), sf.EEDelta(dt=0.1)), shipped)
+    with pytest.raises(sf.InputError, match=r"verifier: trained for robot model .* the checker's robot ur5"):
+        SafetyFilter(sf.KinematicChecker(ur5, sf.Scene(), sf.EEDelta(dt=0.05)), shipped)
+
+
+def test_a_state_missing_an_observation_names_the_key(
+    shipped: LearnedVerifier, ee_checker: sf.KinematicChecker, panda: sf.Robot
+) -> None:
+    flt = SafetyFilter(ee_checker, shipped)
+    still = np.zeros((5, 7))
+    still[:, 6] = -1.0
+    verdict = flt.check(still, task_state(panda, shipped))
+    assert verdict.p is not None and [v.kind for v in verdict.reasons] != [sf.ViolationKind.VERIFIER_FAULT]
+    with pytest.raises(sf.InputError, match=r"state.obs\[.goal.\]: the verifier reads"):
+        flt.check(still, task_state(panda, shipped, goal=None))
+    with pytest.raises(sf.InputError, match=r"state.obs\['ee_pose'\]"):
+        flt.check(still, sf.State(panda.home))
+    # During warm-up the verifier does not run, so its observations are not needed.
+    assert flt.check(still, sf.State(panda.home), use_verifier=False).passed
+
+
+def test_a_chunk_of_another_length_names_both_lengths(
+    shipped: LearnedVerifier, ee_checker: sf.KinematicChecker, panda: sf.Robot
+) -> None:
+    flt = SafetyFilter(ee_checker, shipped)
+    with pytest.raises(sf.InputError, match=r"chunk: the verifier takes chunks of K=5 actions, got K=8"):
+        flt.check(np.zeros((8, 7)), task_state(panda, shipped))
+
+
+def test_a_world_model_of_another_shape_is_refused(shipped: LearnedVerifier, ee_checker: sf.KinematicChecker) -> None:
+    flt = SafetyFilter(ee_checker, shipped)
+    with pytest.raises(sf.InputError, match=r"world_model: takes chunks of K=8 actions, the verifier K=5"):
+        Scheduler(flt, mode="imagine", world_model=StaticWorldModel(K=8, action_dim=7))
+    with pytest.raises(
+        sf.InputError,
+        match=r"world_model: predicts from 9-D actions, the checker's action space "
+        r"EEDelta \(dt=0.05 s, 7-D actions\)",
+    ):
+        Scheduler(flt, mode="imagine", world_model=StaticWorldModel(K=5, action_dim=9))
+    assert Scheduler(flt, mode="imagine", world_model=StaticWorldModel(K=5, action_dim=7)).world_model is not None
+
+
+def test_describe_action_space_drops_what_it_does_not_know() -> None:
+    assert describe_action_space(None, None) == "an action space"
+    assert describe_action_space({"kind": "ee_delta"}, 7) == "an action space (7-D actions)"
+    assert describe_action_space({"type": "JointDelta", "dt": 0.1}, None) == "JointDelta (dt=0.1 s)"
