@@ -426,6 +426,20 @@ class Robot:
             digest.update(np.round(array, 9).tobytes())
         return digest.hexdigest()
 
+    def kinematic_hash(self) -> str:
+        """SHA-256 over the URDF, SRDF and joint names, without the limits: the robot a learned layer knows.
+
+        A verifier learns from the robot's kinematics and observations; its limits are the checker's business, so a
+        verifier trained in a simulator with looser limits still fits a checker with the real ones. Checkpoints
+        record both hashes; :meth:`model_hash` (limits included) ties a filter.json to its checker.
+        """
+        digest = hashlib.sha256()
+        digest.update(self.urdf_path.read_bytes())
+        if self.srdf_path is not None:
+            digest.update(self.srdf_path.read_bytes())
+        digest.update("\n".join(self.joint_names).encode())
+        return digest.hexdigest()
+
     def urdf_with_absolute_paths(self, out_dir: str | Path) -> Path:
         """Write a copy of the URDF whose ``package://`` URIs are absolute paths (for PyBullet)."""
         out_dir = Path(out_dir)

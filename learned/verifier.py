@@ -89,6 +89,7 @@ class LearnedVerifier:
         self.tau_p = tau_p
         self.meta: dict[str, Any] = {}
         self._robot_hash: str | None = None
+        self._robot_kinematic_hash: str | None = None
         self._action_space: dict[str, Any] | None = None
 
     @classmethod
@@ -104,8 +105,8 @@ class LearnedVerifier:
         ``tau_p`` is ``meta["thresholds"]["tau_p"]``, required and in the open interval (0, 1): 0 would pass
         every chunk and 1 none. The calibration, when recorded, is rebuilt by
         ``safefilter.learned.calibrate.calibration_from_dict`` (which refuses implausible parameters); without one,
-        p = σ(logit). ``meta["robot_hash"]`` and ``meta["action_space"]`` become :attr:`robot_hash` and
-        :attr:`action_space`.
+        p = σ(logit). ``meta["robot_hash"]``, ``meta["robot_kinematic_hash"]`` and ``meta["action_space"]`` become
+        :attr:`robot_hash`, :attr:`robot_kinematic_hash` and :attr:`action_space`.
 
         Args:
             directory: The checkpoint folder.
@@ -128,6 +129,10 @@ class LearnedVerifier:
         verifier = cls(model, model.config.state_spec, calibration=calibration, tau_p=tau_p, device=device)
         verifier.meta = meta
         verifier._robot_hash = meta.get("robot_hash")
+        kinematic_hash = meta.get("robot_kinematic_hash")
+        if kinematic_hash is not None and not isinstance(kinematic_hash, str):
+            raise CheckpointError(f"checkpoint: {where}: meta.robot_kinematic_hash: expected a str or null")
+        verifier._robot_kinematic_hash = kinematic_hash
         verifier._action_space = action_space
         return verifier
 
@@ -136,6 +141,12 @@ class LearnedVerifier:
         """``Robot.model_hash()`` of the robot the checkpoint was trained for; None when it records none or the
         verifier was built in memory."""
         return self._robot_hash
+
+    @property
+    def robot_kinematic_hash(self) -> str | None:
+        """``Robot.kinematic_hash()`` (URDF, SRDF, joints; no limits) of the robot the checkpoint was trained on;
+        None when it records none."""
+        return self._robot_kinematic_hash
 
     @property
     def action_space(self) -> dict[str, Any] | None:

@@ -41,11 +41,18 @@ def check_verifier_fits(checker: Any, verifier: Any) -> None:
         InputError: naming the verifier's and the checker's robot or action space.
     """
     robot, space = checker.robot, checker.action_space
+    # The robot the verifier knows is its kinematic model; the limits are the checker's. Without a recorded
+    # kinematic hash, the full model hash (limits included) must match.
+    recorded_kinematic = getattr(verifier, "robot_kinematic_hash", None)
     recorded_hash = getattr(verifier, "robot_hash", None)
-    if recorded_hash is not None and recorded_hash != robot.model_hash():
+    if recorded_kinematic is not None:
+        ours, theirs = robot.kinematic_hash(), recorded_kinematic
+    else:
+        ours, theirs = robot.model_hash(), recorded_hash
+    if theirs is not None and theirs != ours:
         raise InputError(
-            f"verifier: trained for robot model {str(recorded_hash)[:12]}..., the checker's robot {robot.name} is "
-            f"{robot.model_hash()[:12]}...; a verifier does not transfer between robots"
+            f"verifier: trained for robot model {str(theirs)[:12]}..., the checker's robot {robot.name} is "
+            f"{ours[:12]}...; a verifier does not transfer between robots"
         )
     checker_config = space.to_config()
     checker_dim = space.action_dim(robot)

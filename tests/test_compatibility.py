@@ -9,8 +9,8 @@ import safefilter as sf
 from safefilter.filter import SafetyFilter
 from safefilter.learned.verifier import LearnedVerifier
 from safefilter.paths import DEFAULT_FILTER
-from safefilter.scheduler.scheduler import Scheduler
 from safefilter.scheduler.compatibility import describe_action_space
+from safefilter.scheduler.scheduler import Scheduler
 from safefilter.scheduler.world_model import StaticWorldModel
 
 
@@ -100,3 +100,13 @@ def test_describe_action_space_drops_what_it_does_not_know() -> None:
     assert describe_action_space(None, None) == "an action space"
     assert describe_action_space({"kind": "ee_delta"}, 7) == "an action space (7-D actions)"
     assert describe_action_space({"type": "JointDelta", "dt": 0.1}, None) == "JointDelta (dt=0.1 s)"
+
+
+def test_a_verifier_fits_a_robot_of_the_same_kinematics_with_other_limits(
+    shipped: LearnedVerifier, panda: sf.Robot
+) -> None:
+    # The task suite's arm has no acceleration limit, so its model hash differs; its kinematics are the Panda's.
+    sim_panda = sf.Robot.from_preset("panda", acceleration_limit=float("inf"))
+    assert sim_panda.model_hash() != panda.model_hash()
+    assert sim_panda.kinematic_hash() == panda.kinematic_hash() == shipped.robot_kinematic_hash
+    SafetyFilter(sf.KinematicChecker(sim_panda, sf.Scene(), sf.EEDelta(dt=0.05)), shipped)

@@ -175,6 +175,7 @@ def run_training_pipeline(
     model_config: VerifierConfig | None = None,
     train_config: TrainConfig | None = None,
     robot_hash: str | None = None,
+    robot_kinematic_hash: str | None = None,
     action_space: dict[str, Any] | None = None,
     tasks: list[str] | None = None,
     use_image: bool = True,
@@ -200,6 +201,8 @@ def run_training_pipeline(
         train_config: Hyper-parameters of the full model (default :class:`TrainConfig`, the paper's). The ablation
             model uses :meth:`TrainConfig.raw_bce` with the same epochs, batch size, seed and caps.
         robot_hash: ``Robot.model_hash()`` of the robot the data was recorded with (stored; checked on load).
+        robot_kinematic_hash: Its ``Robot.kinematic_hash()`` (stored; what ``SafetyFilter`` compares with its
+            checker's robot).
         action_space: JSON-able description of the action space (stored in the checkpoint).
         tasks: Task names (default: the data's, ordered by task id).
         use_image: Whether the default model reads the camera image (ignored with ``model_config``).
@@ -326,6 +329,7 @@ def run_training_pipeline(
             "tasks": tasks if tasks is not None else [table.tasks[k] for k in sorted(table.tasks)],
             "action_space": action_space,
             "robot_hash": robot_hash,
+            "robot_kinematic_hash": robot_kinematic_hash,
             "train_config": train_config.to_dict(),
             "history": full.history,
             "ablation_checkpoint": "../train_raw_bce" if raw is not None else None,

@@ -1,0 +1,87 @@
+"""The docs' code runs as written: the README's Python blocks in order (from a folder outside the checkout, printing
+what their ``text`` blocks show), every other Python snippet in docs/*.md, and the scripts in docs/examples/."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+from _learned_data import tiny_rollouts
+
+ROOT = Path(__file__).resolve().parents[1]
+FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
+EXCERPT = re.compile(r"^# excerpt from (\S+)")
+
+
+def code_blocks(text: str) -> list[tuple[str, str | None]]:
+    """The Python blocks of a Markdown text, each with the ``text`` block right after it (its output) or None."""
+    blocks: list[tuple[str, str | None]] = []
+    matches = list(FENCE.finditer(text))
+    for i, match in enumerate(matches):
+        if match.group(1) != "python":
+            continue
+        following = matches[i + 1] if i + 1 < len(matches) else None
+        adjacent = following is not None and text[match.end() : following.start()].strip() == ""
+        output = following.group(2) if adjacent and following.group(1) == "text" else None
+        blocks.append((match.group(2), output))
+    return blocks
+
+
+def run_blocks(blocks: list[tuple[str, str | None]], where: str) -> None:
+    """Execute the blocks in one namespace, in order; each prints exactly its output block (when it has one)."""
+    namespace: dict[str, object] = {"__name__": "__readme__"}
+    for index, (source, expected) in enumerate(blocks, start=1):
+        printed = io.StringIO()
+        with contextlib.redirect_stdout(printed):
+            exec(compile(source, f"{where} block {index}", "exec"), namespace)
+        if expected is not None:
+            assert printed.getvalue() == expected, f"{where} block {index} printed {printed.getvalue()!r}"
+
+
+def test_the_readme_blocks_run_in_order_from_outside_the_checkout(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    blocks = code_blocks((ROOT / "README.md").read_text())
+    assert len(blocks) >= 5 and all(output is not None for _, output in blocks)
+    monkeypatch.chdir(tmp_path)  # relative paths into the checkout would fail here
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if Path(p or ".").resolve() != ROOT])
+    run_blocks(blocks, "README.md")
+
+
+def test_a_wrong_block_fails_the_readme_test(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The check is not vacuous: the first block with its output edited, and a block with a broken name, both fail.
+    blocks = code_blocks((ROOT / "README.md").read_text())
+    monkeypatch.chdir(tmp_path)
+    source, output = blocks[0]
+    with pytest.raises(AssertionError, match="block 1 printed"):
+        run_blocks([(source, (output or "") + "extra\n")], "README.md")
+    with pytest.raises(AttributeError, match="Robott"):
+        run_blocks([(source.replace("sf.Robot", "sf.Robott"), None)], "README.md")
+
+
+def test_every_python_snippet_in_docs_runs_or_names_its_source() -> None:
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        blocks = code_blocks(page.read_text())
+        runnable = [(source, output) for source, output in blocks if not EXCERPT.match(source)]
+        for source, _ in blocks:
+            excerpt = EXCERPT.match(source)
+            if excerpt:
+                assert (ROOT / excerpt.group(1)).is_file(), f"{page.name}: excerpt names a missing file"
+        run_blocks(runnable, page.name)
+
+
+@pytest.mark.parametrize("script", ["label_statistics.py", "label_learnability.py"])
+def test_the_label_examples_run_on_a_labelled_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], script: str
+) -> None:
+    rollouts = tiny_rollouts(tmp_path / "rollouts.h5")
+    arguments = [str(rollouts)] + (["--epochs", "1", "--threads", "1"] if script == "label_learnability.py" else [])
+    monkeypatch.setattr(sys, "argv", [script, *arguments])
+    runpy.run_path(str(ROOT / "docs" / "examples" / script), run_name="__main__")
+    out = capsys.readouterr().out
+    assert ("AUC" in out) if script == "label_learnability.py" else ("negative" in out.lower())
