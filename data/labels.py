@@ -19,6 +19,7 @@ expected shape.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -79,14 +80,18 @@ class LabelConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> LabelConfig:
-        """Build from a mapping (e.g. HDF5 attributes); unknown keys are ignored."""
+        """Build from a mapping (e.g. HDF5 attributes); unknown keys are ignored.
+
+        Values are validated as given, never coerced: a K of 2.7 or ``"5"`` is an error, not 2 or 5.
+
+        Raises:
+            InputError: naming the field, for a value of the wrong type or out of range.
+        """
+        if not isinstance(values, Mapping):
+            raise InputError(f"values: expected a mapping of LabelConfig fields, got {type(values).__name__}")
         names = {f.name for f in fields(cls)}
-        kwargs: dict[str, Any] = {}
-        for key, value in values.items():
-            if key in names:
-                value = value.item() if isinstance(value, np.generic) else value
-                kwargs[key] = int(value) if key in ("K", "W") else float(value)
-        return cls(**kwargs)
+        kwargs = {key: value.item() if isinstance(value, np.generic) else value for key, value in values.items()}
+        return cls(**{key: value for key, value in kwargs.items() if key in names})
 
 
 # --------------------------------------------------------------------------------------------------- validation

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from safefilter.core import DatasetError, InputError
+from safefilter.core import DatasetError, InputError, check_int
 from safefilter.data.rollouts.read import (
     Demo,
     candidate_arrays,
@@ -37,6 +37,20 @@ from safefilter.data.rollouts.read import (
 from safefilter.learned.batch import ContextBatch, StateSpec
 
 PathLike = str | os.PathLike
+#: The numeric columns :meth:`ChunkTable.check` requires to hold finite real numbers.
+_FINITE = (
+    "chunks",
+    "context",
+    "binary",
+    "soft",
+    "advantage_tilde",
+    "collision",
+    "candidate_index",
+    "context_states",
+    "context_episode",
+    "context_t",
+    "context_instruction",
+)
 #: Image observation keys tried in order (ours, then robomimic's).
 IMAGE_KEYS = ("agentview_rgb", "agentview_image")
 
@@ -92,6 +106,23 @@ class ChunkTable:
     sources: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        self.check()
+
+    def check(self) -> None:
+        """Validate the columns: shapes that agree, finite real numbers, 0/1 labels, soft labels in [0, 1].
+
+        The table is a plain dataclass whose arrays a caller can still edit, so the evaluation helpers call this
+        again before they use one.
+
+        Raises:
+            InputError: naming the column.
+        """
+        for name in _FINITE:
+            value = getattr(self, name)
+            if not isinstance(value, np.ndarray) or value.dtype.kind not in "biuf":
+                raise InputError(f"{name}: expected a real numeric array, got {getattr(value, 'dtype', type(value))}")
+            if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+                raise InputError(f"{name}: expected finite values, got NaN or inf")
         m = self.chunks.shape[0]
         if self.chunks.ndim != 3:
             raise InputError(f"chunks: expected (M, K, A), got shape {self.chunks.shape}")
@@ -106,8 +137,11 @@ class ChunkTable:
             raise InputError(f"context: expected indices in [0, {c}), got [{self.context.min()}, {self.context.max()}]")
         if self.context_images is not None and self.context_images.shape[0] != c:
             raise InputError(f"context_images: expected {c} rows, got {self.context_images.shape[0]}")
-        if not np.all(np.isin(self.binary, (0, 1))):
-            raise InputError("binary: expected 0/1 labels")
+        for name in ("binary", "collision"):
+            if not np.all(np.isin(getattr(self, name), (0, 1))):
+                raise InputError(f"{name}: expected 0/1 labels")
+        if not np.all((self.soft >= 0) & (self.soft <= 1)):
+            raise InputError("soft: expected soft labels in [0, 1]")
         self.state_sizes = tuple(int(size) for size in self.state_sizes)
         if self.state_sizes and sum(self.state_sizes) != self.context_states.shape[1]:
             raise InputError(f"state_sizes: {self.state_sizes} do not sum to S = {self.context_states.shape[1]}")
@@ -199,8 +233,8 @@ class ChunkTable:
 
         Raises:
             InputError: On no path or a missing obs key of the state.
-            DatasetError: On a missing or malformed file, no labelled chunk at all, or K / A / state pieces that
-                differ between episodes.
+            DatasetError: On a missing, damaged or malformed file, no labelled chunk at all, K / A / state pieces
+                that differ between episodes, or values that are not finite as float32.
         """
         spec = state_spec if state_spec is not None else StateSpec()
         files = [Path(paths)] if isinstance(paths, (str, os.PathLike)) else [Path(p) for p in paths]
@@ -214,12 +248,17 @@ class ChunkTable:
             handles = [stack.enter_context(open_rollouts(path)) for path in files]
             demos = [demo for handle in handles for demo in demo_groups(handle).values()]
             if max_episodes is not None:
-                demos = demos[: max(0, int(max_episodes))]
+                demos = demos[: check_int(max_episodes, "max_episodes", minimum=0)]
             for demo in tqdm(demos, desc="loading chunks", unit="episode", disable=not progress):
                 builder.add(demo)
         if not builder.parts["chunks"]:
             raise DatasetError(f"paths: no labelled chunk in {[str(p) for p in files]} (run the labeller first)")
-        return builder.table([str(p) for p in files])
+        try:
+            return builder.table([str(p) for p in files])
+        except DatasetError:
+            raise
+        except InputError as error:  # e.g. a value finite in the file that overflows float32
+            raise DatasetError(f"{[str(p) for p in files]}: {error}") from None
 
 
 _COLUMNS = (

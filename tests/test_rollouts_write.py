@@ -11,6 +11,7 @@ from _rollouts_data import CONFIG, assert_episode_equal, critic, episode_a, epis
 import safefilter.data.rollouts.write as write
 from safefilter.core import DatasetError, InputError
 from safefilter.data.label_file import label_file
+from safefilter.data.rollouts.format import LABEL_KEYS
 from safefilter.data.rollouts.read import read_episode, read_labels
 from safefilter.data.rollouts.write import write_episodes, write_labels
 
@@ -66,7 +67,7 @@ def test_write_labels_validates(rollouts: Path) -> None:
 
 
 def test_labels_need_an_existing_file(tmp_path: Path) -> None:
-    labels = {key: np.zeros(0) for key in write.LABEL_KEYS}
+    labels = {key: np.zeros(0) for key in LABEL_KEYS}
     with pytest.raises(DatasetError, match="no such HDF5 rollouts file"):
         write_labels(tmp_path / "missing.h5", 0, labels, CONFIG)
     assert list(tmp_path.iterdir()) == []

@@ -72,7 +72,7 @@ import json
 import os
 import re
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -86,7 +86,10 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "LABEL_KEYS",
+    "CandidateShape",
     "check_episode",
+    "check_header",
+    "check_labels",
     "check_numeric_array",
     "demo_name",
     "env_args_json",
@@ -241,3 +244,93 @@ def check_episode(episode: Episode, where: str) -> int:
     _check_str(episode.failure, f"{where}.failure")
     _check_candidates(episode, T, where)
     return T
+
+
+def check_header(format_name: Any, format_version: Any, where: str) -> None:
+    """The root attributes ``format`` and ``format_version`` of a file (None: absent, as in robomimic / LIBERO).
+
+    Raises:
+        InputError: naming ``where`` and the attribute, for another format or a version this reader does not know.
+    """
+    if format_name is not None and format_name != FORMAT:
+        raise InputError(f"{where}: format: expected {FORMAT!r} (or none, robomimic), got {format_name!r}")
+    if format_version is not None and (not isinstance(format_version, int) or format_version != FORMAT_VERSION):
+        raise InputError(f"{where}: format_version: this version reads {FORMAT_VERSION}, got {format_version!r}")
+
+
+class CandidateShape(NamedTuple):
+    """What label rows of candidates are checked against: the groups' planning steps, N and K."""
+
+    t: np.ndarray
+    N: int
+    K: int
+
+
+def _check_candidate_rows(
+    starts: np.ndarray, cands: np.ndarray, groups: CandidateShape | None, K: int, where: str
+) -> None:
+    """Label rows of candidates (index >= 0) must name a drawn group and branch of the same K."""
+    if groups is None:
+        raise InputError(f"{where}['candidate_index']: rows >= 0 but the episode has no candidate groups")
+    if groups.K != K:
+        raise InputError(f"{where}: config K = {K} but the candidate groups have K = {groups.K}")
+    if np.any(~np.isin(starts, groups.t)):
+        raise InputError(
+            f"{where}['chunk_start']: candidate rows need chunk_start in the groups' t {groups.t.tolist()}"
+        )
+    if np.any(cands >= groups.N):
+        raise InputError(f"{where}['candidate_index']: expected -1 or 0 <= candidate_index < N = {groups.N}")
+
+
+def check_labels(
+    labels: Mapping[str, Any], T: int, K: int, groups: CandidateShape | None, where: str
+) -> dict[str, np.ndarray]:
+    """The label columns of one T-step episode, validated and cast to their on-disk dtypes (:data:`LABEL_KEYS`).
+
+    Args:
+        labels: name -> array (M,), exactly the keys of :data:`LABEL_KEYS`.
+        T: The episode's executed steps.
+        K: The chunk length the labels were computed with.
+        groups: The episode's counterfactual groups, or None when it drew none.
+        where: The labels' name in messages.
+
+    Raises:
+        InputError: naming ``where`` and the column: a missing or unknown key, a wrong shape or dtype, NaN or inf,
+            a label outside 0/1 or [0, 1], or a chunk_start / candidate_index that names no chunk of the episode.
+    """
+    if not isinstance(labels, Mapping):
+        raise InputError(f"{where}: expected a dict name -> array, got {type(labels).__name__}")
+    missing, unknown = set(LABEL_KEYS) - set(labels), set(labels) - set(LABEL_KEYS)
+    if missing or unknown:
+        raise InputError(
+            f"{where}: expected exactly the keys {list(LABEL_KEYS)}; missing {sorted(missing)}, "
+            f"unknown {sorted(unknown)}"
+        )
+    M = np.shape(labels["chunk_start"])[0] if np.ndim(labels["chunk_start"]) == 1 else -1
+    if M < 0:
+        raise InputError(f"{where}['chunk_start']: expected shape (M,), got {np.shape(labels['chunk_start'])}")
+    out: dict[str, np.ndarray] = {}
+    for key, dtype in LABEL_KEYS.items():
+        array = check_numeric_array(labels[key], f"{where}[{key!r}]", (M,))
+        if np.issubdtype(dtype, np.integer) and array.size and array.dtype.kind == "f":
+            if not np.all(array == np.round(array)):
+                raise InputError(f"{where}[{key!r}]: expected integer values")
+        out[key] = array.astype(dtype)
+    for key in ("binary", "collision"):
+        if not np.all((out[key] == 0) | (out[key] == 1)):
+            raise InputError(f"{where}[{key!r}]: expected 0/1 values")
+    if not np.all((out["soft"] >= 0) & (out["soft"] <= 1)):
+        raise InputError(f"{where}['soft']: expected values in [0, 1]")
+    starts, cands = out["chunk_start"], out["candidate_index"]
+    main = cands == -1
+    if np.any(cands < -1):
+        raise InputError(f"{where}['candidate_index']: expected -1 or a candidate index >= 0")
+    bad = main & ((starts < 0) | (starts > T - K))
+    if np.any(bad):
+        raise InputError(
+            f"{where}['chunk_start']: main-trajectory chunks need 0 <= chunk_start <= T-K = {T - K} "
+            f"(T = {T}, K = {K}), got {int(starts[bad][0])}"
+        )
+    if np.any(~main):
+        _check_candidate_rows(starts[~main], cands[~main], groups, K, where)
+    return out

@@ -11,16 +11,22 @@ Two levels:
   :func:`candidate_arrays`. A *demo* is the episode's group in the open file; it is valid while the file is open.
 
 A missing, unreadable, malformed or inconsistent file raises :class:`~safefilter.core.DatasetError` naming the file
-and the episode; a bad argument (an episode index out of range) raises :class:`~safefilter.core.InputError`.
+and the episode; a bad argument (an episode index out of range) raises :class:`~safefilter.core.InputError`. That
+covers a damaged file too: whatever h5py raises while reading one (``OSError``, ``KeyError``, ``RuntimeError``, ...
+from a bad signature, a heap or B-tree past the end, a filter that fails) leaves every function here as a
+DatasetError naming the episode, and every episode read is validated as the writer validates it (dtypes, shapes,
+finite values, labels that name chunks of the episode), so a tampered file never reaches a learner.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
-from collections.abc import Iterator, Sequence
+import traceback
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import h5py
 import numpy as np
@@ -28,12 +34,23 @@ import numpy as np
 from safefilter.core import DatasetError, InputError, check_int
 from safefilter.data.episode import CandidateGroup, Episode
 from safefilter.data.labels import LabelConfig
-from safefilter.data.rollouts.format import DEMO_NAME, LABEL_KEYS, PathLike
+from safefilter.data.rollouts.format import (
+    DEMO_NAME,
+    LABEL_KEYS,
+    CandidateShape,
+    PathLike,
+    check_episode,
+    check_header,
+    check_labels,
+    check_numeric_array,
+)
 
 __all__ = [
     "CANDIDATE_FIELDS",
     "Demo",
+    "as_dataset_error",
     "candidate_arrays",
+    "candidate_shape",
     "demo_group",
     "demo_groups",
     "env_args_text",
@@ -67,6 +84,87 @@ def location(demo: h5py.Group) -> str:
 
 
 @contextlib.contextmanager
+def as_dataset_error() -> Iterator[None]:
+    """Re-raise an :class:`InputError` of the block as a :class:`DatasetError` (the same message).
+
+    For validators shared with the writer: what is a bad argument there is a bad file when it was read from one.
+    """
+    try:
+        yield
+    except DatasetError:
+        raise
+    except InputError as error:
+        raise DatasetError(str(error)) from None
+
+
+#: What h5py raises on a damaged file (a bad signature, a heap or B-tree past the end, a failing filter).
+_H5PY_FAULTS = (OSError, KeyError, RuntimeError, ValueError, TypeError)
+
+_Function = TypeVar("_Function", bound=Callable[..., Any])
+
+
+def _raised_by_h5py(error: BaseException) -> bool:
+    """Whether ``error`` comes from inside h5py (its innermost frame), not from a bug of the caller's code."""
+    frames = traceback.extract_tb(error.__traceback__)
+    return bool(frames) and "h5py" in Path(frames[-1].filename).parts
+
+
+def _where(source: Any) -> str:
+    try:
+        return location(source) if isinstance(source, h5py.Group) else str(source)
+    except Exception:  # a handle too damaged even for its name: the file is still known to the caller
+        return "rollouts file"
+
+
+def _reads_hdf5(function: _Function) -> _Function:
+    """Turn an error h5py raises inside ``function`` (first argument: a path, file or episode) into a DatasetError."""
+
+    @functools.wraps(function)
+    def reader(source: Any, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return function(source, *args, **kwargs)
+        except InputError:
+            raise
+        except _H5PY_FAULTS as error:
+            if not _raised_by_h5py(error):
+                raise
+            raise DatasetError(f"{_where(source)}: damaged HDF5 data ({type(error).__name__}: {error})") from None
+
+    return reader  # type: ignore[return-value]
+
+
+def _group(parent: h5py.Group, name: str, where: str) -> h5py.Group:
+    """The member ``name`` of ``parent``, which must be an HDF5 group (not a dataset)."""
+    member = parent[name]
+    if not isinstance(member, h5py.Group):
+        raise DatasetError(f"{where}/{name}: expected an HDF5 group, got a {type(member).__name__}")
+    return member
+
+
+def _dataset(parent: h5py.Group, name: str, where: str) -> h5py.Dataset:
+    """The member ``name`` of ``parent``, which must be an HDF5 dataset (not a group)."""
+    if name not in parent:
+        raise DatasetError(f"{where}: no {name!r} dataset")
+    member = parent[name]
+    if not isinstance(member, h5py.Dataset):
+        raise DatasetError(f"{where}/{name}: expected an HDF5 dataset, got a {type(member).__name__}")
+    return member
+
+
+def _header(handle: h5py.File) -> None:
+    """Refuse another format or an unknown ``format_version`` (robomimic / LIBERO files carry neither)."""
+    with as_dataset_error():
+        check_header(_plain(handle.attrs.get("format")), _plain(handle.attrs.get("format_version")), handle.filename)
+
+
+def _plain(value: Any) -> Any:
+    """An HDF5 attribute as a Python value: bytes decoded, numpy scalars unwrapped."""
+    if isinstance(value, bytes):
+        return value.decode(errors="replace")
+    return value.item() if isinstance(value, np.generic) else value
+
+
+@contextlib.contextmanager
 def open_rollouts(source: PathLike | h5py.File, mode: str = "r") -> Iterator[h5py.File]:
     """The rollouts file ``source`` opened (an already open file is passed through and left open).
 
@@ -78,9 +176,11 @@ def open_rollouts(source: PathLike | h5py.File, mode: str = "r") -> Iterator[h5p
         The open file.
 
     Raises:
-        DatasetError: when the file is missing or not HDF5.
+        DatasetError: when the file is missing or not HDF5, of another ``format`` or an unknown
+            ``format_version``.
     """
     if isinstance(source, h5py.File):
+        _reads_hdf5(_header)(source)
         yield source
         return
     path = Path(source)
@@ -88,12 +188,14 @@ def open_rollouts(source: PathLike | h5py.File, mode: str = "r") -> Iterator[h5p
         raise DatasetError(f"{path}: no such rollouts file")
     try:
         handle = h5py.File(path, mode)
-    except OSError as error:
+    except _H5PY_FAULTS as error:
         raise DatasetError(f"{path}: not a readable HDF5 file ({error})") from None
     with handle:
+        _reads_hdf5(_header)(handle)
         yield handle
 
 
+@_reads_hdf5
 def demo_groups(handle: h5py.File) -> dict[str, h5py.Group]:
     """The episodes of an open file: demo name -> its group, in numeric ``demo_<n>`` order (the episode index).
 
@@ -102,9 +204,9 @@ def demo_groups(handle: h5py.File) -> dict[str, h5py.Group]:
     """
     if "data" not in handle:
         raise DatasetError(f"{handle.filename}: no 'data' group (not a robomimic / safefilter-rollouts file)")
-    data = handle["data"]
+    data = _group(handle, "data", handle.filename)
     names = sorted((name for name in data if DEMO_NAME.match(name)), key=lambda name: int(name[5:]))
-    return {name: data[name] for name in names}
+    return {name: _group(data, name, f"{handle.filename}:/data") for name in names}
 
 
 def demo_group(handle: h5py.File, index: int) -> h5py.Group:
@@ -131,47 +233,65 @@ def _problem_info(handle: h5py.File) -> dict[str, Any]:
     return info if isinstance(info, dict) else {}
 
 
+@_reads_hdf5
 def episode_attr(demo: h5py.Group, key: str, default: Any) -> Any:
     """The scalar attribute ``key`` of an episode as a Python value (bytes decoded), or ``default`` when absent."""
-    value = demo.attrs.get(key, default)
-    if isinstance(value, bytes):
-        return value.decode()
-    return value.item() if isinstance(value, np.generic) else value
+    return _plain(demo.attrs.get(key, default))
 
 
+@_reads_hdf5
 def episode_meta(demo: h5py.Group) -> dict[str, Any]:
     """``instruction``, ``task``, ``task_id`` and ``seed`` of an episode, with the robomimic / LIBERO fallbacks.
 
     A missing instruction or task comes from the file's ``problem_info`` (``language_instruction``,
     ``problem_name``), else "" and the file name's stem; task_id defaults to 0 and seed to -1.
+
+    Raises:
+        DatasetError: for an attribute of the wrong type (a task_id that is no int, ...).
     """
     handle = demo.file
     info = _problem_info(handle) if any(k not in demo.attrs for k in ("instruction", "task")) else {}
-    return {
-        "instruction": str(episode_attr(demo, "instruction", info.get("language_instruction", ""))),
-        "task": str(episode_attr(demo, "task", info.get("problem_name", Path(handle.filename).stem))),
-        "task_id": int(episode_attr(demo, "task_id", 0)),
-        "seed": int(episode_attr(demo, "seed", -1)),
+    meta = {
+        "instruction": episode_attr(demo, "instruction", info.get("language_instruction", "")),
+        "task": episode_attr(demo, "task", info.get("problem_name", Path(handle.filename).stem)),
+        "task_id": episode_attr(demo, "task_id", 0),
+        "seed": episode_attr(demo, "seed", -1),
     }
+    for key in ("instruction", "task"):
+        if not isinstance(meta[key], str):
+            raise DatasetError(f"{location(demo)}: attribute {key}: expected a str, got {meta[key]!r}")
+    with as_dataset_error():
+        for key in ("task_id", "seed"):
+            check_int(meta[key], f"{location(demo)}: attribute {key}")
+    return meta
 
 
+@_reads_hdf5
 def episode_length(demo: h5py.Group) -> int:
     """T, the number of executed steps (rows of ``actions``).
 
     Raises:
-        DatasetError: when the episode has no ``actions``.
+        DatasetError: when the episode has no ``actions`` of shape (T, 7).
     """
-    if "actions" not in demo:
-        raise DatasetError(f"{location(demo)}: no 'actions' dataset")
-    return int(demo["actions"].shape[0])
+    actions = _dataset(demo, "actions", location(demo))
+    if actions.ndim != 2 or actions.shape[1] != 7:
+        raise DatasetError(f"{location(demo)}/actions: expected shape (T, 7), got {actions.shape}")
+    return int(actions.shape[0])
 
 
+@_reads_hdf5
 def episode_actions(demo: h5py.Group) -> np.ndarray:
-    """The actions a_0..a_{T-1}, shape (T, A), in their on-disk dtype."""
+    """The actions a_0..a_{T-1}, shape (T, 7), in their on-disk dtype.
+
+    Raises:
+        DatasetError: when they are missing, of another shape, not real numbers, NaN or inf.
+    """
     episode_length(demo)
-    return demo["actions"][()]
+    with as_dataset_error():
+        return check_numeric_array(demo["actions"][()], f"{location(demo)}/actions", (None, 7))
 
 
+@_reads_hdf5
 def obs_keys(demo: h5py.Group) -> tuple[str, ...]:
     """The observation keys of an episode.
 
@@ -180,9 +300,10 @@ def obs_keys(demo: h5py.Group) -> tuple[str, ...]:
     """
     if "obs" not in demo:
         raise DatasetError(f"{location(demo)}: no 'obs' group")
-    return tuple(demo["obs"])
+    return tuple(_group(demo, "obs", location(demo)))
 
 
+@_reads_hdf5
 def obs_rows(demo: h5py.Group, key: str, rows: Sequence[int] | np.ndarray) -> np.ndarray:
     """The states x_t, t in ``rows``, of one observation key, from either layout.
 
@@ -204,28 +325,38 @@ def obs_rows(demo: h5py.Group, key: str, rows: Sequence[int] | np.ndarray) -> np
     if key not in obs_keys(demo):
         raise DatasetError(f"{location(demo)}/obs: no key {key!r}")
     rows = np.asarray(rows, dtype=np.int64)
-    dataset = demo["obs"][key]
+    dataset = _dataset(demo["obs"], key, f"{location(demo)}/obs")
+    if dataset.ndim == 0:
+        raise DatasetError(f"{location(demo)}/obs/{key}: expected an array of states (T+1, ...), got a scalar")
     n = dataset.shape[0]
     if rows.size == 0:
         return np.empty((0, *dataset.shape[1:]), dtype=dataset.dtype)
+    if rows.min() < 0:
+        raise DatasetError(f"{location(demo)}/obs/{key}: row {rows.min()} asked, rows start at 0")
     if rows.max() < n:
-        return dataset[()][rows]
+        return _finite(dataset[()][rows], f"{location(demo)}/obs/{key}")
     after = rows >= n
     if "next_obs" not in demo or key not in demo["next_obs"] or rows.max() > n:
         raise DatasetError(f"{location(demo)}/obs/{key}: rows up to {rows.max()} asked, {n} stored and no next_obs")
     out = np.empty((rows.size, *dataset.shape[1:]), dtype=dataset.dtype)
     out[~after] = dataset[()][rows[~after]]
     out[after] = demo["next_obs"][key][n - 1]  # robomimic: x_T = next_obs[T-1]
-    return out
+    return _finite(out, f"{location(demo)}/obs/{key}")
+
+
+def _finite(array: np.ndarray, where: str) -> np.ndarray:
+    """``array`` when it holds real numbers (bool or int, or finite floats)."""
+    with as_dataset_error():
+        return check_numeric_array(array, where, (None,) * array.ndim)
 
 
 def _all_obs(demo: h5py.Group, T: int) -> dict[str, np.ndarray]:
     """States x_0..x_T of every obs key, from either layout."""
     obs: dict[str, np.ndarray] = {}
-    next_obs = demo["next_obs"] if "next_obs" in demo else None
+    next_obs = _group(demo, "next_obs", location(demo)) if "next_obs" in demo else None
     for key in obs_keys(demo):
-        dataset = demo["obs"][key]
-        rows = dataset.shape[0]
+        dataset = _dataset(demo["obs"], key, f"{location(demo)}/obs")
+        rows = dataset.shape[0] if dataset.ndim else -1
         if rows == T + 1:
             obs[key] = dataset[()]
         elif rows == T and next_obs is not None and key in next_obs and next_obs[key].shape[0] == T and T > 0:
@@ -238,6 +369,7 @@ def _all_obs(demo: h5py.Group, T: int) -> dict[str, np.ndarray]:
     return obs
 
 
+@_reads_hdf5
 def candidate_arrays(
     demo: h5py.Group, fields: Sequence[str] = CANDIDATE_FIELDS, end_obs: Sequence[str] | None = None
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -257,12 +389,38 @@ def candidate_arrays(
     """
     if "candidates" not in demo:
         return {}, {}
-    group = demo["candidates"]
-    keys = tuple(group["end_obs"]) if end_obs is None else tuple(end_obs)
-    missing = [f for f in fields if f not in group] + [f"end_obs/{k}" for k in keys if k not in group["end_obs"]]
+    where = f"{location(demo)}/candidates"
+    group = _group(demo, "candidates", location(demo))
+    if "end_obs" not in group:
+        raise DatasetError(f"{where}: missing ['end_obs']")
+    stored = _group(group, "end_obs", where)
+    keys = tuple(stored) if end_obs is None else tuple(end_obs)
+    missing = [f for f in fields if f not in group] + [f"end_obs/{k}" for k in keys if k not in stored]
     if missing:
-        raise DatasetError(f"{location(demo)}/candidates: missing {missing}")
-    return {f: group[f][()] for f in fields}, {k: group["end_obs"][k][()] for k in keys}
+        raise DatasetError(f"{where}: missing {missing}")
+    return (
+        {f: _dataset(group, f, where)[()] for f in fields},
+        {k: _dataset(stored, k, f"{where}/end_obs")[()] for k in keys},
+    )
+
+
+@_reads_hdf5
+def candidate_shape(demo: h5py.Group) -> CandidateShape | None:
+    """The planning steps t (G,), N and K of an episode's counterfactual groups, or None when it drew none.
+
+    Raises:
+        DatasetError: when ``candidates/t`` or ``candidates/chunks`` is missing or of the wrong shape.
+    """
+    if "candidates" not in demo:
+        return None
+    where = f"{location(demo)}/candidates"
+    group = _group(demo, "candidates", location(demo))
+    chunks = _dataset(group, "chunks", where)
+    if chunks.ndim != 4 or chunks.shape[3] != 7:
+        raise DatasetError(f"{where}/chunks: expected shape (G, N, K, 7), got {chunks.shape}")
+    with as_dataset_error():
+        t = check_numeric_array(_dataset(group, "t", where)[()], f"{where}/t", (chunks.shape[0],))
+    return CandidateShape(t=t, N=int(chunks.shape[1]), K=int(chunks.shape[2]))
 
 
 def _candidates(demo: h5py.Group) -> list[CandidateGroup]:
@@ -283,17 +441,19 @@ def _candidates(demo: h5py.Group) -> list[CandidateGroup]:
     ]
 
 
+@_reads_hdf5
 def read_demo(demo: h5py.Group) -> Episode:
     """The whole :class:`Episode` of one demo group (either layout, with the defaults of the format docs).
 
+    The episode is validated as :func:`~safefilter.data.rollouts.format.check_episode` validates one to write.
+
     Raises:
-        DatasetError: on a missing dataset or a shape that disagrees with T.
+        DatasetError: on a missing dataset, a shape that disagrees with T, a dtype that is no real number (actions
+            stored as byte strings, ...), NaN or inf, or an attribute of the wrong type.
     """
     T = episode_length(demo)
     actions = demo["actions"][()]
-    if "rewards" not in demo:
-        raise DatasetError(f"{location(demo)}: no 'rewards' dataset")
-    rewards = demo["rewards"][()]
+    rewards = _dataset(demo, "rewards", location(demo))[()]
     if rewards.shape != (T,):
         raise DatasetError(f"{location(demo)}/rewards: expected shape (T,) = ({T},), got {rewards.shape}")
     if "dones" in demo:
@@ -305,39 +465,57 @@ def read_demo(demo: h5py.Group) -> Episode:
     if collisions.shape != (T + 1,):
         raise DatasetError(f"{location(demo)}/collisions: expected shape (T+1,) = ({T + 1},), got {collisions.shape}")
     success_default = bool(dones[-1]) if T > 0 else False
-    return Episode(
+    episode = Episode(
         **episode_meta(demo),
         obs=_all_obs(demo, T),
         actions=actions,
         rewards=rewards,
         dones=dones,
         collisions=collisions,
-        success=bool(episode_attr(demo, "success", success_default)),
-        failed=bool(episode_attr(demo, "failed", False)),
-        t_fail=int(episode_attr(demo, "t_fail", -1)),
-        failure=str(episode_attr(demo, "failure", "")),
+        success=episode_attr(demo, "success", success_default),
+        failed=episode_attr(demo, "failed", False),
+        t_fail=episode_attr(demo, "t_fail", -1),
+        failure=episode_attr(demo, "failure", ""),
         candidates=_candidates(demo),
     )
+    with as_dataset_error():
+        check_episode(episode, location(demo))
+    # HDF5 gives numpy bools back for flags; the Episode holds plain ones, as a fresh rollout does.
+    episode.success, episode.failed = bool(episode.success), bool(episode.failed)
+    return episode
 
 
+@_reads_hdf5
 def episode_labels(demo: h5py.Group) -> tuple[dict[str, np.ndarray], LabelConfig] | None:
     """The ``labels`` group of an episode (every :data:`~.format.LABEL_KEYS` column) and its LabelConfig.
+
+    The columns are validated as the writer validates them (:func:`~.format.check_labels`).
 
     Returns:
         ``(columns, config)``, or None when the episode is not labelled.
 
     Raises:
-        DatasetError: when a column is missing.
+        DatasetError: when a column is missing, malformed (NaN Ã, a label that is not 0/1, ...) or names no chunk
+            of the episode (a chunk_start outside [0, T-K], a candidate that was not drawn), or the LabelConfig
+            attributes are malformed.
     """
     if "labels" not in demo:
         return None
-    group = demo["labels"]
+    where = f"{location(demo)}/labels"
+    group = _group(demo, "labels", location(demo))
     missing = [key for key in LABEL_KEYS if key not in group]
     if missing:
-        raise DatasetError(f"{location(demo)}/labels: missing {missing}")
-    return {key: group[key][()] for key in LABEL_KEYS}, LabelConfig.from_dict(dict(group.attrs))
+        raise DatasetError(f"{where}: missing {missing}")
+    columns = {key: _dataset(group, key, where)[()] for key in LABEL_KEYS}
+    with as_dataset_error():
+        try:
+            config = LabelConfig.from_dict({key: _plain(value) for key, value in group.attrs.items()})
+        except InputError as error:
+            raise InputError(f"{where}: attribute {error}") from None
+        return check_labels(columns, episode_length(demo), config.K, candidate_shape(demo), where), config
 
 
+@_reads_hdf5
 def env_args_text(handle: h5py.File) -> str:
     """The file's ``env_args`` JSON text (root attribute, or robomimic's on ``data``; ``"{}"`` when absent)."""
     raw = handle.attrs.get("env_args", handle["data"].attrs.get("env_args", "{}") if "data" in handle else "{}")

@@ -19,14 +19,13 @@ from safefilter.data.labels import LabelConfig
 from safefilter.data.rollouts.format import (
     FORMAT,
     FORMAT_VERSION,
-    LABEL_KEYS,
     PathLike,
     check_episode,
-    check_numeric_array,
+    check_labels,
     demo_name,
     env_args_json,
 )
-from safefilter.data.rollouts.read import demo_group, episode_length, open_rollouts
+from safefilter.data.rollouts.read import candidate_shape, demo_group, episode_length, open_rollouts
 from safefilter.io import atomic_path
 
 __all__ = ["write_demo", "write_episodes", "write_header", "write_labels", "write_labels_all"]
@@ -133,58 +132,6 @@ def write_episodes(
     return len(episodes)
 
 
-def _check_candidate_rows(starts: np.ndarray, cands: np.ndarray, demo: h5py.Group, K: int, where: str) -> None:
-    """Label rows of candidates (index >= 0) must name a drawn group and branch of the same K."""
-    if "candidates" not in demo:
-        raise InputError(f"{where}['candidate_index']: rows >= 0 but the episode has no candidate groups")
-    group_t = demo["candidates"]["t"][()]
-    N, K_group = demo["candidates"]["chunks"].shape[1:3]
-    if K_group != K:
-        raise InputError(f"{where}: config K = {K} but the candidate groups have K = {K_group}")
-    if np.any(~np.isin(starts, group_t)) or np.any(cands >= N):
-        raise InputError(
-            f"{where}: candidate rows need chunk_start in the groups' t {group_t.tolist()} and "
-            f"candidate_index < N = {N}"
-        )
-
-
-def _check_labels(labels: Mapping[str, Any], demo: h5py.Group, K: int, where: str) -> dict[str, np.ndarray]:
-    """The label columns of one episode, validated against it and cast to their on-disk dtypes."""
-    if not isinstance(labels, Mapping):
-        raise InputError(f"{where}: expected a dict name -> array, got {type(labels).__name__}")
-    missing, unknown = set(LABEL_KEYS) - set(labels), set(labels) - set(LABEL_KEYS)
-    if missing or unknown:
-        raise InputError(
-            f"{where}: expected exactly the keys {list(LABEL_KEYS)}; missing {sorted(missing)}, "
-            f"unknown {sorted(unknown)}"
-        )
-    M = np.shape(labels["chunk_start"])[0] if np.ndim(labels["chunk_start"]) == 1 else -1
-    if M < 0:
-        raise InputError(f"{where}['chunk_start']: expected shape (M,), got {np.shape(labels['chunk_start'])}")
-    out: dict[str, np.ndarray] = {}
-    for key, dtype in LABEL_KEYS.items():
-        array = check_numeric_array(labels[key], f"{where}[{key!r}]", (M,))
-        if np.issubdtype(dtype, np.integer) and array.size and array.dtype.kind == "f":
-            if not np.all(array == np.round(array)):
-                raise InputError(f"{where}[{key!r}]: expected integer values")
-        out[key] = array.astype(dtype)
-    for key in ("binary", "collision"):
-        if not np.all((out[key] == 0) | (out[key] == 1)):
-            raise InputError(f"{where}[{key!r}]: expected 0/1 values")
-    if not np.all((out["soft"] >= 0) & (out["soft"] <= 1)):
-        raise InputError(f"{where}['soft']: expected values in [0, 1]")
-    T = episode_length(demo)
-    starts, cands = out["chunk_start"], out["candidate_index"]
-    main = cands == -1
-    if np.any(cands < -1):
-        raise InputError(f"{where}['candidate_index']: expected -1 or a candidate index >= 0")
-    if np.any(main & ((starts < 0) | (starts > T - K))):
-        raise InputError(f"{where}['chunk_start']: main-trajectory chunks need 0 <= t <= T-K = {T - K}")
-    if np.any(~main):
-        _check_candidate_rows(starts[~main], cands[~main], demo, K, where)
-    return out
-
-
 def _put_labels(demo: h5py.Group, labels: dict[str, np.ndarray], config: LabelConfig) -> None:
     if "labels" in demo:
         del demo["labels"]
@@ -221,7 +168,9 @@ def write_labels_all(path: PathLike, labels_per_episode: Mapping[int, Mapping[st
             checked = {}
             for index, labels in labels_per_episode.items():
                 demo = demo_group(handle, index)
-                checked[index] = (demo, _check_labels(labels, demo, config.K, f"labels_per_episode[{index}]"))
+                where = f"labels_per_episode[{index}]"
+                columns = check_labels(labels, episode_length(demo), config.K, candidate_shape(demo), where)
+                checked[index] = (demo, columns)
             for demo, labels in checked.values():
                 _put_labels(demo, labels, config)
 
