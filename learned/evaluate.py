@@ -15,12 +15,29 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from safefilter.core import InputError, check_int
+from safefilter.data.rollouts.format import check_numeric_array
 from safefilter.learned.calibrate import calibration_from_dict, choose_tau_p
 from safefilter.learned.checkpoint import load_checkpoint
 from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.model import VerifierModel
 
 __all__ = ["deployed_tau_p", "group_ranking_accuracy", "json_safe", "precheck_mask", "predict"]
+
+
+def _rows(table: ChunkTable, rows: np.ndarray) -> np.ndarray:
+    """``rows`` as int64 chunk rows of ``table``, after re-checking the table (its arrays can be edited in place).
+
+    Raises:
+        InputError: naming ``rows`` or the table's column (NaN ``advantage_tilde``, ...).
+    """
+    if not isinstance(table, ChunkTable):
+        raise InputError(f"table: expected a ChunkTable, got {type(table).__name__}")
+    table.check()
+    array = check_numeric_array(rows, "rows", (None,))
+    if array.dtype.kind not in "iu" or (array.size and (array.min() < 0 or array.max() >= len(table))):
+        raise InputError(f"rows: expected integer chunk rows in [0, {len(table)}), got {array.dtype} {array[:5]}")
+    return array.astype(np.int64)
 
 
 def predict(
@@ -43,8 +60,13 @@ def predict(
 
     Returns:
         ``(logits (n,), a_hat (n,))`` float64. Restores the model's train / eval mode afterwards.
+
+    Raises:
+        InputError: for rows that are not chunk rows of the table, a batch_size < 1, or a table whose columns are
+            malformed (NaN or inf ``advantage_tilde``, chunks or states).
     """
-    rows = np.asarray(rows, dtype=np.int64)
+    rows = _rows(table, rows)
+    batch_size = check_int(batch_size, "batch_size", minimum=1)
     if with_images is None:
         with_images = bool(getattr(model.backbone, "uses_image", False))
     was_training = model.training
@@ -65,18 +87,30 @@ def predict(
 
 
 def precheck_mask(table: ChunkTable, rows: np.ndarray) -> np.ndarray:
-    """True where the chunk passes the kinematic precheck as far as the data records it: ``collision == 0``."""
-    return table.collision[np.asarray(rows, dtype=np.int64)] == 0
+    """True where the chunk passes the kinematic precheck as far as the data records it: ``collision == 0``.
+
+    Raises:
+        InputError: as :func:`predict`, for bad rows or a malformed table.
+    """
+    return table.collision[_rows(table, rows)] == 0
 
 
 def group_ranking_accuracy(scores: np.ndarray, valid: np.ndarray, groups: np.ndarray) -> tuple[float, int]:
     """Share of (valid, invalid) pairs within one context group where the valid chunk scores higher.
 
     Ties count one half. Returns ``(accuracy, number of pairs)``; NaN when there is no such pair.
+
+    Raises:
+        InputError: naming the argument, for NaN or inf scores (a NaN compares False with everything and would
+            count as a loss of both sides), valid flags that are not 0/1, or arrays of different lengths.
     """
-    scores = np.asarray(scores, dtype=np.float64)
-    valid = np.asarray(valid, dtype=bool)
-    groups = np.asarray(groups)
+    scores = check_numeric_array(scores, "scores", (None,)).astype(np.float64)
+    n = scores.shape[0]
+    valid = check_numeric_array(valid, "valid", (n,))
+    if not np.all((valid == 0) | (valid == 1)):
+        raise InputError("valid: expected 0/1 (or bool) flags")
+    valid = valid.astype(bool)
+    groups = check_numeric_array(groups, "groups", (n,))
     order = np.argsort(groups, kind="stable")
     _, starts = np.unique(groups[order], return_index=True)
     wins = 0.0

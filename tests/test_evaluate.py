@@ -108,3 +108,45 @@ def test_recorded_data_paths_are_relative_below_the_working_directory(tmp_path: 
     assert _portable("datasets/r.h5") == str(Path("datasets") / "r.h5")
     elsewhere = Path("/") / "elsewhere" / "r.h5"
     assert _portable(elsewhere) == str(elsewhere)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_table_with_non_finite_advantage_tilde_is_refused(bad: float) -> None:
+    from safefilter.learned.chunk_table import ChunkTable
+    from safefilter.learned.evaluate import predict
+    from safefilter.learned.model import VerifierModel
+
+    table = synthetic_table(contexts=8)
+    columns = dict(vars(table))
+    columns["advantage_tilde"] = columns["advantage_tilde"].copy()
+    columns["advantage_tilde"][3] = bad
+    with pytest.raises(InputError, match="advantage_tilde: expected finite values"):
+        ChunkTable(**columns)
+    table.advantage_tilde[3] = bad  # edited in place after the table was built
+    model = VerifierModel(tiny_config())
+    with pytest.raises(InputError, match="advantage_tilde: expected finite values"):
+        predict(model, table, np.arange(4))
+    with pytest.raises(InputError, match="advantage_tilde: expected finite values"):
+        precheck_mask(table, np.arange(4))
+
+
+def test_evaluation_helpers_refuse_bad_rows_and_scores() -> None:
+    from safefilter.learned.evaluate import predict
+    from safefilter.learned.model import VerifierModel
+
+    table = synthetic_table(contexts=8)
+    for rows in ([0, len(table)], [-1], [0.5], ["0"]):
+        with pytest.raises(InputError, match="rows"):
+            precheck_mask(table, np.asarray(rows))
+    with pytest.raises(InputError, match="batch_size: expected an int >= 1"):
+        predict(VerifierModel(tiny_config()), table, np.arange(4), batch_size=0)
+    valid, groups = np.array([True, False, True]), np.zeros(3)
+    for scores in ([0.1, np.nan, 0.3], [np.inf, 0.0, 0.3]):
+        with pytest.raises(InputError, match="scores: expected finite values"):
+            group_ranking_accuracy(np.asarray(scores), valid, groups)
+    with pytest.raises(InputError, match=r"valid: expected shape \(3,\)"):
+        group_ranking_accuracy(np.zeros(3), valid[:2], groups)
+    with pytest.raises(InputError, match="valid: expected 0/1"):
+        group_ranking_accuracy(np.zeros(3), np.array([0, 2, 1]), groups)
+    with pytest.raises(InputError, match=r"groups: expected shape \(3,\)"):
+        group_ranking_accuracy(np.zeros(3), valid, np.zeros(4))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from safefilter.cli.names import DEFAULT_PROFILE, PROFILE_NAMES
+from safefilter.cli.names import DEFAULT_PROFILE, PROFILE_NAMES, check_counts
 from safefilter.paths import DEFAULT_FILTER
 
 TARGETS = ("kinematic", "repair", "data", "verifier", "scheduler")
@@ -51,6 +51,8 @@ def _report(args: argparse.Namespace) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Print the target's report (and write it to ``--out``)."""
+    check_counts(args, 1, "chunks")
+    check_counts(args, 0, "reference_chunks")
     from safefilter.io import write_text
 
     report = _report(args)

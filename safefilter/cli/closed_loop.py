@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from safefilter.cli.names import FAMILY_NAMES, options
+from safefilter.cli.names import FAMILY_NAMES, check_counts, int_list, options
+from safefilter.core import InputError
 from safefilter.paths import DEFAULT_FILTER
 
 
@@ -30,8 +31,27 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=run)
 
 
+def _earlier_episodes(path: str) -> list[dict]:
+    """The ``episodes`` records of an earlier run's ``closed_loop.json``.
+
+    Raises:
+        InputError: naming ``--merge`` and the file, when it is missing or holds no such records.
+    """
+    try:
+        episodes = json.loads(Path(path).read_text())["episodes"]
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as error:
+        raise InputError(f"--merge: {path}: not a closed_loop.json with 'episodes' ({error!r})") from None
+    if not isinstance(episodes, list) or not all(isinstance(r, dict) and "method" in r for r in episodes):
+        raise InputError(f"--merge: {path}: 'episodes' must be a list of records with a 'method'")
+    return episodes
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the methods (and the decision-time sweep), merge earlier runs' episodes, write and print the report."""
+    check_counts(args, 1, "episodes", "n_max", "workers", "budget_episodes")
+    check_counts(args, 0, "warmup")
+    budgets = int_list(args.budgets, "--budgets")
+    earlier = [_earlier_episodes(path) for path in args.merge]  # before the long run, not after it
     from safefilter.eval.closed_loop import ClosedLoopConfig, run_closed_loop
     from safefilter.eval.report import budget_sweep, write_report
 
@@ -41,10 +61,8 @@ def run(args: argparse.Namespace) -> int:
         **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
     )
     records = run_closed_loop(config)
-    for earlier in args.merge:
-        previous = json.loads(Path(earlier).read_text())["episodes"]
+    for previous in earlier:
         records += [r for r in previous if r["method"] not in config.methods]
-    budgets = [int(n) for n in args.budgets.split(",") if n]
     sweep = budget_sweep(config, budgets, episodes=args.budget_episodes) if budgets else None
     command = "safefilter " + " ".join(args.argv)
     print(write_report(records, Path(args.out), config, sweep, command=command))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from safefilter.cli.names import check_counts
 from safefilter.paths import DEFAULT_FILTER
 
 
@@ -20,6 +21,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Print the kinematic examples and the closed-loop table; write the PNG strip."""
+    check_counts(args, 1, "episodes", "workers")
     from safefilter.eval.demo import run_closed_loop_demo, run_demo
 
     run_demo()

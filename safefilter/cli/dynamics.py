@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from safefilter.cli.names import options
+from safefilter.cli.names import check_counts, options
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -34,6 +34,8 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Train (and measure) a dynamics model, or measure a saved one; write ``rollout_error.json``."""
+    check_counts(args, 1, "threads", "horizon")
     import torch
 
     from safefilter.eval.rollout_error import rollout_error

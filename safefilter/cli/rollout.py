@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from safefilter.cli.names import DEFAULT_PROFILE, FAMILY_NAMES, PROFILE_NAMES
+from safefilter.cli.names import DEFAULT_PROFILE, FAMILY_NAMES, PROFILE_NAMES, check_counts
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -33,6 +33,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Generate (or resume) the run, merge its shards and print the summary as JSON."""
+    check_counts(args, 1, "episodes_per_family", "shard_size", "candidates", "image_size", "workers")
     from safefilter.data.parallel import RunSpec, flag_agreement, generate, summarize_rollouts
     from safefilter.data.rollout import RolloutConfig
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from safefilter.cli.names import check_counts
+
 
 def register(commands: argparse._SubParsersAction) -> None:
     """Add the ``train`` parser to ``commands``."""
@@ -27,6 +29,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the training pipeline for the simulator's Panda (and ship its verifier with ``--ship``)."""
+    check_counts(args, 1, "epochs", "batch_size", "threads")
     import torch
 
     import safefilter as sf

@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from safefilter.cli.names import check_counts
 from safefilter.paths import DEFAULT_DYNAMICS, DEFAULT_FILTER
 
 
@@ -23,6 +24,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write ``world_model.json`` into ``--out`` and print it."""
+    check_counts(args, 1, "episodes", "horizon")
     from safefilter.eval.closed_loop import checkpoint_profile, load_verifier
     from safefilter.eval.imagine import world_model_gate_report
     from safefilter.io import write_json
