@@ -34,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
 
     import safefilter as sf
     from safefilter.cli.ship import ship
+    from safefilter.data.sim.world import CONTROL_HZ
     from safefilter.eval.training_run import run_training_pipeline
     from safefilter.learned.train import TrainConfig
 
@@ -46,7 +47,10 @@ def run(args: argparse.Namespace) -> int:
         train_config=config,
         use_image=args.images,
         robot_hash=robot.model_hash(),
-        action_space={"kind": "ee_delta"},
+        robot_kinematic_hash=robot.kinematic_hash(),
+        # The task suite's controller (data/sim/world.py): a verifier records the chunks it was trained on, and
+        # SafetyFilter refuses to pair it with a checker of another action space.
+        action_space=sf.EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2).to_config(),
         lambda_rank_compare=args.rank,
         train_ablation=not args.no_ablation,
         max_episodes=args.max_episodes,
