@@ -205,7 +205,7 @@ class Repair:
 
     # ---------------------------------------------------------------------------------------------- repair
     def repair(self, chunk: object, state: State, verdict: Verdict | None = None) -> Verdict:
-        """Repair ``chunk`` from ``state``.
+        """Repair ``chunk`` from ``state``; holds the checker's lock (the QP rows read its collision model).
 
         Args:
             chunk: The chunk, in the checker's action space.
@@ -223,6 +223,10 @@ class Repair:
         Raises:
             InputError: for a malformed chunk or state, or a chunk longer than ``max_chunk_len`` (naming both).
         """
+        with self.checker.lock:
+            return self._repair_locked(chunk, state, verdict)
+
+    def _repair_locked(self, chunk: object, state: State, verdict: Verdict | None) -> Verdict:
         t_start = time.perf_counter()
         array = self.checker.action_space.validate(chunk, self.robot)
         if array.shape[0] > self.max_chunk_len:

@@ -44,7 +44,7 @@ def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixt
 def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
     import json
 
-    from safefilter.data.rollouts.read import episode_count, read_labels
+    from safefilter.data.rollouts.read import episode_count, read_episode, read_labels
     from safefilter.learned.chunk_table import ChunkTable
 
     args = [
@@ -63,9 +63,16 @@ def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> Non
     assert main(args) == 0
     out = capsys.readouterr().out
     summary = json.loads(out[out.find("{") :])
-    assert summary["families"]["reach"]["episodes"] == 2 and 0.0 <= summary["flag_agreement"]["rate"] <= 1.0
+    assert summary["families"]["reach"]["episodes"] == 2
     rollouts = tmp_path / "rollouts.h5"
     assert episode_count(rollouts) == 2
+    # One flag pair per executed step, and the precheck agrees with PyBullet's contacts on almost all of them
+    # (99.7 % on the default dataset, docs/data.md).
+    agreement = summary["flag_agreement"]
+    steps = sum(len(read_episode(rollouts, i).actions) for i in range(2))
+    counts = [agreement[key] for key in ("both", "neither", "checker_only", "pybullet_only")]
+    assert sum(counts) == steps
+    assert agreement["rate"] == (agreement["both"] + agreement["neither"]) / steps and agreement["rate"] >= 0.9
     assert main(["label", str(rollouts)]) == 0
     labels, config = read_labels(rollouts, 0)
     assert config.tau_A == -0.21

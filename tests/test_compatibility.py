@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -110,3 +112,26 @@ def test_a_verifier_fits_a_robot_of_the_same_kinematics_with_other_limits(
     assert sim_panda.model_hash() != panda.model_hash()
     assert sim_panda.kinematic_hash() == panda.kinematic_hash() == shipped.robot_kinematic_hash
     SafetyFilter(sf.KinematicChecker(sim_panda, sf.Scene(), sf.EEDelta(dt=0.05)), shipped)
+
+
+def test_a_checkpoint_recorded_for_another_robot_is_refused_through_the_readme_path(
+    tmp_path: Path, panda: sf.Robot, ur5: sf.Robot
+) -> None:
+    import shutil
+
+    from _checkpoint_edit import read, rewrite
+
+    checker = sf.KinematicChecker(panda, sf.Scene(), sf.EEDelta(dt=0.05))
+    folder = tmp_path / "filter"
+    shutil.copytree(DEFAULT_FILTER, folder)
+    document = read(folder / "verifier.json")
+    document["meta"]["robot_kinematic_hash"] = ur5.kinematic_hash()
+    rewrite(folder / "verifier.json", document)
+    with pytest.raises(sf.InputError, match="verifier: trained for robot model 31c57fbe9514"):
+        SafetyFilter(checker, LearnedVerifier.from_checkpoint(folder))
+    # An older checkpoint without the kinematic hash is matched by its full model hash, limits included.
+    del document["meta"]["robot_kinematic_hash"]
+    document["meta"]["robot_hash"] = ur5.model_hash()
+    rewrite(folder / "verifier.json", document)
+    with pytest.raises(sf.InputError, match=f"verifier: trained for robot model {ur5.model_hash()[:12]}"):
+        SafetyFilter(checker, LearnedVerifier.from_checkpoint(folder))

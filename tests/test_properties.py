@@ -146,32 +146,21 @@ def _assert_sound(space: str, verdict: sf.Verdict | None, state: sf.State, submi
         np.testing.assert_array_equal(executed, np.asarray(submitted, dtype=np.float64))
 
 
-@pytest.mark.parametrize("space", sorted(CHECKERS))
-@PROPERTY
-@given(data=st.data())
-def test_check_never_passes_what_the_independent_check_rejects(space: str, data: st.DataObject) -> None:
-    chunk, q0 = data.draw(chunks(space))
-    state = data.draw(states(q0))
-    verdict = _timed(TIME_BOUND_S["check"], lambda: CHECKERS[space].check(chunk, state))
-    _assert_sound(space, verdict, state, chunk)
-
-
-@pytest.mark.parametrize("space", sorted(CHECKERS))
-@PROPERTY
-@given(data=st.data())
-def test_repair_never_passes_what_the_independent_check_rejects(space: str, data: st.DataObject) -> None:
-    chunk, q0 = data.draw(chunks(space))
-    state = data.draw(states(q0))
-    verdict = _timed(TIME_BOUND_S["repair"], lambda: REPAIRS[space].repair(chunk, state))
-    _assert_sound(space, verdict, state, chunk)
-
-
-@pytest.mark.parametrize("space", sorted(CHECKERS))
-@PROPERTY
-@given(data=st.data())
-def test_the_layered_filter_never_passes_what_the_independent_check_rejects(space: str, data: st.DataObject) -> None:
-    chunk, q0 = data.draw(chunks(space))
-    state = data.draw(states(q0))
+def _call(layer: str, space: str, chunk: object, state: sf.State) -> Callable[[], sf.Verdict]:
+    if layer == "check":
+        return lambda: CHECKERS[space].check(chunk, state)
+    if layer == "repair":
+        return lambda: REPAIRS[space].repair(chunk, state)
     flt = SafetyFilter(CHECKERS[space], PassingVerifier(), REPAIRS[space])
-    verdict = _timed(TIME_BOUND_S["filter"], lambda: flt.check(chunk, state))
+    return lambda: flt.check(chunk, state)
+
+
+@pytest.mark.parametrize("layer", ["check", "repair", "filter"])
+@pytest.mark.parametrize("space", sorted(CHECKERS))
+@PROPERTY
+@given(data=st.data())
+def test_no_layer_passes_what_the_independent_check_rejects(layer: str, space: str, data: st.DataObject) -> None:
+    chunk, q0 = data.draw(chunks(space))
+    state = data.draw(states(q0))
+    verdict = _timed(TIME_BOUND_S[layer], _call(layer, space, chunk, state))
     _assert_sound(space, verdict, state, chunk)
