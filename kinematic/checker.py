@@ -21,7 +21,7 @@ from safefilter.core import (
 )
 from safefilter.kinematic.action_space import ActionSpace, JointPosition
 from safefilter.kinematic.collision import CollisionModel
-from safefilter.kinematic.limits import AccelerationLimit, PositionLimit, VelocityLimit
+from safefilter.kinematic.limits import AccelerationLimit, BrakingLimit, PositionLimit, VelocityLimit
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 from safefilter.kinematic.sweep import SweepBudget, SweepStats, sweep_segment
@@ -51,13 +51,16 @@ class KinematicChecker:
 
     - every waypoint lies within the position limits (shrunk by the joint margins);
     - every finite-difference velocity and acceleration, the step from q_0 included, is within its limit;
+    - the arm can brake to rest after q_K inside the position limits, under the acceleration limits
+      (:class:`~safefilter.kinematic.limits.BrakingLimit`, the repair's own condition; a ``braking`` reason
+      otherwise), so that a next chunk always has a feasible stop to fall back on;
     - every collision pair keeps its clearance (``margin`` against the scene, ``self_margin`` between robot
       parts, plus per-link margins) at every waypoint;
     - every segment q_{k-1} -> q_k is certified free beyond that clearance by conservative advancement
       (:mod:`safefilter.kinematic.sweep`), when ``sweep`` is on, within ``sweep_max_evaluations`` exact distance
       evaluations (a segment left open by the bound is rejected with a ``sweep_budget`` reason).
 
-    :meth:`check` stops at the limits: a chunk that breaks a joint, velocity or acceleration limit is rejected
+    :meth:`check` stops at the limits: a chunk that breaks a joint, velocity, acceleration or braking limit is rejected
     without the collision stages (its ``flags`` are then all True: its collisions were not evaluated, and its
     ``info["stopped_at"]`` is ``"limits"``), so a hopeless chunk costs microseconds. :meth:`check_path` and
     ``check(..., complete=True)`` evaluate every stage, which is what labelling and cross-checks need.
@@ -119,6 +122,9 @@ class KinematicChecker:
         self.position_limit = PositionLimit(robot.lower, robot.upper, names)
         self.velocity_limit = VelocityLimit(robot.velocity_limit, dt, names)
         self.acceleration_limit = AccelerationLimit(robot.acceleration_limit, dt, names)
+        self.braking_limit = BrakingLimit(
+            robot.lower, robot.upper, robot.velocity_limit, robot.acceleration_limit, dt, names
+        )
         self._collision: CollisionModel | None = None
         self._structure_version = -1
         self._start: _StartState | None = None
@@ -217,6 +223,7 @@ class KinematicChecker:
             reasons = self.position_limit.violations(path)
             reasons += self.velocity_limit.violations(path)
             reasons += self.acceleration_limit.violations(path, dq0)
+            reasons += self.braking_limit.violations(path)
         timings["limits"] = time.perf_counter() - t
 
         if reasons and not complete:

@@ -175,17 +175,20 @@ def _difference_rows(n_steps: int, nq: int, order: int) -> np.ndarray:
 class BrakingLimit:
     """From the last waypoint the robot can still stop inside its position limits, within its acceleration limits.
 
-    Braking from :math:`v_K = (q_K - q_{K-1})/dt` with the velocity ramped down to zero over
-    :math:`n = \\lceil \\dot q_{max} / (\\ddot q_{max} dt) \\rceil` periods keeps every deceleration below
-    :math:`\\ddot q_{max}` (since :math:`|v_K| \\le \\dot q_{max}`) and travels :math:`v_K dt (n - 1) / 2`, so the
-    stop is feasible when
+    Braking from :math:`v_K = (q_K - q_{K-1})/dt` with the velocity ramped down linearly to zero over
+    :math:`n_K = \\lceil |v_K| / (\\ddot q_{max} dt) \\rceil` periods decelerates by
+    :math:`|v_K| / (n_K dt) \\le \\ddot q_{max}` per period, never exceeds :math:`|v_K|`, and travels
+    :math:`v_K dt (n_K - 1) / 2`. :meth:`violations` (the checker's test) asks that this stop stays inside:
 
     .. math::
 
-        q_{min} \\le q_K + \\frac{n - 1}{2} (q_K - q_{K-1}) \\le q_{max},
+        q_{min} \\le q_K + \\frac{n_K - 1}{2} (q_K - q_{K-1}) \\le q_{max}.
 
-    which is linear in the waypoints. (The stop is assumed to follow the last segment's direction; its collisions
-    are not checked.)
+    The repair needs rows linear in the waypoints, so :meth:`qp_rows` takes the worst case
+    :math:`n = \\lceil \\dot q_{max} / (\\ddot q_{max} dt) \\rceil \\ge n_K` (since :math:`|v_K| \\le \\dot q_{max}`):
+    its stop lies beyond the exact one on the same ray from :math:`q_K`, so a chunk meeting the rows passes
+    :meth:`violations`. Each joint brakes on its own, in the direction of its last step; the stopping motion is not
+    checked for collisions.
 
     Attributes:
         lower: Lower position bounds [rad] or [m].
@@ -203,20 +206,31 @@ class BrakingLimit:
     dt: float
     joint_names: list[str]
 
+    def periods(self, speed: np.ndarray) -> np.ndarray:
+        """:math:`\\lceil |v| / (\\ddot q_{max} dt) \\rceil` per joint (at least 1): the ramp from ``speed`` [rad/s]."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.maximum(np.ceil(np.abs(speed) / (self.acceleration_limit * self.dt)), 1.0)
+
     @property
     def coefficient(self) -> np.ndarray:
-        """:math:`(n - 1) / 2` per joint."""
-        periods = np.ceil(self.velocity_limit / (self.acceleration_limit * self.dt))
-        return np.where(np.isfinite(periods), (np.maximum(periods, 1.0) - 1.0) / 2.0, 0.0)
+        """:math:`(n - 1) / 2` per joint at the velocity limit (0 for an unlimited velocity: no linear bound)."""
+        periods = self.periods(self.velocity_limit)
+        return np.where(np.isfinite(periods), (periods - 1.0) / 2.0, 0.0)
 
     def stop_positions(self, path: np.ndarray) -> np.ndarray:
-        """Where each joint comes to rest after the path, shape (nq,)."""
-        return path[-1] + self.coefficient * (path[-1] - path[-2])
+        """Where each joint comes to rest after the path, braking from its own last velocity, shape (nq,)."""
+        step = path[-1] - path[-2]
+        # Capped at the velocity limit so that the exact stop never lies beyond the repair's rows; a faster step
+        # is a velocity violation already, and an overflowing one gives inf or NaN, both a violation below.
+        speed = np.minimum(np.abs(step) / self.dt, self.velocity_limit)
+        speed = np.where(np.isnan(step), np.inf, speed)
+        return path[-1] + (self.periods(speed) - 1.0) / 2.0 * step
 
     def violations(self, path: np.ndarray) -> list[Violation]:
+        """The joints whose stop after q_K leaves the position limits, at step K with the overshoot as amount."""
         stop = self.stop_positions(path)
         excess = np.maximum(self.lower - stop, stop - self.upper)[None]
-        return _collect(excess, ViolationKind.JOINT_LIMIT, self.joint_names, first_step=path.shape[0] - 1)
+        return _collect(excess, ViolationKind.BRAKING, self.joint_names, first_step=path.shape[0] - 1)
 
     def qp_rows(
         self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int

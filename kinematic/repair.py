@@ -185,7 +185,7 @@ class Repair:
         far = []
         for violation in verdict.reasons:
             amount = violation.amount if violation.amount is not None else np.inf
-            if violation.kind == ViolationKind.JOINT_LIMIT:
+            if violation.kind in (ViolationKind.JOINT_LIMIT, ViolationKind.BRAKING):  # both overshoot a bound
                 ok = amount <= self.joint_radius
             elif violation.kind == ViolationKind.VELOCITY_LIMIT:
                 index = robot.joint_names.index(violation.joint)  # type: ignore[arg-type]

@@ -115,6 +115,9 @@ class ViolationKind(str, enum.Enum):
     # The certified sweep between waypoints ran out of its work bound before it could clear a pair: the segment
     # is not certified, so the chunk is rejected (a collision could not be ruled out).
     SWEEP_BUDGET = "sweep_budget"
+    # After the last waypoint the arm cannot brake to rest inside its position limits under its acceleration
+    # limits (kinematic.limits.BrakingLimit): no next chunk could stop it in time, so this one is not admissible.
+    BRAKING = "braking"
     # The learned layer: p below the threshold, or a verifier that raised, timed out or returned non-finite values.
     VERIFIER_REJECT = "verifier_reject"
     VERIFIER_FAULT = "verifier_fault"

@@ -222,7 +222,9 @@ def test_a_huge_chunk_is_rejected_at_the_limits_within_10_ms(panda: sf.Robot, sp
         sf.ViolationKind.JOINT_LIMIT,
         sf.ViolationKind.VELOCITY_LIMIT,
         sf.ViolationKind.ACCELERATION_LIMIT,
+        sf.ViolationKind.BRAKING,
     }
+    assert verdict.info["stopped_at"] == "limits"
     assert verdict.flags.all()  # collisions were not evaluated, so no step is called collision-free
     assert _median_seconds(lambda: checker.check(chunk, state)) < 0.010
 
@@ -327,3 +329,34 @@ def test_concurrent_checks_give_the_sequential_results(panda: sf.Robot) -> None:
     for i in range(4):
         for j, waypoints in enumerate(results[i]):
             np.testing.assert_array_equal(waypoints, expected[i][j % len(chunks)])
+
+
+def _cruise_to(panda: sf.Robot, end: float, speed: float) -> tuple[np.ndarray, sf.State]:
+    """A 4-step chunk cruising the base joint at ``speed`` [rad/s] (no acceleration) to ``end`` [rad]."""
+    step = speed * 0.05
+    q0 = panda.home.copy()
+    q0[0] = end - 4 * step
+    dq0 = np.zeros(panda.nq)
+    dq0[0] = speed
+    chunk = np.tile(q0, (4, 1))
+    chunk[:, 0] = q0[0] + step * np.arange(1, 5)
+    return chunk, sf.State(q0, dq0)
+
+
+def test_a_chunk_ending_at_full_speed_near_a_limit_is_rejected_for_braking(panda: sf.Robot) -> None:
+    """panda_joint1: 2.175 rad/s, 15 rad/s^2, dt 0.05 s: n = ceil(2.9) = 3, stop = v dt (n - 1) / 2 = 0.10875 rad."""
+    checker = sf.KinematicChecker(panda, sf.Scene(), sf.JointPosition(dt=0.05))
+    upper, v_max = panda.upper[0], panda.velocity_limit[0]
+    chunk, state = _cruise_to(panda, upper - 0.01, v_max)  # every limit holds; 1 cm left to stop in
+    verdict = checker.check(chunk, state)
+    assert not verdict.passed and verdict.info["stopped_at"] == "limits"
+    assert [(v.kind, v.step, v.joint) for v in verdict.reasons] == [(sf.ViolationKind.BRAKING, 4, "panda_joint1")]
+    assert verdict.reasons[0].amount == pytest.approx(0.10875 - 0.01, abs=1e-9)
+    # complete=True runs the collision stages too and finds the same single reason.
+    assert [v.kind for v in checker.check(chunk, state, complete=True).reasons] == [sf.ViolationKind.BRAKING]
+    # Just inside the stopping distance it passes; just outside it does not.
+    assert checker.check(*_cruise_to(panda, upper - 0.10875 - 1e-4, v_max)).passed
+    assert not checker.check(*_cruise_to(panda, upper - 0.10875 + 1e-4, v_max)).passed
+    # At half speed n = ceil(1.45) = 2: the stop is v dt / 2 = 0.0271875 rad.
+    assert checker.check(*_cruise_to(panda, upper - 0.0271875 - 1e-4, v_max / 2)).passed
+    assert not checker.check(*_cruise_to(panda, upper - 0.0271875 + 1e-4, v_max / 2)).passed

@@ -146,7 +146,8 @@ def test_repaired_chunk_goes_through_the_verifier(setup: tuple) -> None:
     assert verdict.passed and verdict.status == sf.Status.REPAIRED and verdict.reasons == []
     assert verdict.info["repaired"] and verdict.info["kinematic_passed"] and verdict.timings["repair"] > 0
     kinds = {v.kind for v in verdict.info["layer_reasons"]["kinematic"]}
-    assert kinds == {sf.ViolationKind.JOINT_LIMIT}  # the original chunk's reasons are kept
+    # The original chunk's reasons are kept: it ends past the wrist's limit, still moving outward.
+    assert kinds == {sf.ViolationKind.JOINT_LIMIT, sf.ViolationKind.BRAKING}
     assert not np.allclose(verdict.chunk, chunk) and checker.check(verdict.chunk, state).passed
     assert verdict.chunk[:, 6].max() <= robot.upper[6]
     # The verifier scored the repaired chunk, not the original.
@@ -261,7 +262,7 @@ def test_the_filter_rechecks_what_a_repair_returns(setup: tuple) -> None:
     flt = SafetyFilter(checker, FixedVerifier(0.9, 0.2), LyingRepair(checker))
     verdict = flt.check(chunk, state)
     assert not verdict.passed and verdict.info["repair_failure"] == "recheck"
-    assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.JOINT_LIMIT}
+    assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.JOINT_LIMIT, sf.ViolationKind.BRAKING}
     decision = sf.Scheduler(flt, n_max=2, warmup=0).step(lambda s, i: chunk, state)
     assert not decision.used_repair and decision.used_hold  # the lie is never executed
 

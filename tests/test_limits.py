@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from safefilter.core import ViolationKind
-from safefilter.kinematic.limits import AccelerationLimit, PositionLimit, VelocityLimit
+from safefilter.kinematic.limits import AccelerationLimit, BrakingLimit, PositionLimit, VelocityLimit
 
 NAMES = ["a", "b"]
 
@@ -54,3 +55,67 @@ def test_an_overflowing_path_violates_instead_of_comparing_false() -> None:
         acceleration = AccelerationLimit(np.array([np.inf]), 0.05, names).violations(path, None)
     assert [v.step for v in velocity] == [1, 2, 3]  # |v| = inf: inf - inf is NaN, a violation, even with no limit
     assert [v.step for v in acceleration] == [2, 3]
+
+
+def _braking() -> BrakingLimit:
+    # v_max / (a_max dt) = 1.8 / (10 * 0.05) = 3.6, so n = 4 periods at the velocity limit.
+    return BrakingLimit(np.array([-1.0]), np.array([1.0]), np.array([1.8]), np.array([10.0]), 0.05, ["j"])
+
+
+def test_braking_periods_and_coefficient_match_hand_values() -> None:
+    braking = _braking()
+    assert braking.periods(np.array([1.8])).tolist() == [4.0]  # ceil(3.6)
+    assert braking.periods(np.array([0.9])).tolist() == [2.0]  # ceil(1.8)
+    assert braking.periods(np.array([0.0])).tolist() == [1.0]  # at rest: stopped already
+    assert braking.coefficient.tolist() == [1.5]  # (n - 1) / 2
+
+
+@pytest.mark.parametrize(
+    ("speed", "distance"),
+    [
+        # At v_max: v dt (n - 1) / 2 = 1.8 * 0.05 * 3 / 2 = 0.135, the ramp 1.35, 0.9, 0.45, 0 [rad/s] over 4 periods.
+        (1.8, 0.135),
+        # At v_max / 2: n = 2, the ramp 0.45, 0, so 0.45 * 0.05 = 0.0225.
+        (0.9, 0.0225),
+        (-1.8, -0.135),
+    ],
+)
+def test_braking_stop_distance_matches_hand_values(speed: float, distance: float) -> None:
+    braking = _braking()
+    path = np.array([[0.0], [speed * 0.05]])
+    assert braking.stop_positions(path)[0] == pytest.approx(speed * 0.05 + distance, abs=1e-12)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_braking_just_inside_passes_and_just_outside_is_rejected(sign: float) -> None:
+    braking = _braking()
+    step = sign * 1.8 * 0.05  # at the velocity limit, toward the bound
+    inside = sign * (1.0 - 0.135 - 1e-4)
+    assert braking.violations(np.array([[inside - step], [inside]])) == []
+    outside = sign * (1.0 - 0.135 + 1e-4)
+    found = braking.violations(np.array([[0.0], [outside - step], [outside]]))
+    assert [(v.kind, v.step, v.joint) for v in found] == [(ViolationKind.BRAKING, 2, "j")]
+    assert found[0].amount == pytest.approx(1e-4, abs=1e-9)
+    # Moving away from the bound, the same waypoint is fine.
+    assert braking.violations(np.array([[outside + step], [outside]])) == []
+
+
+def test_braking_rows_are_the_worst_case_stop() -> None:
+    braking = _braking()
+    # K = 1: (1 + c) q_1 - c q_0 <= q_max with c = 1.5.
+    a_matrix, lower, upper = braking.qp_rows(np.array([0.2]), None, 1)
+    assert a_matrix.tolist() == [[2.5]] and lower.tolist() == [-1.0 + 0.3] and upper.tolist() == [1.0 + 0.3]
+    # K = 2: the last two waypoints carry 1 + c and -c.
+    a_matrix, lower, upper = braking.qp_rows(np.array([0.2]), None, 2)
+    assert a_matrix.tolist() == [[-1.5, 2.5]] and lower.tolist() == [-1.0] and upper.tolist() == [1.0]
+
+
+def test_braking_of_an_overflowing_or_unlimited_step() -> None:
+    # An unlimited velocity has no linear row (c = 0), but the exact stop still brakes at a_max.
+    unlimited = BrakingLimit(np.array([-1.0]), np.array([1.0]), np.array([np.inf]), np.array([10.0]), 0.05, ["j"])
+    assert unlimited.coefficient.tolist() == [0.0]
+    # 10 rad/s: n = 20, stop 0.5 + 0.5 * 19 / 2 = 5.25, far beyond the bound.
+    assert [v.amount for v in unlimited.violations(np.array([[0.0], [0.5]]))] == [pytest.approx(4.25)]
+    with np.errstate(over="ignore", invalid="ignore"):
+        found = _braking().violations(np.array([[-1e308], [1e308]]))
+    assert [v.kind for v in found] == [ViolationKind.BRAKING]
