@@ -321,3 +321,35 @@ def test_a_deadline_needs_a_budget(setup: tuple) -> None:
         SafetyFilter(checker, FixedVerifier(1, 1), verifier_deadline=True)
     with pytest.raises(sf.InputError, match="verifier_deadline: expected True or False"):
         SafetyFilter(checker, FixedVerifier(1, 1), verifier_budget_s=0.1, verifier_deadline="yes")
+
+
+class RaisingRepair(Repair):
+    """A repair that crashes."""
+
+    def repair(self, chunk: object, state: sf.State, verdict: sf.Verdict | None = None) -> sf.Verdict:
+        raise RuntimeError("solver segfault")
+
+
+class ContractBreakingRepair(Repair):
+    """Says REPAIRED but returns no chunk: a verdict that breaks the repair's contract."""
+
+    def repair(self, chunk: object, state: sf.State, verdict: sf.Verdict | None = None) -> sf.Verdict:
+        return sf.Verdict(passed=True, status=sf.Status.REPAIRED, chunk=None)
+
+
+def test_a_raising_repair_leaves_the_chunk_rejected(setup: tuple) -> None:
+    checker, _, q0 = setup
+    chunk, state = near_miss(checker.robot, q0), sf.State(q0)
+    verdict = SafetyFilter(checker, FixedVerifier(0.9, 0.2), RaisingRepair(checker)).check(chunk, state)
+    assert not verdict.passed and verdict.status == sf.Status.REJECT
+    assert verdict.info["repair_failure"] == "error"
+    assert verdict.info["repair"]["repair_detail"] == "RuntimeError: solver segfault"
+    assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.JOINT_LIMIT, sf.ViolationKind.BRAKING}
+
+
+def test_a_repair_breaking_its_contract_is_not_believed(setup: tuple) -> None:
+    checker, _, q0 = setup
+    chunk, state = near_miss(checker.robot, q0), sf.State(q0)
+    verdict = SafetyFilter(checker, FixedVerifier(0.9, 0.2), ContractBreakingRepair(checker)).check(chunk, state)
+    assert not verdict.passed and verdict.status == sf.Status.REJECT
+    assert verdict.info["repair_failure"] == "contract"

@@ -23,7 +23,7 @@ import safefilter as sf
 from safefilter.eval.bench.scheduler import bench_scheduler_batching
 from safefilter.filter import SafetyFilter
 from safefilter.kinematic.repair import Repair
-from safefilter.scheduler.scheduler import Decision, Scheduler
+from safefilter.scheduler.scheduler import Decision, Scheduler, _certify
 from safefilter.scheduler.world_model import GateCounter, WorldModel, gated_predict
 
 torch.set_num_threads(1)
@@ -382,3 +382,34 @@ def test_one_bad_candidate_is_a_rejected_candidate_not_an_abort(setup: tuple) ->
     # Only bad candidates: the step ends in the hold, never in an exception.
     held = Scheduler(flt, n_max=5, warmup=0).step(lambda s, i: _bad_draws(i, good), sf.State(q0))
     assert held.used_hold and held.attempts == 5 and held.chunk.shape == (1, 9)
+
+
+def test_imagine_truncates_below_tau_trunc_but_not_at_it(setup: tuple) -> None:
+    checker, repair, q0 = setup
+    sample, _, _, _ = samplers(checker, q0, [("far", 0), ("ok", 1), ("near", 2), ("ok", 3), ("ok", 4)])
+
+    def run(best: float) -> Decision:
+        # p < tau_p everywhere: the fallback takes candidate 1, whose Â is `best`, and compares it with tau_trunc.
+        verifier = TableVerifier(q0, {1: (0.1, best), 2: (0.1, -1.0), 3: (0.1, -1.0), 4: (0.1, -1.0)})
+        model = RecordingWorldModel()
+        sched = scheduler(checker, repair, verifier, warmup=0, mode="imagine", world_model=model, tau_trunc=0.25)
+        return sched.step(sample, sf.State(q0, t=3))  # type: ignore[arg-type]
+
+    at = run(0.25)  # exactly representable, so Â == tau_trunc exactly
+    assert at.used_fallback and at.info["index"] == 1 and at.verdict.a_hat == 0.25
+    assert not at.truncated and at.predicted_state is not None
+    below = run(0.125)
+    assert below.used_fallback and below.truncated and below.predicted_state is None
+
+
+def test_certify_refuses_an_unchecked_or_swapped_chunk(setup: tuple) -> None:
+    checker, _, q0 = setup
+    chunk = make_chunk(checker.robot, q0, "ok", 0)
+    passed = checker.check(chunk, sf.State(q0))
+    passed.info["kinematic_passed"] = True
+    assert _certify(Decision(chunk=chunk, verdict=passed, attempts=1, used_verifier=False)).chunk is chunk
+    unchecked = sf.Verdict.reject([sf.Violation(sf.ViolationKind.INVALID_INPUT, step=0)], chunk=chunk)
+    with pytest.raises(RuntimeError, match="did not pass the kinematic check"):
+        _certify(Decision(chunk=chunk, verdict=unchecked, attempts=1, used_verifier=False))
+    with pytest.raises(RuntimeError, match="not the one its verdict covers"):
+        _certify(Decision(chunk=chunk + 0.01, verdict=passed, attempts=1, used_verifier=False))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import safefilter as sf
 
@@ -85,3 +86,27 @@ def test_collision_continues_into_the_next_segment(fast_panda: sf.Robot) -> None
     assert verdict.flags.tolist() == [True, True]
     carried = [v for v in verdict.reasons if v.step == 2 and v.segment]
     assert carried and all(v.amount < 0 for v in carried)
+
+
+def test_a_segment_grazing_inside_the_margin_is_rejected(fast_panda: sf.Robot) -> None:
+    """Regression: the fingers swing over a block and pass 7 mm above it, mid-segment, at a 10 mm margin.
+
+    Both waypoints are far from the block, so only the sweep sees the pass; a sweep that certified to half the
+    margin (the mutant the brute-force search found: clearances of 9.95-9.99 mm passed) lets this segment through.
+    """
+    hand = fast_panda.frame_pose(fast_panda.home, "panda_hand")[:3, 3]
+    scene = sf.Scene().add_box("block", (0.04, 0.04, 0.04), ((hand[0], hand[1], 0.4504), (0, 0, 0, 1)))
+    q_left, q_right = fast_panda.home.copy(), fast_panda.home.copy()
+    q_left[0], q_right[0] = -0.5, 0.5  # the base swings the hand across the block (closest at s = 0.27, 0.73)
+    checker = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(dt=0.05), margin=0.01)
+    assert checker.check(q_left[None], sf.State(q_left)).passed
+    assert checker.check(q_right[None], sf.State(q_right)).passed
+    verdict = checker.check(q_right[None], sf.State(q_left))
+    assert not verdict.passed and verdict.flags.tolist() == [True]
+    hits = [v for v in verdict.reasons if v.segment]
+    assert hits and all(v.kind == sf.ViolationKind.SCENE_COLLISION and v.pair[1] == "block" for v in hits)
+    assert min(v.amount for v in hits) == pytest.approx(0.007, abs=5e-4)
+    assert all(0.1 < v.s < 0.9 for v in hits)
+    # The clearance is real: at a 5 mm margin the same segment is certified.
+    loose = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(dt=0.05), margin=0.005)
+    assert loose.check(q_right[None], sf.State(q_left)).passed
