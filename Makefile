@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast lint bench clean
+.PHONY: demo test test-fast lint bench mutants clean
 
 # PyPI has no CPU-only torch: torch pulls ~3 GB of CUDA wheels. pip unpacks from downloaded copies (peak 11.4 GB on
 # disk, 140 s); uv hard-links the unpacked wheels from a cache on the same disk and leaves out triton (peak 6.6 GB,
@@ -34,6 +34,10 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m safefilter bench kinematic
+
+# Curated safety mutants (tools/mutants.py), each applied to a temporary copy: every one must be killed.
+mutants: $(STAMP)
+	$(PY) tools/mutants.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

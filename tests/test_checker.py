@@ -123,7 +123,8 @@ def test_random_garbage_never_passes(
         except sf.InputError:
             continue
         assert chunk.ndim == 2 and chunk.shape[1] == 9 and np.all(np.isfinite(chunk))
-        assert isinstance(verdict, sf.Verdict)
+        # Standard-normal joint targets leave the fingers' [0, 0.04] m range or jump far beyond 2.6 rad/s.
+        assert not verdict.passed and verdict.reasons
 
 
 def test_pose_update_does_not_rebuild(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
@@ -360,3 +361,24 @@ def test_a_chunk_ending_at_full_speed_near_a_limit_is_rejected_for_braking(panda
     # At half speed n = ceil(1.45) = 2: the stop is v dt / 2 = 0.0271875 rad.
     assert checker.check(*_cruise_to(panda, upper - 0.0271875 - 1e-4, v_max / 2)).passed
     assert not checker.check(*_cruise_to(panda, upper - 0.0271875 + 1e-4, v_max / 2)).passed
+
+
+def test_non_finite_waypoints_from_finite_parameters_are_rejected(panda: sf.Robot) -> None:
+    """The second line behind the action spaces' finite parameters: a scale whose product overflows."""
+    checker = sf.KinematicChecker(panda, sf.Scene(), sf.JointPosition(scale=1e300))
+    with np.errstate(over="ignore"):
+        verdict = checker.check(np.full((3, 9), 1e10), sf.State(panda.home))
+    assert not verdict.passed and verdict.flags.tolist() == [True, True, True]
+    assert [(v.kind, v.step) for v in verdict.reasons] == [(sf.ViolationKind.INVALID_INPUT, 0)]
+    assert "non-finite joints" in verdict.reasons[0].detail
+
+
+def test_a_nan_distance_at_a_waypoint_is_a_collision(fast_panda: sf.Robot, monkeypatch: pytest.MonkeyPatch) -> None:
+    """coal failing on a pair (NaN) must count as a collision, not compare false and clear it."""
+    hand = fast_panda.frame_pose(fast_panda.home, "panda_hand")[:3, 3]
+    scene = sf.Scene().add_box("cube", (0.04, 0.04, 0.04), (hand, (0, 0, 0, 1)))
+    checker = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(), margin=0.0, sweep=False)
+    monkeypatch.setattr(type(checker.collision), "distances", lambda self, q, pairs: np.full(len(pairs), np.nan))
+    verdict = checker.check(fast_panda.home[None], sf.State(fast_panda.home))
+    assert not verdict.passed and verdict.flags.tolist() == [True]
+    assert any(v.kind == sf.ViolationKind.SCENE_COLLISION and v.pair[1] == "cube" for v in verdict.reasons)
