@@ -337,10 +337,15 @@ class ContractBreakingRepair(Repair):
         return sf.Verdict(passed=True, status=sf.Status.REPAIRED, chunk=None)
 
 
-def test_a_raising_repair_leaves_the_chunk_rejected(setup: tuple) -> None:
+def _near_miss_through(setup: tuple, repair_class: type[Repair]) -> sf.Verdict:
+    """The filter's verdict on the wrist near-miss, repaired by ``repair_class``."""
     checker, _, q0 = setup
-    chunk, state = near_miss(checker.robot, q0), sf.State(q0)
-    verdict = SafetyFilter(checker, FixedVerifier(0.9, 0.2), RaisingRepair(checker)).check(chunk, state)
+    flt = SafetyFilter(checker, FixedVerifier(0.9, 0.2), repair_class(checker))
+    return flt.check(near_miss(checker.robot, q0), sf.State(q0))
+
+
+def test_a_raising_repair_leaves_the_chunk_rejected(setup: tuple) -> None:
+    verdict = _near_miss_through(setup, RaisingRepair)
     assert not verdict.passed and verdict.status == sf.Status.REJECT
     assert verdict.info["repair_failure"] == "error"
     assert verdict.info["repair"]["repair_detail"] == "RuntimeError: solver segfault"
@@ -348,8 +353,6 @@ def test_a_raising_repair_leaves_the_chunk_rejected(setup: tuple) -> None:
 
 
 def test_a_repair_breaking_its_contract_is_not_believed(setup: tuple) -> None:
-    checker, _, q0 = setup
-    chunk, state = near_miss(checker.robot, q0), sf.State(q0)
-    verdict = SafetyFilter(checker, FixedVerifier(0.9, 0.2), ContractBreakingRepair(checker)).check(chunk, state)
+    verdict = _near_miss_through(setup, ContractBreakingRepair)
     assert not verdict.passed and verdict.status == sf.Status.REJECT
     assert verdict.info["repair_failure"] == "contract"
