@@ -123,7 +123,8 @@ def test_random_garbage_never_passes(
         except sf.InputError:
             continue
         assert chunk.ndim == 2 and chunk.shape[1] == 9 and np.all(np.isfinite(chunk))
-        assert isinstance(verdict, sf.Verdict)
+        # Standard-normal joint targets leave the fingers' [0, 0.04] m range or jump far beyond 2.6 rad/s.
+        assert not verdict.passed and verdict.reasons
 
 
 def test_pose_update_does_not_rebuild(table_checker: sf.KinematicChecker, panda: sf.Robot) -> None:
@@ -222,7 +223,9 @@ def test_a_huge_chunk_is_rejected_at_the_limits_within_10_ms(panda: sf.Robot, sp
         sf.ViolationKind.JOINT_LIMIT,
         sf.ViolationKind.VELOCITY_LIMIT,
         sf.ViolationKind.ACCELERATION_LIMIT,
+        sf.ViolationKind.BRAKING,
     }
+    assert verdict.info["stopped_at"] == "limits"
     assert verdict.flags.all()  # collisions were not evaluated, so no step is called collision-free
     assert _median_seconds(lambda: checker.check(chunk, state)) < 0.010
 
@@ -327,3 +330,55 @@ def test_concurrent_checks_give_the_sequential_results(panda: sf.Robot) -> None:
     for i in range(4):
         for j, waypoints in enumerate(results[i]):
             np.testing.assert_array_equal(waypoints, expected[i][j % len(chunks)])
+
+
+def _cruise_to(panda: sf.Robot, end: float, speed: float) -> tuple[np.ndarray, sf.State]:
+    """A 4-step chunk cruising the base joint at ``speed`` [rad/s] (no acceleration) to ``end`` [rad]."""
+    step = speed * 0.05
+    q0 = panda.home.copy()
+    q0[0] = end - 4 * step
+    dq0 = np.zeros(panda.nq)
+    dq0[0] = speed
+    chunk = np.tile(q0, (4, 1))
+    chunk[:, 0] = q0[0] + step * np.arange(1, 5)
+    return chunk, sf.State(q0, dq0)
+
+
+def test_a_chunk_ending_at_full_speed_near_a_limit_is_rejected_for_braking(panda: sf.Robot) -> None:
+    """panda_joint1: 2.175 rad/s, 15 rad/s^2, dt 0.05 s: n = ceil(2.9) = 3, stop = v dt (n - 1) / 2 = 0.10875 rad."""
+    checker = sf.KinematicChecker(panda, sf.Scene(), sf.JointPosition(dt=0.05))
+    upper, v_max = panda.upper[0], panda.velocity_limit[0]
+    chunk, state = _cruise_to(panda, upper - 0.01, v_max)  # every limit holds; 1 cm left to stop in
+    verdict = checker.check(chunk, state)
+    assert not verdict.passed and verdict.info["stopped_at"] == "limits"
+    assert [(v.kind, v.step, v.joint) for v in verdict.reasons] == [(sf.ViolationKind.BRAKING, 4, "panda_joint1")]
+    assert verdict.reasons[0].amount == pytest.approx(0.10875 - 0.01, abs=1e-9)
+    # complete=True runs the collision stages too and finds the same single reason.
+    assert [v.kind for v in checker.check(chunk, state, complete=True).reasons] == [sf.ViolationKind.BRAKING]
+    # Just inside the stopping distance it passes; just outside it does not.
+    assert checker.check(*_cruise_to(panda, upper - 0.10875 - 1e-4, v_max)).passed
+    assert not checker.check(*_cruise_to(panda, upper - 0.10875 + 1e-4, v_max)).passed
+    # At half speed n = ceil(1.45) = 2: the stop is v dt / 2 = 0.0271875 rad.
+    assert checker.check(*_cruise_to(panda, upper - 0.0271875 - 1e-4, v_max / 2)).passed
+    assert not checker.check(*_cruise_to(panda, upper - 0.0271875 + 1e-4, v_max / 2)).passed
+
+
+def test_non_finite_waypoints_from_finite_parameters_are_rejected(panda: sf.Robot) -> None:
+    """The second line behind the action spaces' finite parameters: a scale whose product overflows."""
+    checker = sf.KinematicChecker(panda, sf.Scene(), sf.JointPosition(scale=1e300))
+    with np.errstate(over="ignore"):
+        verdict = checker.check(np.full((3, 9), 1e10), sf.State(panda.home))
+    assert not verdict.passed and verdict.flags.tolist() == [True, True, True]
+    assert [(v.kind, v.step) for v in verdict.reasons] == [(sf.ViolationKind.INVALID_INPUT, 0)]
+    assert "non-finite joints" in verdict.reasons[0].detail
+
+
+def test_a_nan_distance_at_a_waypoint_is_a_collision(fast_panda: sf.Robot, monkeypatch: pytest.MonkeyPatch) -> None:
+    """coal failing on a pair (NaN) must count as a collision, not compare false and clear it."""
+    hand = fast_panda.frame_pose(fast_panda.home, "panda_hand")[:3, 3]
+    scene = sf.Scene().add_box("cube", (0.04, 0.04, 0.04), (hand, (0, 0, 0, 1)))
+    checker = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(), margin=0.0, sweep=False)
+    monkeypatch.setattr(type(checker.collision), "distances", lambda self, q, pairs: np.full(len(pairs), np.nan))
+    verdict = checker.check(fast_panda.home[None], sf.State(fast_panda.home))
+    assert not verdict.passed and verdict.flags.tolist() == [True]
+    assert any(v.kind == sf.ViolationKind.SCENE_COLLISION and v.pair[1] == "cube" for v in verdict.reasons)

@@ -146,7 +146,8 @@ def test_repaired_chunk_goes_through_the_verifier(setup: tuple) -> None:
     assert verdict.passed and verdict.status == sf.Status.REPAIRED and verdict.reasons == []
     assert verdict.info["repaired"] and verdict.info["kinematic_passed"] and verdict.timings["repair"] > 0
     kinds = {v.kind for v in verdict.info["layer_reasons"]["kinematic"]}
-    assert kinds == {sf.ViolationKind.JOINT_LIMIT}  # the original chunk's reasons are kept
+    # The original chunk's reasons are kept: it ends past the wrist's limit, still moving outward.
+    assert kinds == {sf.ViolationKind.JOINT_LIMIT, sf.ViolationKind.BRAKING}
     assert not np.allclose(verdict.chunk, chunk) and checker.check(verdict.chunk, state).passed
     assert verdict.chunk[:, 6].max() <= robot.upper[6]
     # The verifier scored the repaired chunk, not the original.
@@ -261,7 +262,7 @@ def test_the_filter_rechecks_what_a_repair_returns(setup: tuple) -> None:
     flt = SafetyFilter(checker, FixedVerifier(0.9, 0.2), LyingRepair(checker))
     verdict = flt.check(chunk, state)
     assert not verdict.passed and verdict.info["repair_failure"] == "recheck"
-    assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.JOINT_LIMIT}
+    assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.JOINT_LIMIT, sf.ViolationKind.BRAKING}
     decision = sf.Scheduler(flt, n_max=2, warmup=0).step(lambda s, i: chunk, state)
     assert not decision.used_repair and decision.used_hold  # the lie is never executed
 
@@ -320,3 +321,38 @@ def test_a_deadline_needs_a_budget(setup: tuple) -> None:
         SafetyFilter(checker, FixedVerifier(1, 1), verifier_deadline=True)
     with pytest.raises(sf.InputError, match="verifier_deadline: expected True or False"):
         SafetyFilter(checker, FixedVerifier(1, 1), verifier_budget_s=0.1, verifier_deadline="yes")
+
+
+class RaisingRepair(Repair):
+    """A repair that crashes."""
+
+    def repair(self, chunk: object, state: sf.State, verdict: sf.Verdict | None = None) -> sf.Verdict:
+        raise RuntimeError("solver segfault")
+
+
+class ContractBreakingRepair(Repair):
+    """Says REPAIRED but returns no chunk: a verdict that breaks the repair's contract."""
+
+    def repair(self, chunk: object, state: sf.State, verdict: sf.Verdict | None = None) -> sf.Verdict:
+        return sf.Verdict(passed=True, status=sf.Status.REPAIRED, chunk=None)
+
+
+def _near_miss_through(setup: tuple, repair_class: type[Repair]) -> sf.Verdict:
+    """The filter's verdict on the wrist near-miss, repaired by ``repair_class``."""
+    checker, _, q0 = setup
+    flt = SafetyFilter(checker, FixedVerifier(0.9, 0.2), repair_class(checker))
+    return flt.check(near_miss(checker.robot, q0), sf.State(q0))
+
+
+def test_a_raising_repair_leaves_the_chunk_rejected(setup: tuple) -> None:
+    verdict = _near_miss_through(setup, RaisingRepair)
+    assert not verdict.passed and verdict.status == sf.Status.REJECT
+    assert verdict.info["repair_failure"] == "error"
+    assert verdict.info["repair"]["repair_detail"] == "RuntimeError: solver segfault"
+    assert {v.kind for v in verdict.reasons} == {sf.ViolationKind.JOINT_LIMIT, sf.ViolationKind.BRAKING}
+
+
+def test_a_repair_breaking_its_contract_is_not_believed(setup: tuple) -> None:
+    verdict = _near_miss_through(setup, ContractBreakingRepair)
+    assert not verdict.passed and verdict.status == sf.Status.REJECT
+    assert verdict.info["repair_failure"] == "contract"
