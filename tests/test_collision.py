@@ -135,22 +135,24 @@ def test_tight_segment_bound_dominates_point_travel(panda: sf.Robot, rng: np.ran
 
 
 @pytest.mark.parametrize("n_boxes", [10, 200])
-def test_segment_bounds_match_the_reference_formula(panda: sf.Robot, rng: np.random.Generator, n_boxes: int) -> None:
+def test_segment_bounds_are_sound_and_never_looser_than_the_chain_bounds(
+    panda: sf.Robot, rng: np.random.Generator, n_boxes: int
+) -> None:
+    # What the sweep relies on, checked against exact coal distances along each segment, not against the formula:
+    # no pair's distance drops by more than its bound M on a segment, i.e. d(s) >= max(d0 - s M, d1 - (1 - s) M).
     model = _model(panda, sf.Scene.table_with_boxes(n_boxes, seed=3))
     path = np.clip(panda.home + np.cumsum(rng.normal(0, 0.05, (6, panda.nq)), axis=0), panda.lower, panda.upper)
     _, centers, origins = model.broadphase(path)
     got = model.segment_motion_bounds(path, centers, origins)
-    # The same bound written term by term.
-    dq = np.abs(np.diff(path, axis=0))
-    coefficients = model.coefficients_for_path(path)
-    gap = centers[:, :-1].transpose(1, 2, 0)[:, :, None, :] - origins[:-1][:, model._joint_of_q][:, None, :, :]
-    reach = np.linalg.norm(gap, axis=-1) + model.sphere_radius[None, :, None]
-    inner = np.einsum("gji,gi,ki->kgj", model._below, coefficients, dq)
-    tight = np.where(model._revolute_q, np.minimum(coefficients, reach + inner), coefficients) * (coefficients > 0)
-    expected = np.einsum("kpj,pj,kj->kp", tight[:, model.pair_a], model._pair_mask_a, dq) + np.einsum(
-        "kpj,pj,kj->kp", tight[:, model.pair_b], model._pair_mask_b, dq
-    )
-    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+    chain = model.pair_motion_bounds(model.pair_coefficients_for_path(path), np.abs(np.diff(path, axis=0)))
+    assert np.all(got <= chain + 1e-12) and np.any(got < chain - 1e-6)  # tighter somewhere, looser nowhere
+    pairs = rng.choice(model.n_pairs, size=min(model.n_pairs, 60), replace=False)
+    fractions = np.linspace(0.0, 1.0, 11)
+    for k in range(len(path) - 1):
+        d = np.array([model.distances(path[k] + s * (path[k + 1] - path[k]), pairs) for s in fractions])
+        bound = got[k, pairs]
+        lower = np.maximum(d[0] - fractions[:, None] * bound, d[-1] - (1 - fractions[:, None]) * bound)
+        assert np.all(d >= lower - 1e-6)
 
 
 @pytest.mark.parametrize("n_boxes", [0, 10])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -40,23 +41,28 @@ ARGS = [
 ]
 
 
+def _assert_equal(left: object, right: object, where: str) -> None:
+    """Every field, recursively: dataclasses, mappings, sequences, arrays and scalars (NaN equals NaN)."""
+    if dataclasses.is_dataclass(left):
+        assert type(left) is type(right), where
+        for field in dataclasses.fields(left):
+            _assert_equal(getattr(left, field.name), getattr(right, field.name), f"{where}.{field.name}")
+    elif isinstance(left, dict):
+        assert isinstance(right, dict) and sorted(left) == sorted(right), where
+        for key in left:
+            _assert_equal(left[key], right[key], f"{where}[{key!r}]")
+    elif isinstance(left, (list, tuple)):
+        assert isinstance(right, (list, tuple)) and len(left) == len(right), where
+        for i, (x, y) in enumerate(zip(left, right)):
+            _assert_equal(x, y, f"{where}[{i}]")
+    else:
+        np.testing.assert_array_equal(left, right, err_msg=where)
+
+
 def _assert_same(a: Path, b: Path) -> None:
     assert episode_count(a) == episode_count(b) == 4
-    for left, right in zip(iter_episodes(a), iter_episodes(b)):
-        assert (left.task, left.seed, left.success, left.failure) == (
-            right.task,
-            right.seed,
-            right.success,
-            right.failure,
-        )
-        np.testing.assert_array_equal(left.actions, right.actions)
-        np.testing.assert_array_equal(left.collisions, right.collisions)
-        for key in left.obs:
-            np.testing.assert_array_equal(left.obs[key], right.obs[key])
-        assert len(left.candidates) == len(right.candidates)
-        for g, h in zip(left.candidates, right.candidates):
-            np.testing.assert_array_equal(g.chunks, h.chunks)
-            np.testing.assert_array_equal(g.rewards, h.rewards)
+    for i, (left, right) in enumerate(zip(iter_episodes(a), iter_episodes(b))):
+        _assert_equal(left, right, f"episode {i}")
 
 
 @pytest.fixture(scope="module")
@@ -64,16 +70,23 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return generate(SPEC, tmp_path_factory.mktemp("reference"), workers=1, progress=False)
 
 
-def test_sigkill_then_resume_gives_the_same_dataset(tmp_path: Path, reference: Path) -> None:
-    command = [sys.executable, "-m", "safefilter", "rollout", str(tmp_path), *ARGS]
+@pytest.mark.parametrize("shard_size", [1, 2])
+def test_sigkill_then_resume_gives_the_same_dataset(tmp_path: Path, reference: Path, shard_size: int) -> None:
+    # With one episode per shard the kill falls between shards; with two it falls inside the second shard, whose
+    # first episode is lost with the process and must be rolled out again, identically.
+    args = list(ARGS)
+    args[args.index("--shard-size") + 1] = str(shard_size)
+    command = [sys.executable, "-m", "safefilter", "rollout", str(tmp_path), *args]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not shard_path(tmp_path, 0).exists() and time.time() < deadline and process.poll() is None:
         time.sleep(0.02)
+    if shard_size == 2:
+        time.sleep(0.3)  # into the second shard's first episode
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     done = sorted(p.name for p in (tmp_path / "shards").glob("shard_*.h5"))
-    assert 1 <= len(done) < 4, done  # killed mid-run
+    assert 1 <= len(done) < 4 // shard_size, done  # killed mid-run
     resumed = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert not list((tmp_path / "shards").glob(".*tmp"))

@@ -81,19 +81,26 @@ def test_target_inside_an_obstacle_fails_with_its_reason(setup: tuple) -> None:
 
 
 def test_infeasible_near_miss_fails_cleanly(setup: tuple) -> None:
-    """Moving at the velocity limit toward a joint limit, the robot cannot brake in time: infeasible, no pass."""
+    """At 0.99 v_max toward joint 1's limit, even braking at a_max overshoots it by 10 mm: a near-miss (every
+    violation within the radii) that no chunk can repair, so the QP is infeasible."""
     checker, repair, _ = setup
     robot = checker.robot
     place_obstacle(checker.scene, None)
+    dt, a_max, v0 = 0.05, robot.acceleration_limit[0], 0.99 * robot.velocity_limit[0]
+    steps, v = [], v0
+    for _ in range(5):  # the discrete stop at full deceleration: v_k = max(v_{k-1} - a_max dt, 0)
+        v = max(v - a_max * dt, 0.0)
+        steps.append(v * dt)
     q0 = robot.home.copy()
-    q0[0] = robot.upper[0] - 0.02
+    q0[0] = robot.upper[0] - sum(steps) + 0.01
     dq0 = np.zeros(robot.nq)
-    dq0[0] = 0.99 * robot.velocity_limit[0]
+    dq0[0] = v0
     chunk = np.repeat(q0[None], 5, axis=0)
-    chunk[:, 0] = np.minimum(q0[0] + dq0[0] * 0.05 * np.arange(1, 6), robot.upper[0] + 0.03)
-    verdict = repair.repair(chunk, sf.State(q0, dq=dq0))
-    assert not verdict.passed
-    assert verdict.info["repair_failure"] in ("infeasible", "not a near-miss")
+    chunk[:, 0] = q0[0] + np.cumsum(steps)
+    state = sf.State(q0, dq=dq0)
+    assert not repair.beyond_radii(checker.check(chunk, state, complete=True))  # a near-miss by the radii
+    verdict = repair.repair(chunk, state)
+    assert not verdict.passed and verdict.info["repair_failure"] == "infeasible"
 
 
 def test_solver_failures_never_pass(setup: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -102,7 +109,9 @@ def test_solver_failures_never_pass(setup: tuple, monkeypatch: pytest.MonkeyPatc
     place_obstacle(checker.scene, case.obstacle_pose)
     starved = Repair(checker, osqp_settings={"max_iter": 1, "polishing": False})
     verdict = starved.repair(case.chunk, case.state)
-    assert not verdict.passed and verdict.info["repair_failure"] in ("not converged", "failed re-check")
+    # One OSQP iteration cannot converge: the solver says so, and the repair reports it.
+    assert not verdict.passed and verdict.info["repair_failure"] == "not converged"
+    assert verdict.info["repair_detail"] == "OSQP status: maximum iterations reached"
 
     broken = Repair(checker)
 

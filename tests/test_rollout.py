@@ -37,5 +37,8 @@ def test_groups_are_consistent_with_the_episode() -> None:
         np.testing.assert_array_equal(
             group.collisions[0, 1 : steps + 1], episode.collisions[group.t + 1 : group.t + steps + 1]
         )
-    assert agreement.total == T and 0.0 <= agreement.rate <= 1.0
+    # One pair of flags per executed step; the checker's side is the episode's own d^collision record.
+    assert agreement.total == T
+    assert agreement.both + agreement.checker_only == int(episode.collisions[1:].sum())
+    assert agreement.rate == (agreement.both + agreement.neither) / T
     env.close()

@@ -342,7 +342,8 @@ def test_bench_scheduler_batching_runs(setup: tuple) -> None:
     )
     assert result["same_decisions"] == 1.0
     assert result["sequential"]["verifier_calls_mean"] == 5 and result["batched"]["verifier_calls_mean"] == 1
-    assert result["speedup_p50"] > 0
+    sequential, batched = result["sequential"]["decision_ms_p50"], result["batched"]["decision_ms_p50"]
+    assert result["speedup_p50"] == pytest.approx(sequential / batched)
 
 
 def test_bad_arguments(setup: tuple) -> None:
