@@ -13,8 +13,10 @@ from _learned_data import synthetic_table, tiny_config, tiny_rollouts
 from safefilter.core import InputError
 from safefilter.eval.ablation import AblationEntry, ablation_table
 from safefilter.eval.training_run import ROW_NAMES, evaluate_run, run_training_pipeline
-from safefilter.learned.calibrate import Calibration
-from safefilter.learned.evaluate import deployed_tau_p, group_ranking_accuracy, precheck_mask
+from safefilter.learned.calibrate import Calibration, calibration_from_dict
+from safefilter.learned.checkpoint import load_checkpoint
+from safefilter.learned.chunk_table import ChunkTable
+from safefilter.learned.evaluate import deployed_tau_p, group_ranking_accuracy, precheck_mask, predict
 from safefilter.learned.train import TrainConfig
 from safefilter.learned.verifier import LearnedVerifier
 
@@ -94,7 +96,18 @@ def test_pipeline_end_to_end(tmp_path: Path) -> None:
     # Shipping re-chooses tau_p on the recorded validation split: the pipeline's own criterion gives its own tau_p.
     assert deployed_tau_p(run / "verifier", "f1_at_false_pass") == verifier.tau_p
     assert deployed_tau_p(run / "verifier", "checkpoint") == verifier.tau_p
-    assert 0.0 <= deployed_tau_p(run / "verifier", "youden") <= 1.0
+    # Youden's J = 1 - FPR - FRR on the recorded validation split, written out here: no threshold does better.
+    youden = deployed_tau_p(run / "verifier", "youden")
+    model, meta = load_checkpoint(run / "verifier")
+    table = ChunkTable.from_files(meta["data"]["paths"], state_spec=model.config.state_spec, with_images=False)
+    rows = np.flatnonzero(np.isin(table.context_episode[table.context], meta["split"]["val_episodes"]))
+    p = calibration_from_dict(meta["calibration"]).apply(predict(model, table, rows, with_images=False)[0])
+    valid = table.binary[rows].astype(bool)
+
+    def j(tau: float) -> float:
+        return 1.0 - np.mean(p[~valid] >= tau) - np.mean(p[valid] < tau)
+
+    assert all(j(youden) >= j(tau) - 1e-12 for tau in [*np.unique(p), 1.0 + 1e-9])
     with pytest.raises(InputError, match="criterion"):
         deployed_tau_p(run / "verifier", "accuracy")
 

@@ -191,6 +191,66 @@ MUTANTS = (
         "if violation.kind == ViolationKind.JOINT_LIMIT:",
         ("tests/test_filter.py",),
     ),
+    # The reliability guards (issue 12): each fail-closed branch added there has a mutant.
+    Mutant(
+        "checkpoint document hash not compared",
+        "safefilter/io.py",
+        "if recorded != document_sha256(document):",
+        "if False:",
+        ("tests/test_io.py",),
+    ),
+    Mutant(
+        "checkpoint weights hash not compared",
+        "safefilter/io.py",
+        "if hashlib.sha256(payload).hexdigest() != expected:",
+        "if False:",
+        ("tests/test_io.py", "tests/test_checkpoint.py"),
+    ),
+    Mutant(
+        "state.obs handed out writable",
+        "safefilter/core.py",
+        "return MappingProxyType(",
+        "return dict(",
+        ("tests/test_core.py",),
+    ),
+    Mutant(
+        "check() does not stop at the limits",
+        "kinematic/checker.py",
+        "if reasons and not complete:",
+        "if False:",
+        ("tests/test_checker.py",),
+        "huge",
+    ),
+    Mutant(
+        "verifier deadline not enforced",
+        "safefilter/deadline.py",
+        "if not job.done.wait(timeout_s):",
+        "if not job.done.wait(None):",
+        ("tests/test_filter.py",),
+        "deadline",
+    ),
+    Mutant(
+        "verifier busy with a late call is not refused",
+        "safefilter/deadline.py",
+        "if self._pending is not None and not self._pending.done.is_set():",
+        "if False:",
+        ("tests/test_filter.py",),
+        "deadline",
+    ),
+    Mutant(
+        "verifier of another action space accepted",
+        "safefilter/filter.py",
+        "check_verifier_fits(checker, verifier)",
+        "pass",
+        ("tests/test_compatibility.py",),
+    ),
+    Mutant(
+        "verifier observations not checked per state",
+        "safefilter/filter.py",
+        "check_state_has(state, self._verifier_obs)",
+        "pass",
+        ("tests/test_compatibility.py",),
+    ),
 )
 
 
