@@ -137,7 +137,10 @@ def test_a_nan_limit_can_no_longer_let_a_chunk_past_joint_1() -> None:
     chunk = np.repeat(start[None], 5, axis=0)
     chunk[-1, 0] = 2.95
     verdict = checker.check(chunk, sf.State(q=start))
-    assert not verdict.passed and verdict.reasons[0].kind == sf.ViolationKind.JOINT_LIMIT
+    assert not verdict.passed
+    # The last waypoint is past the limit (and, with no acceleration limit, the arm stops right there: braking too).
+    joint_limits = [(v.step, v.joint) for v in verdict.reasons if v.kind == sf.ViolationKind.JOINT_LIMIT]
+    assert joint_limits == [(5, "panda_joint1")]
 
 
 def test_unknown_robot_keyword_is_named() -> None:
