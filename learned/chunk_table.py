@@ -37,20 +37,6 @@ from safefilter.data.rollouts.read import (
 from safefilter.learned.batch import ContextBatch, StateSpec
 
 PathLike = str | os.PathLike
-#: The numeric columns :meth:`ChunkTable.check` requires to hold finite real numbers.
-_FINITE = (
-    "chunks",
-    "context",
-    "binary",
-    "soft",
-    "advantage_tilde",
-    "collision",
-    "candidate_index",
-    "context_states",
-    "context_episode",
-    "context_t",
-    "context_instruction",
-)
 #: Image observation keys tried in order (ours, then robomimic's).
 IMAGE_KEYS = ("agentview_rgb", "agentview_image")
 
@@ -275,6 +261,8 @@ _COLUMNS = (
     "context_t",
     "context_instruction",
 )
+#: The numeric columns :meth:`ChunkTable.check` requires to hold finite real numbers (images are uint8 already).
+_FINITE = tuple(name for name in _COLUMNS if name != "context_images")
 
 
 class _TableBuilder:

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+from _threads import run_concurrently
 
 import safefilter as sf
 
@@ -303,29 +304,12 @@ def test_bad_checker_arguments_name_the_field(panda: sf.Robot, kwargs: dict, fie
 def test_concurrent_checks_give_the_sequential_results(panda: sf.Robot) -> None:
     # Under heavy thread switching, EEDelta checks that shared one Pinocchio Data returned other waypoints in 174 of
     # 2,400 calls. Every call now holds the checker's lock and each thread maps chunks with its own Data.
-    import sys
-    import threading
-
     checker = sf.KinematicChecker(panda, sf.Scene.table_with_boxes(4, seed=0), sf.EEDelta())
     rng = np.random.default_rng(0)
     chunks = rng.normal(0.0, 0.01, (24, 6, 7))
     states = [sf.State(panda.home + rng.normal(0.0, 0.05, panda.nq)) for _ in range(4)]
     expected = [[checker.check(c, s).waypoints for c in chunks] for s in states]
-    results: dict[int, list[np.ndarray]] = {}
-
-    def work(i: int) -> None:
-        results[i] = [checker.check(c, states[i]).waypoints for _ in range(5) for c in chunks]
-
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)
-    try:
-        threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join(timeout=120)
-    finally:
-        sys.setswitchinterval(interval)
+    results = run_concurrently(lambda i: [checker.check(c, states[i]).waypoints for _ in range(5) for c in chunks], 4)
     assert sorted(results) == [0, 1, 2, 3]
     for i in range(4):
         for j, waypoints in enumerate(results[i]):

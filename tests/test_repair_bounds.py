@@ -8,6 +8,7 @@ import time
 import numpy as np
 import osqp
 import pytest
+from _threads import run_concurrently
 
 import safefilter as sf
 from safefilter.eval.bench.repair import near_miss_cases, near_miss_scene, place_obstacle
@@ -149,28 +150,11 @@ def test_osqp_exception_is_a_solver_error(checker: sf.KinematicChecker, monkeypa
 
 
 def test_concurrent_repairs_give_the_sequential_results(checker: sf.KinematicChecker) -> None:
-    import sys
-    import threading
-
     repair = Repair(checker)
     place_obstacle(checker.scene, None)
     cases = [joint_limit_near_miss(checker.robot, n) for n in (4, 5, 6)]
     expected = [repair.repair(chunk, state).chunk for chunk, state in cases]
-    results: dict[int, list[np.ndarray]] = {}
-
-    def work(i: int) -> None:
-        results[i] = [repair.repair(chunk, state).chunk for _ in range(3) for chunk, state in cases]
-
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)
-    try:
-        threads = [threading.Thread(target=work, args=(i,)) for i in range(3)]
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join(timeout=120)
-    finally:
-        sys.setswitchinterval(interval)
+    results = run_concurrently(lambda i: [repair.repair(c, s).chunk for _ in range(3) for c, s in cases], 3)
     assert sorted(results) == [0, 1, 2]
     # OSQP warm-starts each solve from the last one, so repeated repairs agree to solver precision, not bit for bit;
     # a race on the shared collision model would move waypoints by millimetres.
