@@ -26,8 +26,8 @@ from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 from safefilter.kinematic.sweep import SweepBudget, SweepStats, sweep_segment
 
-# Exact pair-distance evaluations the sweep may spend per check. A typical 8-16 step chunk near obstacles needs a
-# few hundred; the bound stops a huge step (1e5 rad) from bisecting for minutes, and rejects it instead.
+# Exact pair-distance evaluations the sweep may spend per check: far more than a policy's chunk needs, and the bound
+# that stops a huge step from bisecting for minutes (it is rejected instead).
 DEFAULT_SWEEP_MAX_EVALUATIONS = 20_000
 
 
