@@ -107,6 +107,7 @@ def run_shard(index: int, episodes: list[tuple[str, int]], rollout: RolloutConfi
                 image_size=rollout.image_size,
                 render_images=rollout.render_images,
                 image_every=rollout.K,
+                limits=rollout.limits,
             )
         env, policy = pairs[family]
         episode = rollout_episode(env, policy, seed, rollout, agreement)

@@ -12,9 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from safefilter.core import InputError
 from safefilter.data.episode import OBS_KEYS, CandidateGroup, Episode
 from safefilter.data.policy import DEFAULT_PROFILE, ScriptedPolicy, get_profile
 from safefilter.data.sim.env import TaskEnv
+from safefilter.data.sim.world import LIMIT_MODES
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,9 @@ class RolloutConfig:
         image_size: Camera image side [px].
         profile: The base policy's pace (:data:`~safefilter.data.policy.PROFILES` name): its step length, the
             episode step limits and the noise ξ.
+        limits: The simulated controller at the velocity and acceleration limits: ``reflex`` (a refused target is
+            the failure ``limit_reflex``, which the labels see), ``clamp`` or ``ideal`` (the shipped datasets,
+            which predate the modes).
     """
 
     K: int = 5
@@ -37,9 +42,12 @@ class RolloutConfig:
     render_images: bool = True
     image_size: int = 64
     profile: str = DEFAULT_PROFILE
+    limits: str = "reflex"
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
+        if self.limits not in LIMIT_MODES:
+            raise InputError(f"limits: expected one of {list(LIMIT_MODES)}, got {self.limits!r}")
 
 
 @dataclass

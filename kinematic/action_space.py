@@ -278,8 +278,17 @@ def hold_chunk(action_space: ActionSpace, robot: Robot, state: State, n_steps: i
       with :math:`\\bar q_f` the mean finger position (0 for a robot without a gripper), or, when
       ``state.obs`` has ``gripper_command``, that last command repeated.
 
-    Holding is the conservative choice, not always an admissible one: a robot moving fast cannot stop within one
-    control period (the acceleration check says so), and a robot already inside a margin stays there.
+    A robot moving faster than it can stop within one period brakes instead: it keeps the direction of its last
+    step and lowers the speed of every joint by the same factor each period, as much as the acceleration limit at
+    the robot's blend time allows (:attr:`Robot.acceleration_blend_s`), until it stands still:
+
+    .. math::
+
+        v_k = \\max\\Big(0, 1 - \\min_j \\frac{\\ddot q_{max,j} T_b}{|v_{k-1,j}|}\\Big) v_{k-1},
+        \\qquad q_k = q_{k-1} + v_k \\, dt .
+
+    Holding is the conservative choice, not always an admissible one: the braking path is the one the robot was on,
+    and a robot already inside a margin stays there; the scheduler checks the hold.
 
     Args:
         action_space: The filter's action space.
@@ -292,6 +301,38 @@ def hold_chunk(action_space: ActionSpace, robot: Robot, state: State, n_steps: i
     """
     if n_steps < 1:
         raise InputError(f"n_steps: expected >= 1, got {n_steps}")
+    chunk = _standing_hold(action_space, robot, state, n_steps)
+    braking = _braking_waypoints(action_space, robot, state, n_steps)
+    if braking is None:
+        return chunk
+    return chunk_from_waypoints(action_space, robot, state.q, braking, chunk)
+
+
+def _braking_waypoints(action_space: ActionSpace, robot: Robot, state: State, n_steps: int) -> np.ndarray | None:
+    """The braking ramp of :func:`hold_chunk` (K, nq), or None when the robot can stop within one period."""
+    if state.dq is None:
+        return None
+    dt = action_space.dt
+    joints = robot.arm_indices if isinstance(action_space, EEDelta) else np.arange(robot.nq)
+    change = robot.acceleration_limit[joints] * max(robot.acceleration_blend_s or dt, dt)
+    velocity = np.zeros(robot.nq)
+    velocity[joints] = state.dq[joints]
+    speed = np.abs(velocity[joints])
+    if not np.all(np.isfinite(velocity)) or np.all(speed <= change):
+        return None
+    waypoints = np.empty((n_steps, robot.nq))
+    q = state.q.copy()
+    for k in range(n_steps):
+        speed = np.abs(velocity[joints])
+        moving = speed > 0
+        ratio = np.min(change[moving] / speed[moving]) if moving.any() else 1.0
+        velocity = velocity * max(0.0, 1.0 - ratio)
+        q = q + velocity * dt
+        waypoints[k] = q
+    return waypoints
+
+
+def _standing_hold(action_space: ActionSpace, robot: Robot, state: State, n_steps: int) -> np.ndarray:
     q0 = state.q
     if isinstance(action_space, JointPosition):
         action = (q0 - action_space.offset) / action_space.scale
@@ -311,3 +352,54 @@ def hold_chunk(action_space: ActionSpace, robot: Robot, state: State, n_steps: i
             chunk[:, 6] = float(np.clip(command, -1.0, 1.0))
         return chunk
     raise InputError(f"action_space: no safe hold is defined for {type(action_space).__name__}")
+
+
+def ee_deltas_from_waypoints(
+    robot: Robot, space: EEDelta, q0: np.ndarray, waypoints: np.ndarray, gripper: np.ndarray
+) -> np.ndarray:
+    """EEDelta actions whose targets are the end-effector poses of ``waypoints`` (gripper commands kept)."""
+    poses = [robot.frame_pose(q) for q in np.vstack([q0, waypoints])]
+    actions = np.empty((len(waypoints), 7))
+    for k in range(len(waypoints)):
+        before, after = poses[k], poses[k + 1]
+        actions[k, :3] = (after[:3, 3] - before[:3, 3]) / space.translation_scale
+        actions[k, 3:6] = pin.log3(after[:3, :3] @ before[:3, :3].T) / space.rotation_scale
+        actions[k, 6] = gripper[k]
+    return actions
+
+
+def ee_deltas_tracking(
+    robot: Robot, space: EEDelta, state: State, waypoints: np.ndarray, gripper: np.ndarray
+) -> np.ndarray:
+    """EEDelta actions whose executed targets reach the end-effector poses of ``waypoints`` one by one.
+
+    Unlike :func:`ee_deltas_from_waypoints`, each delta is taken from the pose that the action space's own IK
+    reaches at the previous step, so an IK residual is corrected at the next step instead of carried along.
+    """
+    actions = np.empty((len(waypoints), 7))
+    q, dq = state.q.copy(), None if state.dq is None else state.dq.copy()
+    for k, target in enumerate(waypoints):
+        actions[k] = ee_deltas_from_waypoints(robot, space, q, target[None], gripper[k : k + 1])[0]
+        q_next = space.waypoints(actions[k : k + 1], q, robot, dq)[0]
+        dq, q = (q_next - q) / space.dt, q_next
+    return actions
+
+
+def chunk_from_waypoints(
+    action_space: ActionSpace, robot: Robot, q0: np.ndarray, waypoints: np.ndarray, template: np.ndarray
+) -> np.ndarray:
+    """Joint waypoints :math:`q_1, \\dots, q_K` as a chunk in ``action_space`` (the inverse of ``waypoints``).
+
+    EEDelta chunks take their gripper commands from ``template`` (K, 7), the chunk being replaced; the arm's
+    re-executed IK may differ from ``waypoints`` in the null space, so the result must be checked again.
+
+    Raises:
+        InputError: for an action space this function does not know.
+    """
+    if isinstance(action_space, JointPosition):
+        return (waypoints - action_space.offset) / action_space.scale
+    if isinstance(action_space, JointDelta):
+        return np.diff(np.vstack([q0, waypoints]), axis=0) / action_space.scale
+    if isinstance(action_space, EEDelta):
+        return ee_deltas_from_waypoints(robot, action_space, q0, waypoints, template[:, 6])
+    raise InputError(f"action_space: no mapping from waypoints back to {type(action_space).__name__}")

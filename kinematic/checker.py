@@ -121,9 +121,10 @@ class KinematicChecker:
         names = robot.joint_names
         self.position_limit = PositionLimit(robot.lower, robot.upper, names)
         self.velocity_limit = VelocityLimit(robot.velocity_limit, dt, names)
-        self.acceleration_limit = AccelerationLimit(robot.acceleration_limit, dt, names)
+        blend = robot.acceleration_blend_s
+        self.acceleration_limit = AccelerationLimit(robot.acceleration_limit, dt, names, blend_s=blend)
         self.braking_limit = BrakingLimit(
-            robot.lower, robot.upper, robot.velocity_limit, robot.acceleration_limit, dt, names
+            robot.lower, robot.upper, robot.velocity_limit, robot.acceleration_limit, dt, names, blend_s=blend
         )
         self._collision: CollisionModel | None = None
         self._structure_version = -1

@@ -1,13 +1,16 @@
 """Joint limits, one small class per limit. Each returns the violations of a joint path q_0..q_K.
 
-Velocities and accelerations are finite differences at the control period dt, the first one taken from the
-current state:
+The controller model (docs/architecture.md, "Limits in the simulator"): the targets q_k arrive every control
+period dt and the controller interpolates linearly between them, so the joint moves at the velocity
+:math:`v_k = (q_k - q_{k-1}) / dt` over period k; each velocity change at a target is blended linearly over the
+blend time :math:`T_b \\ge dt` (a linear-segment, parabolic-blend interpolator), so the acceleration is
 
 .. math::
 
-    v_k = \\frac{q_k - q_{k-1}}{dt}, \\qquad a_k = \\frac{v_k - v_{k-1}}{dt}, \\qquad v_0 = \\dot q_0,
+    v_k = \\frac{q_k - q_{k-1}}{dt}, \\qquad a_k = \\frac{v_k - v_{k-1}}{T_b}, \\qquad v_0 = \\dot q_0,
 
-so :math:`a_1` is only checked when the current velocity :math:`\\dot q_0` is known.
+with :math:`T_b = dt` the raw second difference. :math:`a_1` is only checked when the current velocity
+:math:`\\dot q_0` is known.
 """
 
 from __future__ import annotations
@@ -106,19 +109,31 @@ class AccelerationLimit:
         acceleration_limit: Limits [rad/s^2] or [m/s^2], shape (nq,).
         dt: Control period [s].
         joint_names: Names for the reports.
+        blend_s: :math:`T_b`, the blend time of one velocity change [s]; None: dt.
     """
 
     acceleration_limit: np.ndarray
     dt: float
     joint_names: list[str]
+    blend_s: float | None = None
+
+    @property
+    def blend(self) -> float:
+        """:math:`T_b` [s]."""
+        return self.dt if self.blend_s is None else max(float(self.blend_s), self.dt)
+
+    @property
+    def step_limit(self) -> np.ndarray:
+        """The largest velocity change per target, :math:`\\ddot q_{max} T_b` [rad/s] or [m/s]."""
+        return self.acceleration_limit * self.blend
 
     def accelerations(self, path: np.ndarray, dq0: np.ndarray | None) -> tuple[np.ndarray, int]:
         """(a_first..a_K, first step index): from a_1 when dq0 is known, else from a_2."""
         velocities = np.diff(path, axis=0) / self.dt
         if dq0 is not None:
             velocities = np.vstack([dq0, velocities])
-            return np.diff(velocities, axis=0) / self.dt, 1
-        return np.diff(velocities, axis=0) / self.dt, 2
+            return np.diff(velocities, axis=0) / self.blend, 1
+        return np.diff(velocities, axis=0) / self.blend, 2
 
     def violations(self, path: np.ndarray, dq0: np.ndarray | None) -> list[Violation]:
         accelerations, first = self.accelerations(path, dq0)
@@ -128,12 +143,12 @@ class AccelerationLimit:
     def qp_rows(
         self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:math:`|q_k - 2 q_{k-1} + q_{k-2}| \\le \\ddot q_{max} dt^2`, with :math:`q_{-1} = q_0 - \\dot q_0 dt`.
+        """:math:`|q_k - 2 q_{k-1} + q_{k-2}| \\le \\ddot q_{max} T_b dt`, with :math:`q_{-1} = q_0 - \\dot q_0 dt`.
 
         Rows for k = 1..K when dq0 is known, k = 2..K otherwise (as in :meth:`violations`).
         """
         nq = len(q0)
-        bound = np.tile(self.acceleration_limit * self.dt**2, n_steps)
+        bound = np.tile(self.acceleration_limit * self.blend * self.dt, n_steps)
         # Second differences ending at q_1 and q_2 involve the fixed q_0 and q_{-1} = q_0 - dq0 dt.
         constant = np.zeros(n_steps * nq)
         if dq0 is not None:
@@ -176,8 +191,9 @@ class BrakingLimit:
     """From the last waypoint the robot can still stop inside its position limits, within its acceleration limits.
 
     Braking from :math:`v_K = (q_K - q_{K-1})/dt` with the velocity ramped down linearly to zero over
-    :math:`n_K = \\lceil |v_K| / (\\ddot q_{max} dt) \\rceil` periods decelerates by
-    :math:`|v_K| / (n_K dt) \\le \\ddot q_{max}` per period, never exceeds :math:`|v_K|`, and travels
+    :math:`n_K = \\lceil |v_K| / (\\ddot q_{max} T_b) \\rceil` periods lowers it by
+    :math:`|v_K| / n_K \\le \\ddot q_{max} T_b` per period (within the acceleration limit at blend time
+    :math:`T_b`), never exceeds :math:`|v_K|`, and travels
     :math:`v_K dt (n_K - 1) / 2`. :meth:`violations` (the checker's test) asks that this stop stays inside:
 
     .. math::
@@ -185,7 +201,7 @@ class BrakingLimit:
         q_{min} \\le q_K + \\frac{n_K - 1}{2} (q_K - q_{K-1}) \\le q_{max}.
 
     The repair needs rows linear in the waypoints, so :meth:`qp_rows` takes the worst case
-    :math:`n = \\lceil \\dot q_{max} / (\\ddot q_{max} dt) \\rceil \\ge n_K` (since :math:`|v_K| \\le \\dot q_{max}`):
+    :math:`n = \\lceil \\dot q_{max} / (\\ddot q_{max} T_b) \\rceil \\ge n_K` (since :math:`|v_K| \\le \\dot q_{max}`):
     its stop lies beyond the exact one on the same ray from :math:`q_K`, so a chunk meeting the rows passes
     :meth:`violations`. Each joint brakes on its own, in the direction of its last step; the stopping motion is not
     checked for collisions.
@@ -197,6 +213,7 @@ class BrakingLimit:
         acceleration_limit: [rad/s^2] or [m/s^2].
         dt: Control period [s].
         joint_names: Names for the reports.
+        blend_s: :math:`T_b` [s] (see :class:`AccelerationLimit`); None: dt.
     """
 
     lower: np.ndarray
@@ -205,11 +222,13 @@ class BrakingLimit:
     acceleration_limit: np.ndarray
     dt: float
     joint_names: list[str]
+    blend_s: float | None = None
 
     def periods(self, speed: np.ndarray) -> np.ndarray:
-        """:math:`\\lceil |v| / (\\ddot q_{max} dt) \\rceil` per joint (at least 1): the ramp from ``speed`` [rad/s]."""
+        """:math:`\\lceil |v| / (\\ddot q_{max} T_b) \\rceil` per joint (at least 1): the ramp from ``speed``."""
+        blend = self.dt if self.blend_s is None else max(float(self.blend_s), self.dt)
         with np.errstate(over="ignore", invalid="ignore"):
-            return np.maximum(np.ceil(np.abs(speed) / (self.acceleration_limit * self.dt)), 1.0)
+            return np.maximum(np.ceil(np.abs(speed) / (self.acceleration_limit * blend)), 1.0)
 
     @property
     def coefficient(self) -> np.ndarray:

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
-import pinocchio as pin
 import scipy.sparse as sparse
 
 from safefilter.core import (
@@ -35,10 +34,11 @@ from safefilter.core import (
     check_int,
     check_real,
 )
-from safefilter.kinematic.action_space import EEDelta
+from safefilter.kinematic.action_space import EEDelta, chunk_from_waypoints
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.limits import BrakingLimit
 from safefilter.kinematic.repair_qp import QPWorkspace, check_osqp_settings
+from safefilter.kinematic.retime import Retimer
 
 # Joint-space slack kept inside every linear bound [rad] or [m], so that solver tolerance never breaks a limit.
 _BOUND_SLACK = 1e-6
@@ -114,6 +114,9 @@ class Repair:
         max_chunk_len: Longest chunk K the repair takes; a longer one raises :class:`~safefilter.InputError`.
         workspace_cache: How many QP workspaces (one per chunk length) are kept, least recently used dropped.
         time_limit_s: Wall-clock budget of one repair's QP solves [s]; when it is spent the repair fails.
+        retime: Try a time-scaling first (:class:`~safefilter.kinematic.retime.Retimer`) when the chunk breaks
+            only velocity, acceleration or braking limits (and joint limits within ``joint_radius``), whatever
+            the size of the overshoot: the path is kept and the progress along it slowed.
     """
 
     def __init__(
@@ -134,6 +137,7 @@ class Repair:
         max_chunk_len: int = _DEFAULT_MAX_CHUNK_LEN,
         workspace_cache: int = 4,
         time_limit_s: float = 1.0,
+        retime: bool = True,
     ) -> None:
         if not isinstance(checker, KinematicChecker):
             raise InputError(f"checker: expected a KinematicChecker, got {type(checker).__name__}")
@@ -174,7 +178,10 @@ class Repair:
             robot.acceleration_limit,
             checker.action_space.dt,
             robot.joint_names,
+            blend_s=robot.acceleration_blend_s,
         )
+        self.retime = bool(retime)
+        self._retimer = Retimer(checker)
         # Least recently used first; a workspace holds a factorised QP, so only a few are kept.
         self._workspaces: OrderedDict[tuple[int, bool], QPWorkspace] = OrderedDict()
 
@@ -236,6 +243,14 @@ class Repair:
         original = verdict if verdict is not None and verdict.waypoints is not None else None
         if original is None or original.passed or original.chunk is None:
             original = self.checker.check(array, state)
+        if self.retime and self._retimer.applies(original, self.joint_radius):
+            if original.info.get("stopped_at") == "limits":  # a collision would rule the retiming out
+                original = self.checker.check(array, state, complete=True)
+            if self._retimer.applies(original, self.joint_radius):
+                timed = self._retimer.retime(original, state)
+                if timed is not None:
+                    timed.timings["repair"] = time.perf_counter() - t_start
+                    return timed
         if original.info.get("stopped_at") == "limits":
             # The check stopped at the limits: a limit far beyond its radius refuses the repair before the
             # collision stages run (a 1e30 chunk costs microseconds); otherwise the QP needs every reason.
@@ -531,15 +546,7 @@ class Repair:
 
     def _candidate_chunk(self, x: np.ndarray, state: State, original_chunk: np.ndarray) -> np.ndarray:
         """The repaired waypoints expressed in the checker's action space."""
-        space = self.checker.action_space
-        name = type(space).__name__
-        if name == "JointPosition":
-            return (x - space.offset) / space.scale  # type: ignore[attr-defined]
-        if name == "JointDelta":
-            return np.diff(np.vstack([state.q, x]), axis=0) / space.scale  # type: ignore[attr-defined]
-        if isinstance(space, EEDelta):
-            return ee_deltas_from_waypoints(self.robot, space, state.q, x, original_chunk[:, 6])
-        raise InputError(f"action_space: the repair cannot map waypoints back to {name}")
+        return chunk_from_waypoints(self.checker.action_space, self.robot, state.q, x, original_chunk)
 
     def _labels(self, n_steps: int, has_dq0: bool, rows: list[DistanceRow]) -> list[str]:
         """A name for every QP row, in assembly order (for the report of active constraints)."""
@@ -599,20 +606,3 @@ class Repair:
         distance_pattern = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_distance, n_steps * nq))
         pattern = sparse.vstack([limit_matrix != 0, distance_pattern != 0], format="csc")
         return QPWorkspace(self._hessian(n_steps), limit_matrix, pattern, self.osqp_settings)
-
-
-def ee_deltas_from_waypoints(
-    robot: object, space: EEDelta, q0: np.ndarray, waypoints: np.ndarray, gripper: np.ndarray
-) -> np.ndarray:
-    """EEDelta actions whose targets are the end-effector poses of ``waypoints`` (gripper commands kept)."""
-    from safefilter.kinematic.robot import Robot
-
-    assert isinstance(robot, Robot)
-    poses = [robot.frame_pose(q) for q in np.vstack([q0, waypoints])]
-    actions = np.empty((len(waypoints), 7))
-    for k in range(len(waypoints)):
-        before, after = poses[k], poses[k + 1]
-        actions[k, :3] = (after[:3, 3] - before[:3, 3]) / space.translation_scale
-        actions[k, 3:6] = pin.log3(after[:3, :3] @ before[:3, :3].T) / space.rotation_scale
-        actions[k, 6] = gripper[k]
-    return actions

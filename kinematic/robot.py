@@ -179,6 +179,10 @@ class Robot:
         position_upper: Upper position limits [rad] or [m], before joint margins.
         velocity_limit: Velocity limits [rad/s] or [m/s].
         acceleration_limit: Acceleration limits [rad/s^2] or [m/s^2].
+        acceleration_blend_s: :math:`T_b` [s], how long the robot's interpolating controller takes to blend one
+            velocity change between consecutive targets: an acceleration is measured as
+            :math:`(v_k - v_{k-1}) / T_b`. None: the control period (each change within one period, the raw
+            second difference). See :mod:`safefilter.kinematic.limits`.
         joint_margin: Per-joint margins [rad] or [m] that shrink the position limits.
         link_margin: Per-geometry extra clearance [m], taken from per-link margins.
         ee_frame: Frame driven by end-effector action spaces.
@@ -200,6 +204,7 @@ class Robot:
         package_dirs: Sequence[Path],
         ee_frame: str | None = None,
         acceleration_limit: ArrayOrMap = None,
+        acceleration_blend_s: float | None = None,
         velocity_limit: ArrayOrMap = None,
         position_lower: ArrayOrMap = None,
         position_upper: ArrayOrMap = None,
@@ -239,6 +244,11 @@ class Robot:
         default_acc = np.full(self.nq, np.inf)
         self.acceleration_limit = _per_joint(
             acceleration_limit, "acceleration_limit", self.joint_names, default_acc, allow_inf=True
+        )
+        self.acceleration_blend_s = (
+            None
+            if acceleration_blend_s is None
+            else check_real(acceleration_blend_s, "acceleration_blend_s", 0.0, open_minimum=True)
         )
         self.joint_margin = _per_joint(joint_margin, "joint_margin", self.joint_names, np.zeros(self.nq))
         for label, array in (("velocity_limit", self.velocity_limit), ("acceleration_limit", self.acceleration_limit)):
@@ -424,6 +434,8 @@ class Robot:
             digest.update(self.srdf_path.read_bytes())
         for array in (self.lower, self.upper, self.velocity_limit, self.acceleration_limit):
             digest.update(np.round(array, 9).tobytes())
+        if self.acceleration_blend_s is not None:  # absent from the hashes of robots that predate it
+            digest.update(f"blend {self.acceleration_blend_s:.9f}".encode())
         return digest.hexdigest()
 
     def kinematic_hash(self) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -106,6 +107,27 @@ def test_cli_profile_names_match_the_policy_module() -> None:
     from safefilter.data.policy import DEFAULT_PROFILE, PROFILES
 
     assert set(names.PROFILE_NAMES) == set(PROFILES) and names.DEFAULT_PROFILE == DEFAULT_PROFILE
+
+
+def test_cli_limit_names_and_defaults_match_the_simulator() -> None:
+    from safefilter.cli import names
+    from safefilter.cli.closed_loop import SEED_OFFSET
+    from safefilter.data.sim import world
+    from safefilter.eval.closed_loop import EVAL_SEED_OFFSET
+
+    assert names.LIMIT_MODES == world.LIMIT_MODES and names.BLEND_S == world.BLEND_S
+    assert SEED_OFFSET == EVAL_SEED_OFFSET
+
+
+def test_seed_offset_and_limits_reach_the_closed_loop_config(tmp_path: Path) -> None:
+    out = tmp_path / "cl"
+    argv = ["evaluate-closed-loop", "--methods", "base", "--families", "reach", "--episodes", "2", "--workers", "1"]
+    argv += ["--budgets", "", "--seed-offset", "77", "--limits", "clamp", "--blend-s", "0.2", "--out", str(out)]
+    assert main(argv) == 0
+    records = json.loads((out / "closed_loop.json").read_text())["episodes"]
+    assert sorted(r["seed"] for r in records) == [77, 78]
+    assert "`clamp`, blend time T_b = 0.2 s; first layout seed: 77" in (out / "closed_loop.md").read_text()
+    assert all(r["reflexes"] == 0 for r in records)  # clamp never refuses a target
 
 
 def test_cli_family_names_match_the_task_suite() -> None:

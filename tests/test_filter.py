@@ -85,7 +85,9 @@ def near_miss(robot: sf.Robot, q0: np.ndarray) -> np.ndarray:
 
 def far_miss(q0: np.ndarray) -> np.ndarray:
     chunk = still(q0)
-    chunk[2:, 1] += 1.0  # 20 rad/s: far beyond the repair's radii
+    # 60 rad/s, and 0.45 rad past the shoulder's limit: far beyond the repair's radii (a jump inside the limits
+    # would be retimed, whatever its speed).
+    chunk[2:, 1] += 3.0
     return chunk
 
 

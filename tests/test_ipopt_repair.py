@@ -31,7 +31,7 @@ def test_osqp_repair_is_near_the_ipopt_optimum() -> None:
     robot = sf.Robot.from_preset("panda")
     scene = near_miss_scene()
     checker = sf.KinematicChecker(robot, scene, sf.JointPosition(0.05), margin=0.01)
-    repair = Repair(checker)
+    repair = Repair(checker, retime=False)  # the QP against IPOPT: no time-scaling pass first
     reference = IpoptReference(repair)
     gaps = []
     for case in near_miss_cases(repair, 16, seed=11):

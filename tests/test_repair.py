@@ -15,7 +15,7 @@ from safefilter.kinematic.repair import Repair
 def setup() -> tuple[sf.KinematicChecker, Repair, list]:
     robot = sf.Robot.from_preset("panda")
     checker = sf.KinematicChecker(robot, near_miss_scene(), sf.JointPosition(0.05), margin=0.01)
-    repair = Repair(checker)
+    repair = Repair(checker, retime=False)  # the QP itself (test_retime.py: the time-scaling pass)
     cases = near_miss_cases(repair, 40, seed=3)
     return checker, repair, cases
 
@@ -36,6 +36,9 @@ def test_every_repair_passes_the_full_check(setup: tuple) -> None:
             recheck = checker.check(verdict.chunk, case.state)
             assert recheck.passed, recheck.summary()
             assert not repair.braking.violations(np.vstack([case.state.q, recheck.waypoints]))
+            if verdict.info.get("retimed"):  # a rate-only violation: slowed along its path (test_retime.py)
+                assert 0.0 < verdict.info["progress"] <= 1.0 and verdict.info["path_deviation_rad"] < 1e-9
+                continue
             assert verdict.info["iterations"] >= 1
             assert verdict.info["deviation_max"].shape == (checker.robot.nq,)
             assert np.all(verdict.info["deviation_rms"] <= verdict.info["deviation_max"] + 1e-12)

@@ -5,7 +5,8 @@ Candidates are built from a state whose wrist joint (panda_joint7) sits 25 mm be
 - ``ok``: hold the joints, shoulder (joint 1) offset by ``CODE_STEP * code`` [rad]: admissible;
 - ``near``: the same, plus the wrist creeping 10 mm past its limit: a near-miss the repair fixes (the repair leaves
   the shoulder offset alone, so the code survives it);
-- ``far``: a 1 rad jump of joint 2 in one step: far beyond the repair radii.
+- ``far``: a 3 rad jump of joint 2 in one step, 0.45 rad past its limit: far beyond the repair radii (a jump
+  inside the limits would be retimed, whatever its speed).
 
 The synthetic verifier reads the code back from the chunk and returns fixed (p, Â) from a table, so every decision
 can be predicted by hand.
@@ -48,7 +49,7 @@ def make_chunk(robot: sf.Robot, q0: np.ndarray, kind: str, code: int) -> np.ndar
         ramp = np.linspace(0.0, 1.0, K + 1)[1:]
         chunk[:, 6] = q0[6] + ramp * (robot.upper[6] + 0.01 - q0[6])
     elif kind == "far":
-        chunk[2:, 1] += 1.0
+        chunk[2:, 1] += 3.0
     return chunk
 
 

@@ -6,7 +6,9 @@ synced into the checker's scene (a grasped object attached to the hand). Failure
 
 - ``collision``: the precheck flags the step (scene or self collision, margin 0, the motion between included);
 - ``drop``: the grasped object is released more than 3 cm above the table and outside the bin, or falls off;
-- ``joint_limit``: the commanded target leaves the joint limits (PyBullet's controller clamps it).
+- ``joint_limit``: the commanded target leaves the joint limits (PyBullet's controller clamps it);
+- ``limit_reflex``: the target breaks a velocity or acceleration limit and the controller refuses it
+  (``limits="reflex"``, the default; :class:`~safefilter.data.sim.world.World`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 
 from safefilter.core import InputError, ViolationKind, as_float_array, check_int
 from safefilter.data.sim.tasks import FAMILIES, Layout, TaskFamily
-from safefilter.data.sim.world import TABLE_TOP_Z, World, parked_pose
+from safefilter.data.sim.world import BLEND_S, TABLE_TOP_Z, World, parked_pose
 from safefilter.kinematic.action_space import JointPosition
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.scene import matrix_to_quat_xyzw
@@ -37,6 +39,9 @@ class TaskEnv(gymnasium.Env):
         image_every: Render at most every this many steps and hold the image in between (planning steps need it).
         max_steps: Episode step limit; None: the family's ``max_steps`` (a policy profile scales it, see
             :meth:`~safefilter.data.policy.PolicyProfile.max_steps`).
+        limits: ``reflex`` (default), ``clamp`` or ``ideal``: the controller's behaviour at the velocity and
+            acceleration limits (:class:`~safefilter.data.sim.world.World`).
+        blend_s: The controller's blend time :math:`T_b` [s] (:data:`~safefilter.data.sim.world.BLEND_S`).
     """
 
     metadata: ClassVar[dict[str, list[str]]] = {"render_modes": ["rgb_array"]}
@@ -48,6 +53,8 @@ class TaskEnv(gymnasium.Env):
         render_images: bool = True,
         image_every: int = 5,
         max_steps: int | None = None,
+        limits: str = "reflex",
+        blend_s: float = BLEND_S,
     ) -> None:
         if isinstance(family, str):
             if family not in FAMILIES:
@@ -56,7 +63,7 @@ class TaskEnv(gymnasium.Env):
         self.family = family
         self.max_steps = family.max_steps if max_steps is None else check_int(max_steps, "max_steps", minimum=1)
         self.task_id = sorted(FAMILIES).index(family.name) if family.name in FAMILIES else 0
-        self.world = World(image_size=image_size, render_images=render_images)
+        self.world = World(image_size=image_size, render_images=render_images, limits=limits, blend_s=blend_s)
         self.robot = self.world.robot
         self.image_every = max(1, int(image_every))
         nq = self.robot.nq
@@ -112,11 +119,14 @@ class TaskEnv(gymnasium.Env):
         self.steps += 1
         self._sync_scene()
         verdict = self.checker.check_path(np.vstack([q_before, target]))
-        collided = bool(verdict.flags[0])
+        # A refused target is not executed: the arm stopped before the motion the check looked at.
+        collided = bool(verdict.flags[0]) and world.reflex is None
         limit = any(v.kind == ViolationKind.JOINT_LIMIT for v in verdict.reasons)
         contact = world.contacts_with(self._obstacles())
         failure = ""
-        if collided:
+        if world.reflex is not None:
+            failure = "limit_reflex"
+        elif collided:
             failure = "collision"
         elif limit:
             failure = "joint_limit"
@@ -133,6 +143,7 @@ class TaskEnv(gymnasium.Env):
             "commanded": target,
             "min_distance": verdict.min_distance,
             "reasons": verdict.reasons,
+            "reflex": world.reflex,
         }
         return self._observation(), float(success), terminated, truncated, info
 

@@ -1,8 +1,21 @@
-"""The PyBullet world the tasks share: a fixed Panda on a table, box/cylinder props, a camera, a magnetic grasp.
+r"""The PyBullet world the tasks share: a fixed Panda on a table, box/cylinder props, a camera, a magnetic grasp.
 
 The robot is the example-robot-data Panda the kinematic layer loads, and its low-level controller is that layer's
 own :class:`~safefilter.EEDelta` model: each 7-D action becomes one joint target, which PyBullet's position
 controller tracks for one control period. So the checker predicts exactly what the simulator is commanded.
+
+Limits (``World(limits=...)``, docs/architecture.md "Limits in the simulator"): the 20 Hz targets are executed
+as a joint-position controller with linear interpolation between targets would, at
+:math:`v_k = (q_{k+1} - q_k) / \Delta t`, each velocity change blended over the robot model's
+:attr:`~safefilter.Robot.acceleration_blend_s` :math:`T_b`, :math:`a_k = (v_k - v_{k-1}) / T_b`. Against the robot
+model's own limits (the ones the kinematic checker reads):
+
+- ``reflex`` (default): a target whose velocity or acceleration exceeds a limit is refused, as libfranka refuses
+  it (``joint_velocity_violation``, ``joint_motion_generator_acceleration_discontinuity``): the arm stops where it
+  is and the episode ends with the failure ``limit_reflex``;
+- ``clamp``: the velocity change and then the velocity saturate at their limits, per joint, as a controller with
+  an internal rate limiter does (libfranka's ``limitRate``); the arm then lags the commanded path;
+- ``ideal``: every target is tracked, whatever its velocity (PyBullet's stiff position motors can).
 
 Grasping is *magnetic*: closing the gripper with the object between the fingers fixes the object to the hand with a
 constraint, and opening releases it. Friction grasps with the Panda's finger boxes are fragile in PyBullet; the
@@ -17,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pybullet
 
+from safefilter.core import InputError
 from safefilter.kinematic.action_space import EEDelta
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene, matrix_to_quat_xyzw, quat_xyzw_to_matrix
@@ -29,6 +43,12 @@ TABLE_TOP_Z = 0.0
 GRASP_RADIUS_M = 0.03
 #: The checker sees a grasped object shrunk by this much on every side [m].
 GRASP_INSET_M = 0.002
+#: Blend time :math:`T_b` of one velocity change in the controller model [s] (docs/architecture.md).
+BLEND_S = 0.3
+#: What the simulated controller does with a target beyond the limits (module docstring).
+LIMIT_MODES = ("reflex", "clamp", "ideal")
+#: Relative slack of the reflex test: a target exactly on a limit (as a retimed chunk's) is executed.
+_REFLEX_TOLERANCE = 1e-6
 #: Joint motor force limits of the position controller: the seven arm joints [N·m], then the two fingers [N].
 MOTOR_FORCES = [300.0] * 7 + [100.0] * 2
 
@@ -66,6 +86,7 @@ class Snapshot:
     grasped: str | None
     grasp_offset: np.ndarray | None
     finger_velocity: np.ndarray
+    velocity: np.ndarray
     extras: dict[str, object] = field(default_factory=dict)
 
 
@@ -75,13 +96,24 @@ class World:
     Args:
         image_size: Side of the square camera image [px].
         render_images: Render the camera on request; off, images are zeros (much faster).
+        limits: ``reflex``, ``clamp`` or ``ideal``: what the controller does with a target beyond the robot
+            model's velocity or acceleration limits (module docstring).
+        blend_s: The controller's blend time :math:`T_b` [s], written into the robot model (so the checker reads
+            the same value).
+
+    Attributes:
+        reflex: After a refused target, why (joint, quantity, value and limit); else None.
     """
 
-    def __init__(self, image_size: int = 64, render_images: bool = True) -> None:
-        # PyBullet's position controller tracks any 20 Hz target sequence within the velocity limits (240 Hz, stiff
-        # gains), so the simulated arm has no acceleration limit; the datasheet values of the preset describe the
-        # real arm, whose noisy 20 Hz chunks would need smoothing first (docs/results.md).
-        self.robot = Robot.from_preset("panda", acceleration_limit=float("inf"))
+    def __init__(
+        self, image_size: int = 64, render_images: bool = True, limits: str = "reflex", blend_s: float = BLEND_S
+    ) -> None:
+        if limits not in LIMIT_MODES:
+            raise InputError(f"limits: expected one of {list(LIMIT_MODES)}, got {limits!r}")
+        self.limits = limits
+        # One robot model for the simulator and the checker: the datasheet velocity and acceleration limits, and
+        # the controller's blend time T_b.
+        self.robot = Robot.from_preset("panda", acceleration_blend_s=blend_s)
         self.action_space = EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2)
         self.image_size = int(image_size)
         self.render_images = bool(render_images)
@@ -110,6 +142,9 @@ class World:
         self._grasp_offset: np.ndarray | None = None
         self.finger_velocity = np.zeros(2)
         self.q = self.robot.home.copy()
+        #: The commanded joint velocity of the last control period [rad/s] or [m/s] (the controller's v_{k-1}).
+        self.velocity = np.zeros(self.robot.nq)
+        self.reflex: dict[str, object] | None = None
         self._snapshots: list[int] = []
 
     # ------------------------------------------------------------------------------------------- building
@@ -182,6 +217,8 @@ class World:
             pybullet.resetJointState(self.robot_body, joint, value, 0.0, physicsClientId=self.client)
         self._drive(self.q)
         self.finger_velocity = np.zeros(2)
+        self.velocity = np.zeros(self.robot.nq)
+        self.reflex = None
 
     def _drive(self, targets: np.ndarray) -> None:
         """Joint position targets for PyBullet's controller (arm 300 N·m, fingers 100 N)."""
@@ -224,17 +261,47 @@ class World:
         return dq
 
     def step(self, action: np.ndarray) -> np.ndarray:
-        """Apply one action for one control period; returns the commanded joint target."""
+        """Apply one action for one control period; returns the commanded joint target.
+
+        Under ``limits="reflex"`` a target beyond the limits is not executed: :attr:`reflex` says why, the arm
+        stays where it is, and the caller ends the episode.
+        """
         target = self.command(action)
-        self.finger_velocity = (target[self.robot.gripper_indices] - self.q[self.robot.gripper_indices]) * CONTROL_HZ
         # PyBullet clamps targets to the joint limits, as a real controller would; the checker flags the overshoot.
-        target_clamped = np.clip(target, self.robot.position_lower, self.robot.position_upper)
-        self._drive(target_clamped)
+        executed = np.clip(target, self.robot.position_lower, self.robot.position_upper)
+        if self.limits != "ideal":
+            executed, self.reflex = self._apply_limits(executed)
+            if self.reflex is not None:
+                executed = self.q.copy()
+        velocity = (executed - self.q) * CONTROL_HZ
+        self.finger_velocity = velocity[self.robot.gripper_indices]
+        self._drive(executed)
         for _ in range(PHYSICS_HZ // CONTROL_HZ):
             pybullet.stepSimulation(physicsClientId=self.client)
-        self.q = target_clamped
+        self.q, self.velocity = executed, velocity
         self._update_grasp(float(action[6]))
         return target
+
+    def _apply_limits(self, target: np.ndarray) -> tuple[np.ndarray, dict[str, object] | None]:
+        """The controller model on one target: (target to execute, reflex or None)."""
+        robot, dt = self.robot, 1.0 / CONTROL_HZ
+        v_max, blend = robot.velocity_limit, max(robot.acceleration_blend_s or dt, dt)
+        velocity = (target - self.q) / dt
+        change = velocity - self.velocity
+        if self.limits == "clamp":
+            dv_max = robot.acceleration_limit * blend  # the largest velocity change per target
+            velocity = np.clip(self.velocity + np.clip(change, -dv_max, dv_max), -v_max, v_max)
+            return self.q + velocity * dt, None
+        for name, value, limit, unit in (
+            ("velocity", np.abs(velocity), v_max, "rad/s"),
+            ("acceleration", np.abs(change) / blend, robot.acceleration_limit, "rad/s^2"),
+        ):
+            ratio = value / limit
+            worst = int(np.argmax(ratio))
+            if ratio[worst] > 1.0 + _REFLEX_TOLERANCE:
+                reflex = {"joint": robot.joint_names[worst], "quantity": name, "value": float(value[worst])}
+                return target, {**reflex, "limit": float(limit[worst]), "unit": unit}
+        return target, None
 
     def _update_grasp(self, gripper: float) -> None:
         tcp = self.tcp_pose()
@@ -277,13 +344,17 @@ class World:
     def snapshot(self, **extras: object) -> Snapshot:
         state_id = pybullet.saveState(physicsClientId=self.client)
         self._snapshots.append(state_id)
-        return Snapshot(state_id, self.grasped, self.grasp_offset(), self.finger_velocity.copy(), dict(extras))
+        return Snapshot(
+            state_id, self.grasped, self.grasp_offset(), self.finger_velocity.copy(), self.velocity.copy(), dict(extras)
+        )
 
     def restore(self, snapshot: Snapshot, q: np.ndarray) -> None:
         self.release()
         pybullet.restoreState(snapshot.state_id, physicsClientId=self.client)
         self.q = q.copy()
         self.finger_velocity = snapshot.finger_velocity.copy()
+        self.velocity = snapshot.velocity.copy()
+        self.reflex = None
         self._drive(self.q)
         if snapshot.grasped is not None and snapshot.grasp_offset is not None:
             self._attach(snapshot.grasped, snapshot.grasp_offset)

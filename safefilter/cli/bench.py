@@ -7,7 +7,7 @@ import argparse
 from safefilter.cli.names import DEFAULT_PROFILE, PROFILE_NAMES, check_counts
 from safefilter.paths import DEFAULT_FILTER
 
-TARGETS = ("kinematic", "repair", "data", "verifier", "scheduler")
+TARGETS = ("kinematic", "repair", "retime", "data", "verifier", "scheduler")
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -17,6 +17,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--chunks", type=int, default=1000, help="chunks (kinematic) or near-miss cases (repair)")
     parser.add_argument("--reference-chunks", type=int, default=200, help="chunks run through the PyBullet route")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per family (retime)")
     parser.add_argument("--quick", action="store_true", help="a small run, for smoke tests")
     parser.add_argument("--profile", default=DEFAULT_PROFILE, choices=PROFILE_NAMES, help="base-policy pace (data)")
     parser.add_argument("--out", help="also write the Markdown report to this file")
@@ -36,6 +37,10 @@ def _report(args: argparse.Namespace) -> str:
         from safefilter.eval.bench.repair import bench_repair
 
         return bench_repair(args.chunks, None, args.seed, quick=args.quick)
+    if args.target == "retime":
+        from safefilter.eval.bench.retime import bench_retime
+
+        return bench_retime(args.episodes, args.seed, quick=args.quick)
     if args.target == "data":
         from safefilter.eval.bench.data import bench_data
 

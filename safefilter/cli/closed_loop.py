@@ -6,9 +6,13 @@ import argparse
 import json
 from pathlib import Path
 
-from safefilter.cli.names import FAMILY_NAMES, check_counts, int_list, options
+from safefilter.cli.names import BLEND_S, FAMILY_NAMES, add_limits_option, check_counts, int_list, options
 from safefilter.core import InputError
 from safefilter.paths import DEFAULT_FILTER
+
+#: The default first layout seed, :data:`safefilter.eval.closed_loop.EVAL_SEED_OFFSET` (not imported here: that
+#: module loads torch, and the parser must not).
+SEED_OFFSET = 1_000_000
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -22,6 +26,16 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--n-max", type=int, default=5, help="N, candidates per planning step")
     parser.add_argument("--warmup", type=int, default=20, help="T_w [control steps]")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--seed-offset",
+        type=int,
+        default=SEED_OFFSET,
+        help="first layout seed: episode e of every family uses offset + e (rerun on layouts nobody looked at)",
+    )
+    add_limits_option(parser)
+    parser.add_argument(
+        "--blend-s", type=float, default=BLEND_S, help="the controller's blend time T_b of a velocity change [s]"
+    )
     parser.add_argument("--batched", action="store_true", help="score the N candidates in one verifier pass")
     parser.add_argument("--budgets", default="1,3,5,10", help="N values of the decision-time sweep ('' to skip)")
     parser.add_argument("--budget-episodes", type=int, default=25, help="episodes per family in the sweep")
@@ -49,7 +63,7 @@ def _earlier_episodes(path: str) -> list[dict]:
 def run(args: argparse.Namespace) -> int:
     """Run the methods (and the decision-time sweep), merge earlier runs' episodes, write and print the report."""
     check_counts(args, 1, "episodes", "n_max", "workers", "budget_episodes")
-    check_counts(args, 0, "warmup")
+    check_counts(args, 0, "warmup", "seed_offset")
     budgets = int_list(args.budgets, "--budgets")
     earlier = [_earlier_episodes(path) for path in args.merge]  # before the long run, not after it
     from safefilter.eval.closed_loop import ClosedLoopConfig, run_closed_loop
@@ -58,7 +72,9 @@ def run(args: argparse.Namespace) -> int:
     config = ClosedLoopConfig(
         families=tuple(f for f in args.families.split(",") if f),
         methods=tuple(m for m in args.methods.split(",") if m),
-        **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
+        **options(
+            args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched", "seed_offset", "limits", "blend_s"
+        ),
     )
     records = run_closed_loop(config)
     for previous in earlier:

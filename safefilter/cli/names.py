@@ -15,6 +15,20 @@ FAMILY_NAMES = ("pick_place", "push", "reach", "two_stage")
 #: The base policy's profiles (``safefilter.data.policy.PROFILES``) and the default one.
 PROFILE_NAMES = ("fast", "slow")
 DEFAULT_PROFILE = "slow"
+#: The simulated controller's limit modes (``safefilter.data.sim.world.LIMIT_MODES``) and blend time [s]
+#: (``safefilter.data.sim.world.BLEND_S``).
+LIMIT_MODES = ("reflex", "clamp", "ideal")
+BLEND_S = 0.3
+
+
+def add_limits_option(parser: argparse.ArgumentParser, note: str = "") -> None:
+    """``--limits``: what the simulated controller does at its velocity and acceleration limits."""
+    parser.add_argument(
+        "--limits",
+        choices=LIMIT_MODES,
+        default=LIMIT_MODES[0],
+        help="the simulated controller at its velocity/acceleration limits (docs/architecture.md)" + note,
+    )
 
 
 def check_counts(args: argparse.Namespace, minimum: int, *names: str) -> None:

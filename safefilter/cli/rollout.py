@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from safefilter.cli.names import DEFAULT_PROFILE, FAMILY_NAMES, PROFILE_NAMES, check_counts
+from safefilter.cli.names import DEFAULT_PROFILE, FAMILY_NAMES, PROFILE_NAMES, add_limits_option, check_counts
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -26,6 +26,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         choices=PROFILE_NAMES,
         help="the base policy's pace (slow: 0.13 m/s; fast: 0.4 m/s, the v1 dataset the shipped verifier saw)",
     )
+    add_limits_option(parser, "; ideal: the shipped datasets")
     parser.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
     parser.add_argument("--ray", default=None, metavar="auto|ADDRESS|local", help="run the shards on Ray")
     parser.set_defaults(run=run)
@@ -48,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
             render_images=not args.no_images,
             image_size=args.image_size,
             profile=args.profile,
+            limits=args.limits,
         ),
     )
     merged = generate(spec, args.out_dir, workers=args.workers, ray_address=args.ray)

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from safefilter.cli.names import check_counts
+from safefilter.cli.names import add_limits_option, check_counts
 from safefilter.paths import DEFAULT_DYNAMICS, DEFAULT_FILTER
 
 
@@ -19,6 +19,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--horizon", type=int, default=10, help="imagined chunks per rollout")
     parser.add_argument("--tau-trunc", type=float, default=-1.0, help="truncate when the best Â is below it")
     parser.add_argument("--out", default="world_model_out", help="output folder (world_model.json)")
+    add_limits_option(parser)
     parser.set_defaults(run=run)
 
 
@@ -37,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         horizon_chunks=args.horizon,
         tau_trunc=args.tau_trunc,
+        limits=args.limits,
     )
     write_json(Path(args.out) / "world_model.json", report)
     print(json.dumps(report, indent=2))

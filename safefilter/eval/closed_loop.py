@@ -35,6 +35,7 @@ from tqdm import tqdm
 from safefilter.core import CheckpointError, InputError, State, check_probability
 from safefilter.data.policy import LEGACY_PROFILE, env_and_policy, get_profile
 from safefilter.data.rollout import candidate_seed
+from safefilter.data.sim.world import BLEND_S, LIMIT_MODES
 from safefilter.filter import SafetyFilter
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
@@ -70,6 +71,10 @@ class ClosedLoopConfig:
         render_images: Render the camera (only needed by a verifier that uses images).
         profile: The base policy's pace (:data:`~safefilter.data.policy.PROFILES` name); ``""``: the profile the
             checkpoint's verifier was trained on (:func:`checkpoint_profile`), or the default without a checkpoint.
+        limits: The simulated controller at the velocity and acceleration limits: ``reflex`` (default), ``clamp``
+            or ``ideal`` (:class:`~safefilter.data.sim.world.World`).
+        blend_s: The simulated controller's blend time :math:`T_b` [s], in the robot model that the simulator and
+            every method's checker share.
     """
 
     families: tuple[str, ...] = ("pick_place", "push", "reach", "two_stage")
@@ -85,11 +90,17 @@ class ClosedLoopConfig:
     batched: bool = False
     render_images: bool = False
     profile: str = ""
+    limits: str = "reflex"
+    blend_s: float = BLEND_S
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown:
             raise InputError(f"methods: unknown {unknown}; expected some of {list(METHODS)}")
+        if self.limits not in LIMIT_MODES:
+            raise InputError(f"limits: expected one of {list(LIMIT_MODES)}, got {self.limits!r}")
+        if not self.blend_s > 0:
+            raise InputError(f"blend_s: expected a blend time > 0 [s], got {self.blend_s!r}")
         if self.episodes < 1 or self.n_max < 1 or self.warmup < 0 or self.workers < 1:
             raise InputError("episodes, n_max, workers: expected >= 1; warmup >= 0")
         if any(m in NEEDS_VERIFIER for m in self.methods) and not self.checkpoint:
@@ -111,6 +122,11 @@ class EpisodeResult:
     decision_time_s: list[float] = field(default_factory=list)
     sampling_time_s: list[float] = field(default_factory=list)
     violations: int = 0
+    #: Targets the simulated controller refused (``limit_reflex``; at most 1, since a reflex ends the episode).
+    reflexes: int = 0
+    #: Decisions that executed a time-scaled (retimed) repair, and the path share each covered.
+    retimed: int = 0
+    retime_progress: list[float] = field(default_factory=list)
     fallbacks: int = 0
     repairs: int = 0
     holds: int = 0
@@ -186,7 +202,9 @@ class _Method:
                 if decision.used_fallback
                 else "accept"
             )
-            return decision.chunk, {"attempts": decision.attempts, "outcome": outcome}
+            repair_info = decision.verdict.info.get("repair", {}) if decision.used_repair else {}
+            progress = repair_info.get("progress") if repair_info.get("retimed") else None
+            return decision.chunk, {"attempts": decision.attempts, "outcome": outcome, "retime_progress": progress}
         if self.name == "base":
             return sample(state, 0), {"attempts": 1, "outcome": "accept"}
         if self.name == "random":
@@ -258,6 +276,9 @@ def run_episode(
         result.fallbacks += info["outcome"] == "fallback"
         result.repairs += info["outcome"] == "repair"
         result.holds += info["outcome"] == "hold"
+        if info.get("retime_progress") is not None:
+            result.retimed += 1
+            result.retime_progress.append(float(info["retime_progress"]))
         result.violations += not audit_checker.check(chunk, state).passed
         if frames is not None:
             frames.append(env.render())
@@ -268,6 +289,7 @@ def run_episode(
             obs, _, terminated, truncated, step_info = env.step(action)
             if step_info["failure"] and not result.failure:
                 result.failure = step_info["failure"]
+            result.reflexes += step_info["failure"] == "limit_reflex"
             result.success = result.success or bool(step_info["success"])
             done = terminated or truncated
             if done:
@@ -340,7 +362,13 @@ def resolved_profile(config: ClosedLoopConfig) -> str:
 def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[str, Any]]:
     config, family, method_name, seeds = args
     verifier = load_verifier(config.checkpoint) if method_name in NEEDS_VERIFIER else None
-    env, policy = env_and_policy(family, resolved_profile(config), render_images=config.render_images)
+    env, policy = env_and_policy(
+        family,
+        resolved_profile(config),
+        render_images=config.render_images,
+        limits=config.limits,
+        blend_s=config.blend_s,
+    )
     results = []
     try:
         for seed in seeds:

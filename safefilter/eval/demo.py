@@ -191,7 +191,8 @@ def run_closed_loop_demo(
     table = markdown_table(summary, "all")
     print(
         f"\nClosed loop, {episodes} episodes per family (same seeds for both methods; base policy at the"
-        f" {resolved_profile(config)!r} pace its verifier was trained on):\n{table}\n"
+        f" {resolved_profile(config)!r} pace its verifier was trained on; simulated controller {config.limits!r},"
+        f" blend time T_b = {config.blend_s} s):\n{table}\n"
     )
     for family in config.families:
         print(f"{family}:\n{markdown_table(summary, family)}\n")

@@ -167,6 +167,7 @@ def world_model_gate_report(
     seed_offset: int = 3_000_000,
     progress: bool = True,
     profile: str | None = None,
+    limits: str = "reflex",
 ) -> dict[str, Any]:
     """Ungated against gated imagination over ``episodes`` layouts per family (same seeds for both).
 
@@ -181,6 +182,7 @@ def world_model_gate_report(
         progress: tqdm bar.
         profile: The base policy's pace (:data:`~safefilter.data.policy.PROFILES` name; None: the default). Use
             the verifier's (:func:`~safefilter.eval.closed_loop.checkpoint_profile`).
+        limits: The simulator's controller at its limits (``reflex``, ``clamp`` or ``ideal``).
     """
     stats = {"ungated": ImagineStats(), "gated": ImagineStats()}
 
@@ -191,7 +193,7 @@ def world_model_gate_report(
 
     bar = tqdm(total=2 * len(families) * episodes, desc="imagined rollouts", disable=not progress)
     for family in families:
-        env, policy = env_and_policy(family, profile, render_images=False)
+        env, policy = env_and_policy(family, profile, render_images=False, limits=limits)
         for e in range(episodes):
             for name in ("ungated", "gated"):
                 make = gated_scheduler if name == "gated" else None

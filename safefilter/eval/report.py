@@ -75,6 +75,9 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str
                 "attempts": float(np.mean(attempts)),
                 "failure_events": float(np.mean([bool(r["failure"]) for r in rows])),
                 "violating_chunks": float(sum(r["violations"] for r in rows)),
+                # Records of runs before the limit modes carry no reflex count: none could happen.
+                "reflexes_per_episode": float(np.mean([r.get("reflexes", 0) for r in rows])),
+                "retimed_chunks": float(sum(r.get("retimed", 0) for r in rows)),
                 "holds_per_episode": float(np.mean([r["holds"] for r in rows])),
                 "fallbacks_per_episode": float(np.mean([r["fallbacks"] for r in rows])),
             }
@@ -85,7 +88,7 @@ def markdown_table(summary: dict[str, dict[str, dict[str, float]]], family: str 
     """The headline table for one family (or ``all``)."""
     header = (
         "| method | success [95 % CI] | steps | decision p50 [ms] | with sampling p50 [ms] | attempts / step |"
-        " failures / episode | violating chunks |\n|---|---|---|---|---|---|---|---|"
+        " failures / episode | reflexes / episode | violating chunks |\n|---|---|---|---|---|---|---|---|---|"
     )
     lines = [header]
     for method, per_family in summary.items():
@@ -96,7 +99,7 @@ def markdown_table(summary: dict[str, dict[str, dict[str, float]]], family: str 
             f"| {method} | {100 * row['success']:.1f} % [{100 * row['success_low']:.1f}, "
             f"{100 * row['success_high']:.1f}] | {row['steps']:.1f} | {row['decision_ms_p50']:.2f} | "
             f"{row['decision_with_sampling_ms_p50']:.2f} | {row['attempts']:.2f} | {row['failure_events']:.3f} | "
-            f"{int(row['violating_chunks'])} |"
+            f"{row['reflexes_per_episode']:.3f} | {int(row['violating_chunks'])} |"
         )
     return "\n".join(lines)
 
@@ -207,7 +210,9 @@ def write_report(
         "",
         f"Command: `{command}`" if command else "",
         f"Episodes per family and method: {config.episodes}; N = {config.n_max}; T_w = {config.warmup} steps;"
-        f" families: {', '.join(config.families)}; base-policy profile: {resolved_profile(config)}.",
+        f" families: {', '.join(config.families)}; base-policy profile: {resolved_profile(config)};"
+        f" simulated controller: `{config.limits}`, blend time T_b = {config.blend_s} s; first layout seed:"
+        f" {config.seed_offset}.",
         "",
         "## All families",
         markdown_table(summary, "all"),

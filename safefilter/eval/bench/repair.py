@@ -239,7 +239,8 @@ def bench_repair(n_cases: int = 1000, n_reference: int | None = None, seed: int 
     robot = sf.Robot.from_preset("panda")
     scene = near_miss_scene(10, seed)
     checker = sf.KinematicChecker(robot, scene, sf.JointPosition(dt=0.05), margin=0.01)
-    repair = sf.Repair(checker)
+    # The QP alone, against IPOPT: the time-scaling pass (bench retime) would take the rate-only near-misses.
+    repair = sf.Repair(checker, retime=False)
     reference = IpoptReference(repair)
     cases = near_miss_cases(repair, n_cases, K=5, seed=seed)
     n_reference = len(cases) if n_reference is None else min(n_reference, len(cases))
