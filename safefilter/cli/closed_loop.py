@@ -34,6 +34,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     add_limits_option(parser)
     parser.add_argument(
+        "--no-retime", action="store_true", help="layered: the QP repair only, no time-scaling pass (ablation)"
+    )
+    parser.add_argument(
         "--blend-s", type=float, default=BLEND_S, help="the controller's blend time T_b of a velocity change [s]"
     )
     parser.add_argument("--batched", action="store_true", help="score the N candidates in one verifier pass")
@@ -72,9 +75,9 @@ def run(args: argparse.Namespace) -> int:
     config = ClosedLoopConfig(
         families=tuple(f for f in args.families.split(",") if f),
         methods=tuple(m for m in args.methods.split(",") if m),
-        **options(
-            args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched", "seed_offset", "limits", "blend_s"
-        ),
+        retime=not args.no_retime,
+        **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
+        **options(args, "seed_offset", "limits", "blend_s"),
     )
     records = run_closed_loop(config)
     for previous in earlier:

@@ -75,6 +75,8 @@ class ClosedLoopConfig:
             or ``ideal`` (:class:`~safefilter.data.sim.world.World`).
         blend_s: The simulated controller's blend time :math:`T_b` [s], in the robot model that the simulator and
             every method's checker share.
+        retime: The layered filter's repair tries time-scaling first (False: the QP projection only, for the
+            ablation).
     """
 
     families: tuple[str, ...] = ("pick_place", "push", "reach", "two_stage")
@@ -92,6 +94,7 @@ class ClosedLoopConfig:
     profile: str = ""
     limits: str = "reflex"
     blend_s: float = BLEND_S
+    retime: bool = True
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.methods if m not in METHODS]
@@ -180,7 +183,7 @@ class _Method:
                 sweep=True,
             )
             layered = name == "layered"
-            repair = Repair(checker) if layered else None
+            repair = Repair(checker, retime=config.retime) if layered else None
             safety = SafetyFilter(checker, verifier=verifier if layered else None, repair=repair)
             self.scheduler = Scheduler(
                 safety, n_max=config.n_max, warmup=config.warmup, batched=config.batched, rng_seed=0
