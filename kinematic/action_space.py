@@ -279,12 +279,12 @@ def hold_chunk(action_space: ActionSpace, robot: Robot, state: State, n_steps: i
       ``state.obs`` has ``gripper_command``, that last command repeated.
 
     A robot moving faster than it can stop within one period brakes instead: it keeps the direction of its last
-    step and lowers the speed of every joint by the same factor each period, as much as the acceleration limit at
-    the robot's blend time allows (:attr:`Robot.acceleration_blend_s`), until it stands still:
+    step and lowers the speed of every joint by the same factor each period, by up to 90 % of what the acceleration
+    limit at the robot's blend time allows (:attr:`Robot.acceleration_blend_s`), until it stands still:
 
     .. math::
 
-        v_k = \\max\\Big(0, 1 - \\min_j \\frac{\\ddot q_{max,j} T_b}{|v_{k-1,j}|}\\Big) v_{k-1},
+        v_k = \\max\\Big(0, 1 - \\min_j \\frac{0.9 \\, \\ddot q_{max,j} T_b}{|v_{k-1,j}|}\\Big) v_{k-1},
         \\qquad q_k = q_{k-1} + v_k \\, dt .
 
     Holding is the conservative choice, not always an admissible one: the braking path is the one the robot was on,
@@ -308,13 +308,18 @@ def hold_chunk(action_space: ActionSpace, robot: Robot, state: State, n_steps: i
     return chunk_from_waypoints(action_space, robot, state.q, braking, chunk)
 
 
+_BRAKING_SHARE = 0.9
+
+
 def _braking_waypoints(action_space: ActionSpace, robot: Robot, state: State, n_steps: int) -> np.ndarray | None:
     """The braking ramp of :func:`hold_chunk` (K, nq), or None when the robot can stop within one period."""
     if state.dq is None:
         return None
     dt = action_space.dt
     joints = robot.arm_indices if isinstance(action_space, EEDelta) else np.arange(robot.nq)
-    change = robot.acceleration_limit[joints] * max(robot.acceleration_blend_s or dt, dt)
+    # 90 % of the allowed change: the action space re-executes the ramp (EEDelta: through its IK), which must not
+    # land a hair beyond the limit, as a ramp exactly on it would.
+    change = _BRAKING_SHARE * robot.acceleration_limit[joints] * max(robot.acceleration_blend_s or dt, dt)
     velocity = np.zeros(robot.nq)
     velocity[joints] = state.dq[joints]
     speed = np.abs(velocity[joints])

@@ -107,3 +107,19 @@ def test_the_hold_brakes_within_the_acceleration_limit(checker: sf.KinematicChec
     # Along the direction it was moving in: every step is a non-negative multiple of dq0.
     assert np.allclose(velocities[:, 0] + velocities[:, 1], 0.0, atol=1e-12)
     assert np.all(velocities[:, 0] >= 0) and checker.check(chunk[:K], state).passed
+
+
+@pytest.mark.parametrize("value", [0.0, -0.1, float("nan"), float("inf")])
+def test_a_bad_blend_time_is_refused_naming_it(value: float) -> None:
+    with pytest.raises(sf.InputError, match="acceleration_blend_s"):
+        sf.Robot.from_preset("panda", acceleration_blend_s=value)
+
+
+def test_the_blend_time_scales_the_acceleration_and_the_braking(checker: sf.KinematicChecker) -> None:
+    robot = checker.robot  # T_b = 0.2 s: a velocity change of a_max * 0.2 per period is admissible
+    path = np.zeros((2, robot.nq))
+    path[1, 0] = 0.99 * robot.acceleration_limit[0] * 0.2 * DT  # from rest to 0.99 a_max T_b in one period
+    assert not checker.acceleration_limit.violations(path, np.zeros(robot.nq))
+    raw = sf.KinematicChecker(sf.Robot.from_preset("panda"), sf.Scene(), sf.JointPosition(dt=DT))
+    assert raw.acceleration_limit.violations(path, np.zeros(robot.nq))  # T_b = dt: four times too fast
+    assert checker.robot.model_hash() != raw.robot.model_hash()  # the blend time is part of the model's limits

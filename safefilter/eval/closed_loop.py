@@ -133,7 +133,7 @@ class EpisodeResult:
     fallbacks: int = 0
     repairs: int = 0
     holds: int = 0
-    #: Per decision: "accept", "repair", "fallback", "hold" (the strip plot marks them).
+    #: Per decision: "accept", "retime" (a time-scaled repair), "repair", "fallback", "hold" (the strip marks them).
     outcomes: list[str] = field(default_factory=list)
     #: Per decision, the observer's label of the executed chunk (see :func:`run_episode`).
     marks: list[str] = field(default_factory=list)
@@ -207,6 +207,8 @@ class _Method:
             )
             repair_info = decision.verdict.info.get("repair", {}) if decision.used_repair else {}
             progress = repair_info.get("progress") if repair_info.get("retimed") else None
+            if progress is not None:
+                outcome = "retime"
             return decision.chunk, {"attempts": decision.attempts, "outcome": outcome, "retime_progress": progress}
         if self.name == "base":
             return sample(state, 0), {"attempts": 1, "outcome": "accept"}
@@ -277,7 +279,7 @@ def run_episode(
         result.decision_time_s.append(elapsed - sampling[0])
         result.outcomes.append(info["outcome"])
         result.fallbacks += info["outcome"] == "fallback"
-        result.repairs += info["outcome"] == "repair"
+        result.repairs += info["outcome"] in ("repair", "retime")
         result.holds += info["outcome"] == "hold"
         if info.get("retime_progress") is not None:
             result.retimed += 1

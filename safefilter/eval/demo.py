@@ -89,6 +89,7 @@ _COLORS = {
     "resampled": (1.0, 0.6, 0.0),
     "fallback": (0.9, 0.4, 0.0),
     "repair": (0.1, 0.4, 0.9),
+    "retime": (0.55, 0.25, 0.8),
     "hold": (0.5, 0.5, 0.5),
     "reject": (0.85, 0.1, 0.1),
     "pass": (0.2, 0.7, 0.2),
@@ -99,8 +100,9 @@ def strip_episodes(checkpoint: Path, family: str, seed: int, out_path: Path) -> 
     """One unfiltered (base) and one filtered (layered) episode from the same layout, as a PNG strip.
 
     Frames are the camera at each planning step. Borders: green, the policy's first chunk executed as proposed;
-    orange, the scheduler resampled (or fell back); blue, a repaired chunk; grey, the safe hold. On the unfiltered
-    row, red marks the chunks that the layered filter (run in the shadow, not acting) would have rejected.
+    orange, the scheduler resampled (or fell back); blue, a repaired chunk; purple, a chunk slowed along its path
+    (retimed); grey, the safe hold. On the unfiltered row, red marks the chunks that the layered filter (run in the
+    shadow, not acting) would have rejected.
     """
     import matplotlib
 
@@ -163,7 +165,8 @@ def strip_episodes(checkpoint: Path, family: str, seed: int, out_path: Path) -> 
                 spine.set_color(_COLORS[labels[c]])
                 spine.set_linewidth(3)
     figure.suptitle(
-        f"{family}, seed {seed}: green as proposed, orange resampled, blue repaired, grey hold; "
+        f"{family}, seed {seed}: green as proposed, orange resampled, blue repaired, purple slowed (retimed), grey"
+        " hold; "
         "red = the filter would reject",
         fontsize=7,
     )

@@ -31,7 +31,7 @@ import safefilter as sf
 from safefilter.data.policy import env_and_policy
 from safefilter.data.rollout import candidate_seed
 from safefilter.eval.bench.report import report_title
-from safefilter.kinematic.retime import Retimer, path_points
+from safefilter.kinematic.retime import Retimer, path_points, retime_path
 
 FAMILIES = ("pick_place", "push", "reach", "two_stage")
 
@@ -56,6 +56,7 @@ class RetimeRun:
     base_velocity_cases: int = 0
     base_velocity_retimed: int = 0
     methods: dict[str, MethodRun] = field(default_factory=lambda: {m: MethodRun() for m in ("retime", "qp", "toppra")})
+    pass_seconds: list[float] = field(default_factory=list)  # retime_path alone, without the certifying check
 
 
 def _distance_to_path(path: np.ndarray, points: np.ndarray) -> float:
@@ -149,6 +150,10 @@ def _run_step(run: RetimeRun, checker: sf.KinematicChecker, chunks: list[np.ndar
         run.base_cases += index == 0
         run.base_velocity_cases += index == 0 and velocity_case
         path = np.vstack([state.q, verdict.waypoints])
+        assert state.dq is not None
+        start = time.perf_counter()
+        retime_path(path[:, arm], state.dq[arm], retimer.limits)
+        run.pass_seconds.append(time.perf_counter() - start)
         start = time.perf_counter()
         timed = retimer.retime(verdict, state)
         _record(run.methods["retime"], robot, path, timed or verdict, arm, time.perf_counter() - start)
@@ -156,7 +161,6 @@ def _run_step(run: RetimeRun, checker: sf.KinematicChecker, chunks: list[np.ndar
         start = time.perf_counter()
         projected = qp.repair(chunk, state, verdict)
         _record(run.methods["qp"], robot, path, projected, arm, time.perf_counter() - start)
-        assert state.dq is not None
         start = time.perf_counter()
         progress = _toppra_progress(
             path[:, arm], state.dq[arm], robot.velocity_limit[arm], robot.acceleration_limit[arm] * blend / dt, dt
@@ -232,9 +236,13 @@ def bench_retime(episodes: int = 10, seed: int = 0, quick: bool = False) -> str:
         "| repair | certified (toppra: found) | path deviation [rad] p50 / max | end effector [mm] p50 / max |"
         " mean progress s_K/K | latency p50 / p99 [ms] |",
         "|---|---|---|---|---|---|",
-        _line("retime (TOPP-style pass)", m["retime"], run.cases),
-        _line("QP projection, no rate radii", m["qp"], run.cases),
+        _line("retime (TOPP-style pass + certifying check)", m["retime"], run.cases),
+        _line("QP projection, no rate radii (+ its check)", m["qp"], run.cases),
         _line("toppra 0.6 (reference, spline path, not certified)", m["toppra"], run.cases),
+        "",
+        f"The time-scaling pass alone (`retime_path`, without the certifying check): p50"
+        f" {np.median(run.pass_seconds) * 1e3:.3f} ms, p99 {np.percentile(run.pass_seconds, 99) * 1e3:.3f} ms."
+        " toppra's latency is its own parametrisation, uncertified.",
         "",
         f"The base policy's own chunks (candidate 0) among them: {run.base_cases}; {run.base_velocity_cases} break a"
         f" velocity limit, of which {run.base_velocity_retimed} are retimed and certified"
