@@ -37,8 +37,9 @@ import numpy as np
 
 from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind, check_probability, check_real
 from safefilter.deadline import DeadlineRunner, Outcome
-from safefilter.kinematic.action_space import ActionSpace, hold_chunk
+from safefilter.kinematic.action_space import ActionSpace
 from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.hold import hold_chunk
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
 from safefilter.pretrained import filter_parts

@@ -10,7 +10,7 @@ import torch
 
 import safefilter as sf
 from safefilter.filter import SafetyFilter
-from safefilter.kinematic.action_space import hold_chunk
+from safefilter.kinematic.hold import hold_chunk
 from safefilter.kinematic.repair import Repair
 
 torch.set_num_threads(1)

@@ -15,7 +15,8 @@ from _checkpoint_edit import rewrite
 
 import safefilter as sf
 from safefilter.filter import SafetyFilter
-from safefilter.kinematic.action_space import action_space_from_config, hold_chunk
+from safefilter.kinematic.action_space import action_space_from_config
+from safefilter.kinematic.hold import hold_chunk
 from safefilter.pretrained import ship_filter, write_filter_config
 
 torch.set_num_threads(1)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.kinematic.action_space import hold_chunk
+from safefilter.kinematic.hold import hold_chunk
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.retime import RetimeLimits, path_points, retime_path
 
