@@ -16,7 +16,8 @@ At planning step t, with warm-up horizon :math:`T_w`, budget N and threshold :ma
 
    over the set :math:`\\mathcal{A}` of kinematically admissible candidates with a valid score, repaired ones
    included. During warm-up (no scores) it takes the first admissible repair.
-4. **Safe hold.** When :math:`\\mathcal{A}` is empty: stay at the current joints, gripper unchanged
+4. **Safe hold.** When :math:`\\mathcal{A}` is empty: stay at the current joints, gripper unchanged, or brake
+   along the last step within the acceleration limit when the robot is too fast to stop at once
    (:func:`safefilter.kinematic.hold.hold_chunk`).
 5. **Imagine mode.** The chosen chunk, and only it, goes to ``world_model.predict``; when the fallback's best
    :math:`\\hat A` is below ``tau_trunc``, or when the scheduler holds, the imagined rollout is truncated instead.

@@ -123,3 +123,21 @@ def test_the_blend_time_scales_the_acceleration_and_the_braking(checker: sf.Kine
     raw = sf.KinematicChecker(sf.Robot.from_preset("panda"), sf.Scene(), sf.JointPosition(dt=DT))
     assert raw.acceleration_limit.violations(path, np.zeros(robot.nq))  # T_b = dt: four times too fast
     assert checker.robot.model_hash() != raw.robot.model_hash()  # the blend time is part of the model's limits
+
+
+def test_the_eedelta_hold_brakes_as_its_ik_executes_it() -> None:
+    robot = sf.Robot.from_preset("panda", acceleration_blend_s=0.1)
+    space = sf.EEDelta(dt=DT)
+    checker = sf.KinematicChecker(robot, sf.Scene(), space, margin=0.0)
+    fast = np.zeros((1, 7))
+    fast[0, :3] = (0.03, 0.02, -0.02)  # 0.8 m/s at the TCP: beyond one period's velocity change to stop from
+    q1 = space.waypoints(fast, robot.home, robot, np.zeros(robot.nq))[0]
+    state = sf.State(q1, dq=(q1 - robot.home) / DT, obs={"gripper_command": [-1.0]})
+    standing = np.zeros((K, 7))
+    standing[:, 6] = -1.0
+    assert not checker.check(standing, state).passed  # stopping at once breaks the acceleration limit
+    hold = hold_chunk(space, robot, state, K)
+    assert checker.check(hold, state).passed, checker.check(hold, state).summary()
+    path = np.vstack([q1, space.waypoints(hold, q1, robot, state.dq)])
+    np.testing.assert_allclose(np.diff(path[-2:], axis=0), 0.0, atol=1e-9)  # at rest by the end
+    assert np.all(hold[:, 6] == -1.0)  # the gripper command held

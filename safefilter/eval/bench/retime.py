@@ -9,8 +9,8 @@ on each, from the same state and scene:
 - **retime**: :class:`~safefilter.kinematic.retime.Retimer` (the TOPP-style pass the repair runs first);
 - **QP**: the OSQP projection repair with the time-scaling off and no radius on velocity or acceleration (the
   alternative "inside the QP"): it keeps the pace and moves the waypoints off the path;
-- **toppra** (reference, if installed: ``pip install toppra``): the time-optimal parametrisation of a cubic spline
-  through the same waypoints, with the same velocity limits and the acceleration the discrete model allows
+- **toppra** (reference, if installed: ``pip install -e ".[reference]"``): the time-optimal parametrisation of a
+  cubic spline through the same waypoints, with the same velocity limits and the acceleration the discrete model allows
   (:math:`\\ddot q_{max} T_b / dt`), started at the current path velocity; its progress is the path share
   covered after K periods. Its result is not certified (toppra's path is a spline, not the chunk's polyline).
 
@@ -108,6 +108,14 @@ def _toppra_progress(path: np.ndarray, dq0: np.ndarray, velocity: np.ndarray, ac
     grid = np.linspace(0.0, n_steps, 20 * n_steps + 1)
     s_end = grid[int(np.argmin(np.linalg.norm(spline(grid) - q_end, axis=1)))]
     return float(s_end / n_steps)
+
+
+def _has_toppra() -> bool:
+    try:
+        import toppra  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _path_share(path: np.ndarray, point: np.ndarray) -> float:
@@ -238,7 +246,9 @@ def bench_retime(episodes: int = 10, seed: int = 0, quick: bool = False) -> str:
         "|---|---|---|---|---|---|",
         _line("retime (TOPP-style pass + certifying check)", m["retime"], run.cases),
         _line("QP projection, no rate radii (+ its check)", m["qp"], run.cases),
-        _line("toppra 0.6 (reference, spline path, not certified)", m["toppra"], run.cases),
+        _line("toppra 0.6 (reference, spline path, not certified)", m["toppra"], run.cases)
+        if _has_toppra()
+        else '| toppra | not installed: `pip install -e ".[reference]"` | | | | |',
         "",
         f"The time-scaling pass alone (`retime_path`, without the certifying check): p50"
         f" {np.median(run.pass_seconds) * 1e3:.3f} ms, p99 {np.percentile(run.pass_seconds, 99) * 1e3:.3f} ms."
