@@ -70,6 +70,7 @@ def _group_rows(
     t = int(group.t)
     where = f"{name}.candidates[{g}] end states"
     v_end = _values(critic, _with_task(group.end_obs, N, episode.task_id), N, batch_size, where)
+    v_end[_terminal_branches(episode, group, config.K)] = 0.0
     d = np.asarray(group.collisions).astype(np.float64)
     a = candidate_advantage(group.rewards, values[t], v_end, d, config.gamma)
     # Executed branch: the episode's own F at t. Other branches: F = 1 (= exp(0), a failure right at the end of
@@ -86,6 +87,32 @@ def _group_rows(
     )
 
 
+def _terminal_branches(episode: Episode, group: Any, K: int) -> np.ndarray:
+    """Which branches of a group end in a terminal state, whose value is zero, not the critic's.
+
+    A failed branch ended in its failure. The executed branch ends terminal when its end x_{t+K} is the episode's
+    last state and the episode terminated (success or failure, not the time limit). A non-executed branch that
+    succeeded is not marked in the files: its end state is bootstrapped.
+    """
+    terminal = np.asarray(group.failed).astype(bool).copy()
+    executed = int(group.executed)
+    ended = int(group.t) + K >= episode.length and (bool(episode.success) or bool(episode.failed))
+    terminal[executed] = terminal[executed] or ended
+    return terminal
+
+
+def _main_values(values: np.ndarray, episode: Episode) -> np.ndarray:
+    """V(x_0)..V(x_T) for the bootstrap: V(x_T) = 0 when the episode terminated (success or failure).
+
+    The critic is trained with a zero value after terminal states and never on x_T itself, so its output there is
+    meaningless (about 0.83 at success terminals, measured); only a time-limit end keeps the critic's V(x_T).
+    """
+    if bool(episode.success) or bool(episode.failed):
+        values = values.copy()
+        values[-1] = 0.0
+    return values
+
+
 def _episode_rows(
     episode: Episode, critic: CriticFn, config: LabelConfig, batch_size: int, name: str, stride: int
 ) -> dict[str, np.ndarray]:
@@ -95,7 +122,7 @@ def _episode_rows(
     values = _values(critic, _with_task(episode.obs, T + 1, episode.task_id), T + 1, batch_size, f"{name} x_0..x_T")
     parts: list[tuple[np.ndarray, ...]] = []
     if T >= K:
-        a = chunk_advantage(episode.rewards, values, collisions, K, config.gamma)[::stride]
+        a = chunk_advantage(episode.rewards, _main_values(values, episode), collisions, K, config.gamma)[::stride]
         f = failure_penalty(T, K, bool(episode.failed), int(episode.t_fail), config.W, config.kappa)[::stride]
         t = np.arange(0, T - K + 1, stride)
         parts.append(
@@ -163,19 +190,23 @@ def label_file(
 ) -> dict[str, Any]:
     """Label every episode of a file (this layout or robomimic's) and write the labels atomically.
 
-    Per episode: critic values V(x_0)..V(x_T); chunk advantage A_t^K (:func:`chunk_advantage`) and failure
-    penalty F_{t,K} (:func:`failure_penalty`) at the planning steps t = 0, K, 2K, ... <= T−K (every K-th entry);
-    Ā = A − λ_fail F. For every counterfactual group at t: :func:`candidate_advantage` of its N branches, with
-    F = the episode's F_{t,K} for the executed branch, and for the others F = 1 (exp(0), as if the failure came at
-    the chunk's last step) when their own branch failed within K steps, else 0. Rows of the executed branch
-    therefore duplicate the main-trajectory row at t up to the critic's value of x_{t+K}. Then, over the whole
-    file: Ã = :func:`standardize_by_task` of all rows grouped by task id, and :func:`binary_and_soft_labels`.
+    Per episode: critic values V(x_0)..V(x_T); chunk advantage A_t^K (:func:`chunk_advantage`) and failure penalty
+    F_{t,K} (:func:`failure_penalty`) at the planning steps t = 0, K, 2K, ... <= T−K (every K-th entry); Ā = A −
+    λ_fail F. A terminal state (the last state of an episode that succeeded or failed, the end of a failed branch)
+    is bootstrapped with a zero value, as the critic is trained. For every counterfactual group at t:
+    :func:`candidate_advantage` of its N branches, with F = the episode's F_{t,K} for the executed branch, and for
+    the others F = 1 (exp(0), as if the failure came at the chunk's last step) when their own branch failed within K
+    steps, else 0. Rows of the executed branch therefore duplicate the main-trajectory row at t up to the critic's
+    value of x_{t+K}. Then, over the whole file: Ã = :func:`standardize_by_task` of all rows grouped by task id, and
+    :func:`binary_and_soft_labels`.
     Every episode gets a ``labels`` group (empty when T < K and no groups), replacing old labels.
 
     Args:
         path: The HDF5 file.
         critic: ``critic(obs_batch) -> values``: obs_batch has the episode's obs keys with a leading batch axis,
-            the result one value per row (shape (B,) or (B, 1)).
+            the result one value per row (shape (B,) or (B, 1)); or an out-of-fold critic with
+            ``for_episode(index)`` (:class:`~safefilter.data.critic.folds.FoldedCritic`), which labels each episode
+            with the critic of its own fold.
         config: Label hyper-parameters.
         task_count: When given, every task id must lie in [0, task_count) and the summary lists all of them
             (tasks without rows with zero counts).
@@ -194,7 +225,7 @@ def label_file(
     """
     if not isinstance(config, LabelConfig):
         raise InputError(f"config: expected a LabelConfig, got {type(config).__name__}")
-    if not callable(critic):
+    if not callable(critic) and not hasattr(critic, "for_episode"):
         raise InputError(f"critic: expected a callable obs_batch -> values, got {type(critic).__name__}")
     check_int(batch_size, "batch_size", minimum=1)
     if task_count is not None:
@@ -204,12 +235,17 @@ def label_file(
     task_ids: list[int] = []
     task_names: dict[int, str] = {}
     with open_rollouts(path) as handle:
-        for index, (name, demo) in enumerate(demo_groups(handle).items()):
+        demos = demo_groups(handle)
+        if hasattr(critic, "check_episodes"):
+            critic.check_episodes(len(demos), str(path))
+        for index, (name, demo) in enumerate(demos.items()):
             episode = read_demo(demo)
             where = f"episode {index} ({name})"
             if task_count is not None and not 0 <= episode.task_id < task_count:
                 raise DatasetError(f"{path}: {where}: task_id {episode.task_id} outside [0, task_count = {task_count})")
-            per_episode.append(_episode_rows(episode, critic, config, batch_size, where, stride))
+            # An out-of-fold critic labels each episode with the critic that never saw it.
+            fn = critic.for_episode(index) if hasattr(critic, "for_episode") else critic
+            per_episode.append(_episode_rows(episode, fn, config, batch_size, where, stride))
             task_ids.append(int(episode.task_id))
             task_names.setdefault(int(episode.task_id), episode.task)
 

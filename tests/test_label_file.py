@@ -38,13 +38,13 @@ def _hand_labels() -> tuple[np.ndarray, np.ndarray]:
     # episode_a, V(x_j) = j, r = [1,0,1,0,1,0], d_3 = 1, t_fail = 6, chunk starts 0, 2, 4:
     #   A_0 = 1 + 0 + 0.25*2 - 0 = 1.5       F: lag 6-2 = 4 > W -> 0
     #   A_2 = 1 + 0 + 0 (H=0, d_3) - 2 = -1  F: lag 2 -> e^-2
-    #   A_4 = 1 + 0 + 0.25*6 - 4 = -1.5      F: lag 0 -> 1
-    a = np.array([1.5, -1.0 - math.exp(-2.0), -2.5])
+    #   A_4 = 1 + 0 + 0.25*0 - 4 = -3        F: lag 0 -> 1   (x_6 is terminal: the episode failed, V = 0)
+    a = np.array([1.5, -1.0 - math.exp(-2.0), -4.0])
     # episode_b, V(x_j) = j, r = 0, no failure, chunk starts 0, 2:
-    #   A_0 = 0.25*2 - 0 = 0.5 ; A_2 = 0.25*4 - 2 = -1
-    #   candidates at t=2 (V(x_2) = 2): n=0 (executed): 1 + 0.25*4 - 2 = 0, F = 0 (episode did not fail)
+    #   A_0 = 0.25*2 - 0 = 0.5 ; A_2 = 0.25*0 - 2 = -2   (x_4 is terminal: the episode succeeded, V = 0)
+    #   candidates at t=2 (V(x_2) = 2): n=0 (executed, ends in x_4): 1 + 0 - 2 = -1, F = 0 (episode did not fail)
     #                                   n=1: H = 0 -> 0 - 2 = -2, own branch failed -> F = 1 -> -3
-    b = np.array([0.5, -1.0, 0.0, -3.0])
+    b = np.array([0.5, -2.0, -1.0, -3.0])
     return a, b
 
 
@@ -67,10 +67,10 @@ def test_label_file_matches_hand_computation(rollouts: Path) -> None:
         np.testing.assert_allclose(labels["advantage_tilde"], tilde)
         np.testing.assert_array_equal(labels["binary"], (tilde >= -0.21).astype(int))
         np.testing.assert_allclose(labels["soft"], 1.0 / (1.0 + np.exp(-(tilde + 0.21) / 0.25)))
-    # task 0: Ã = [1.3321, -0.2551, -1.0770] -> two negatives; task 1: Ã = [1.0257, -0.0932, 0.6527, -1.5851] -> one
+    # task 0: Ã = [1.2073, 0.0340, -1.2414] -> one negative; task 1: Ã = [1.4500, -0.4833, 0.2900, -1.2567] -> two
     assert summary["rows"] == 7 and summary["main_rows"] == 5 and summary["candidate_rows"] == 2
-    assert summary["per_task"][0]["negatives"] == 2
-    assert summary["per_task"][1]["negatives"] == 1
+    assert summary["per_task"][0]["negatives"] == 1
+    assert summary["per_task"][1]["negatives"] == 2
     assert summary["per_task"][2]["rows"] == 0
     assert summary["negative_share"] == pytest.approx(3 / 7)
     # the episodes themselves are untouched
@@ -85,7 +85,8 @@ def test_robomimic_layout_is_labelled(tmp_path: Path) -> None:
     labels, _ = read_labels(path, 0)
     v = states[0].sum(axis=1)
     r = [0, 0, 0, 0, 0, 1.0]
-    by_hand = [r[t] + 0.5 * r[t + 1] + 0.25 * v[t + 2] - v[t] for t in (0, 2, 4)]
+    v_boot = np.append(v[:-1], 0.0)  # a demonstration ends in success: x_T is terminal, its value 0
+    by_hand = [r[t] + 0.5 * r[t + 1] + 0.25 * v_boot[t + 2] - v[t] for t in (0, 2, 4)]
     np.testing.assert_allclose(labels["advantage"], by_hand)
 
 

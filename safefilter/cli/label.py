@@ -23,6 +23,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--critic-hidden", default="256,256", help="hidden layer widths of the critic MLP")
     parser.add_argument("--critic-activation", default="relu", choices=("relu", "tanh"))
     parser.add_argument(
+        "--critic-folds",
+        type=int,
+        default=5,
+        help="k-fold by episode: each episode is labelled by a critic trained without it (1: one in-sample critic)",
+    )
+    parser.add_argument(
         "--critic-velocity", action="store_true", help="feed the joint velocities to the critic (v1 labels did)"
     )
     parser.set_defaults(run=run)
@@ -41,6 +47,7 @@ def _widths(text: str, option: str) -> tuple[int, ...]:
 
 def run(args: argparse.Namespace) -> int:
     """Label the file (training and saving a critic beside it unless ``--critic`` names one); print the summary."""
+    from safefilter.data.critic.folds import FOLDS_FILE, FoldedCritic, train_folded_critic
     from safefilter.data.critic.model import Critic
     from safefilter.data.critic.network import CriticConfig
     from safefilter.data.critic.train import train_critic
@@ -49,8 +56,11 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.data.rollouts.read import iter_episodes
 
     path = Path(args.rollouts)
+    if args.critic_folds < 1:
+        raise InputError(f"--critic-folds: expected an integer >= 1, got {args.critic_folds}")
     if args.critic:
-        critic = Critic.load(args.critic)
+        folded = (Path(args.critic) / FOLDS_FILE).is_file()
+        critic = FoldedCritic.load(args.critic) if folded else Critic.load(args.critic)
     else:
         episodes = list(iter_episodes(path))
         critic_config = CriticConfig(
@@ -61,7 +71,12 @@ def run(args: argparse.Namespace) -> int:
             hidden=_widths(args.critic_hidden, "--critic-hidden"),
             activation=args.critic_activation,
         )
-        critic = train_critic(episodes, n_tasks=len(FAMILY_NAMES), config=critic_config)
+        if args.critic_folds == 1:
+            critic = train_critic(episodes, n_tasks=len(FAMILY_NAMES), config=critic_config)
+        else:
+            critic = train_folded_critic(
+                episodes, n_tasks=len(FAMILY_NAMES), config=critic_config, folds=args.critic_folds
+            )
         critic.save(path.parent / "critic")
     config = LabelConfig(tau_A=args.tau_a)
     summary = label_file(path, critic, config=config, task_count=len(FAMILY_NAMES), stride=args.stride)
