@@ -26,7 +26,6 @@ import scipy.sparse as sparse
 from safefilter.core import (
     InputError,
     State,
-    Status,
     Verdict,
     Violation,
     ViolationKind,
@@ -368,16 +367,10 @@ class Repair:
         report.active_constraints = [labels[i] for i in active if labels[i]]
         timings = dict(verdict.timings)
         timings["repair"] = time.perf_counter() - t_start
-        return Verdict(
-            passed=True,
-            status=Status.REPAIRED,
-            reasons=[],
-            flags=verdict.flags,
-            min_distance=verdict.min_distance,
-            timings=timings,
-            chunk=candidate,
-            waypoints=verdict.waypoints,
-            info={
+        return verdict.repaired(
+            candidate,
+            timings,
+            {
                 "repair": report,
                 "original_reasons": list(original.reasons),
                 "deviation_max": report.deviation_max,

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safefilter.core import State, Status, Verdict, ViolationKind
+from safefilter.core import State, Verdict, ViolationKind
 from safefilter.kinematic.action_space import EEDelta, chunk_from_waypoints, ee_deltas_tracking
 from safefilter.kinematic.checker import KinematicChecker
 
@@ -279,16 +279,10 @@ class Retimer:
             float(np.linalg.norm(robot.frame_pose(a)[:3, 3] - robot.frame_pose(b)[:3, 3]))
             for a, b in zip(verdict.waypoints, waypoints)
         )
-        return Verdict(
-            passed=True,
-            status=Status.REPAIRED,
-            reasons=[],
-            flags=verdict.flags,
-            min_distance=verdict.min_distance,
-            timings=dict(verdict.timings),
-            chunk=chunk,
-            waypoints=verdict.waypoints,
-            info={
+        return verdict.repaired(
+            chunk,
+            dict(verdict.timings),
+            {
                 "retimed": True,
                 "progress": timing.progress,
                 "s": timing.s,

@@ -211,6 +211,20 @@ class Verdict:
     def reject(cls, reasons: list[Violation], **kwargs: Any) -> Verdict:
         return cls(passed=False, status=Status.REJECT, reasons=reasons, **kwargs)
 
+    def repaired(self, chunk: np.ndarray, timings: dict[str, float], info: dict[str, Any]) -> Verdict:
+        """The REPAIRED verdict of ``chunk``, from this passing check of it (flags, distance, waypoints kept)."""
+        return Verdict(
+            passed=True,
+            status=Status.REPAIRED,
+            reasons=[],
+            flags=self.flags,
+            min_distance=self.min_distance,
+            timings=timings,
+            chunk=chunk,
+            waypoints=self.waypoints,
+            info=info,
+        )
+
     def summary(self) -> str:
         head = f"{self.status.value.upper():8s} min_distance={self.min_distance * 1e3:+.1f} mm"
         if not self.reasons:
