@@ -16,6 +16,33 @@ OBS_KEYS = ("agentview_rgb", "joint_pos", "joint_vel", "ee_pose", "object_poses"
 
 
 @dataclass
+class BranchOutcomes:
+    r"""What became of each candidate of a group when it was executed and then continued for the horizon.
+
+    Each candidate n is executed for its K steps from the group's saved state, then continued for up to H steps
+    (``horizon``) by M continuations (the noise-free expert, or seeded base-policy samples); the simulator is
+    rolled back after each. Times count control steps from the group's planning step t.
+
+    Attributes:
+        failed: A failure event (collision, drop, limit reflex, joint limit) within the K + H steps, shape (N, M).
+        t_fail: Step of that failure after t (1..K+H), -1 when none, shape (N, M).
+        success: The task succeeded within the K + H steps, shape (N, M).
+        returns: Discounted return :math:`\sum_{j<K+H} \gamma^j r_{t+j}` of the K + H steps, shape (N, M).
+        precheck: The deployed kinematic precheck passed the candidate at the group's state, shape (N,).
+    """
+
+    failed: np.ndarray
+    t_fail: np.ndarray
+    success: np.ndarray
+    returns: np.ndarray
+    precheck: np.ndarray
+
+
+#: The datasets of :class:`BranchOutcomes` (``candidates/outcomes/<name>`` in a rollouts file).
+OUTCOME_FIELDS = ("failed", "t_fail", "success", "returns", "precheck")
+
+
+@dataclass
 class CandidateGroup:
     """The N candidate chunks drawn at one planning step, each executed for K steps from the same saved state.
 
@@ -28,6 +55,7 @@ class CandidateGroup:
             image is the one held from the planning step: branches are not rendered).
         failed: Whether each branch hit a failure event within its K steps, shape (N,).
         executed: Which candidate the episode went on with.
+        outcomes: Each candidate's own outcome over the horizon, when the rollout scored them (causal labels).
     """
 
     t: int
@@ -37,6 +65,7 @@ class CandidateGroup:
     end_obs: dict[str, np.ndarray]
     failed: np.ndarray
     executed: int
+    outcomes: BranchOutcomes | None = None
 
 
 @dataclass

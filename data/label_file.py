@@ -19,6 +19,7 @@ from safefilter.data.labels import (
     LabelConfig,
     binary_and_soft_labels,
     candidate_advantage,
+    causal_advantage,
     chunk_advantage,
     failure_penalty,
     failure_penalty_at,
@@ -113,10 +114,38 @@ def _main_values(values: np.ndarray, episode: Episode) -> np.ndarray:
     return values
 
 
+def _causal_rows(episode: Episode, config: LabelConfig, name: str) -> list[tuple[np.ndarray, ...]]:
+    """(chunk_start, Ā, collision, candidate_index) of every scored candidate: Ā = A_n − λ_fail F_n."""
+    parts = []
+    for g, group in enumerate(episode.candidates):
+        if group.outcomes is None:
+            raise DatasetError(
+                f"{name}.candidates[{g}]: causal labels need rollouts whose candidates were scored by their own "
+                "outcome (safefilter rollout --outcomes expert|policy)"
+            )
+        N, K_group = np.asarray(group.chunks).shape[:2]
+        if K_group != config.K:
+            raise DatasetError(f"{name}.candidates[{g}]: chunks have K = {K_group}, config.K = {config.K}")
+        a, f = causal_advantage(group.outcomes.returns, np.asarray(group.outcomes.failed).astype(bool))
+        d = np.asarray(group.collisions).astype(np.float64)
+        parts.append(
+            (
+                np.full(N, int(group.t), dtype=np.int64),
+                safety_aware_advantage(a, f, config.lambda_fail),
+                d[:, 1:].any(axis=1).astype(np.int8),
+                np.arange(N, dtype=np.int64),
+            )
+        )
+    return parts
+
+
 def _episode_rows(
-    episode: Episode, critic: CriticFn, config: LabelConfig, batch_size: int, name: str, stride: int
+    episode: Episode, critic: CriticFn | None, config: LabelConfig, batch_size: int, name: str, stride: int
 ) -> dict[str, np.ndarray]:
     """Ā and the bookkeeping columns of one episode (chunk starts every ``stride`` steps, then the groups)."""
+    if config.mode == "causal":
+        return _columns(_causal_rows(episode, config, name))
+    assert critic is not None
     K, T = config.K, episode.length
     collisions = np.asarray(episode.collisions).astype(np.float64)
     values = _values(critic, _with_task(episode.obs, T + 1, episode.task_id), T + 1, batch_size, f"{name} x_0..x_T")
@@ -135,6 +164,10 @@ def _episode_rows(
         )
     for g in range(len(episode.candidates)):
         parts.append(_group_rows(episode, g, values, critic, config, batch_size, name))
+    return _columns(parts)
+
+
+def _columns(parts: list[tuple[np.ndarray, ...]]) -> dict[str, np.ndarray]:
     columns = {"chunk_start": np.int64, "advantage": np.float64, "collision": np.int8, "candidate_index": np.int64}
     return {
         key: np.concatenate([part[i] for part in parts]).astype(dtype) if parts else np.zeros(0, dtype=dtype)
@@ -182,7 +215,7 @@ def _summary(
 
 def label_file(
     path: PathLike,
-    critic: CriticFn,
+    critic: CriticFn | None,
     config: LabelConfig = DEFAULT_CONFIG,
     task_count: int | None = None,
     batch_size: int = 256,
@@ -199,6 +232,10 @@ def label_file(
     steps, else 0. Rows of the executed branch therefore duplicate the main-trajectory row at t up to the critic's
     value of x_{t+K}. Then, over the whole file: Ã = :func:`standardize_by_task` of all rows grouped by task id, and
     :func:`binary_and_soft_labels`.
+    In the ``causal`` mode (``config.mode``) only the scored candidates of the groups are labelled, each by its own
+    branch outcome: Ā = A_n − λ_fail F_n with the group-relative Monte-Carlo advantage A_n and the failure
+    probability F_n of :func:`~safefilter.data.labels.causal_advantage`; no critic enters. The standardization and
+    the thresholds are the same.
     Every episode gets a ``labels`` group (empty when T < K and no groups), replacing old labels.
 
     Args:
@@ -206,7 +243,7 @@ def label_file(
         critic: ``critic(obs_batch) -> values``: obs_batch has the episode's obs keys with a leading batch axis,
             the result one value per row (shape (B,) or (B, 1)); or an out-of-fold critic with
             ``for_episode(index)`` (:class:`~safefilter.data.critic.folds.FoldedCritic`), which labels each episode
-            with the critic of its own fold.
+            with the critic of its own fold. Ignored (None is fine) in the ``causal`` mode.
         config: Label hyper-parameters.
         task_count: When given, every task id must lie in [0, task_count) and the summary lists all of them
             (tasks without rows with zero counts).
@@ -225,7 +262,9 @@ def label_file(
     """
     if not isinstance(config, LabelConfig):
         raise InputError(f"config: expected a LabelConfig, got {type(config).__name__}")
-    if not callable(critic) and not hasattr(critic, "for_episode"):
+    if config.mode == "causal":
+        critic = None  # causal labels are Monte-Carlo outcomes; no critic enters them
+    elif not callable(critic) and not hasattr(critic, "for_episode"):
         raise InputError(f"critic: expected a callable obs_batch -> values, got {type(critic).__name__}")
     check_int(batch_size, "batch_size", minimum=1)
     if task_count is not None:
@@ -236,7 +275,7 @@ def label_file(
     task_names: dict[int, str] = {}
     with open_rollouts(path) as handle:
         demos = demo_groups(handle)
-        if hasattr(critic, "check_episodes"):
+        if critic is not None and hasattr(critic, "check_episodes"):
             critic.check_episodes(len(demos), str(path))
         for index, (name, demo) in enumerate(demos.items()):
             episode = read_demo(demo)

@@ -28,9 +28,11 @@ import numpy as np
 from safefilter.core import InputError, as_float_array, check_int, check_real
 
 __all__ = [
+    "LABEL_MODES",
     "LabelConfig",
     "binary_and_soft_labels",
     "candidate_advantage",
+    "causal_advantage",
     "chunk_advantage",
     "failure_penalty",
     "failure_penalty_at",
@@ -38,6 +40,10 @@ __all__ = [
     "standardize_by_task",
     "task_statistics",
 ]
+
+
+#: How chunks are labelled: the paper's equations, or each candidate's own branch outcome.
+LABEL_MODES = ("paper", "causal")
 
 
 @dataclass(frozen=True)
@@ -53,6 +59,9 @@ class LabelConfig:
         eps: :math:`\\epsilon` of the per-task standardization, ``1e-4``.
         tau_A: Pass threshold :math:`\\tau_A` on the standardized advantage :math:`\\tilde A`, ``-0.21``.
         tau_temp: Temperature :math:`\\tau_{temp}` of the soft label, ``0.25``.
+        mode: ``"paper"``: the paper's critic advantage and delayed penalty (the main trajectory's windows and the
+            counterfactual groups); ``"causal"``: every candidate by its own branch outcome
+            (:func:`causal_advantage`; needs rollouts that scored their candidates).
     """
 
     K: int = 5
@@ -63,8 +72,11 @@ class LabelConfig:
     eps: float = 1e-4
     tau_A: float = -0.21
     tau_temp: float = 0.25
+    mode: str = "paper"
 
     def __post_init__(self) -> None:
+        if self.mode not in LABEL_MODES:
+            raise InputError(f"mode: expected one of {list(LABEL_MODES)}, got {self.mode!r}")
         check_int(self.K, "K", minimum=1)
         _check_gamma(self.gamma)
         check_int(self.W, "W", minimum=0)
@@ -220,6 +232,33 @@ def candidate_advantage(rewards: Any, v_start: Any, v_end: Any, collisions: Any,
     discounts = gamma ** np.arange(K, dtype=np.float64)
     mask = np.prod(1.0 - d[:, 1:], axis=1)
     return r @ discounts + gamma**K * mask * v1 - float(v0)
+
+
+def causal_advantage(returns: Any, failed: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Group-relative Monte-Carlo advantage and failure probability of the N candidates drawn at one state.
+
+    Each candidate n was executed and continued M times (:class:`~safefilter.data.episode.BranchOutcomes`):
+
+    .. math::
+
+        G_n = \\frac{1}{M} \\sum_m G_{n,m}, \\qquad A_n = G_n - \\frac{1}{N} \\sum_{n'} G_{n'}, \\qquad
+        F_n = \\frac{1}{M} \\sum_m \\mathbb{1}[\\text{branch } (n, m) \\text{ failed within } K + H].
+
+    The baseline is the group's own mean return, not a critic: the shared V(x_t), and its noise, cancel.
+
+    Args:
+        returns: Discounted returns G_{n,m}, shape (N, M).
+        failed: Failure flags, shape (N, M).
+
+    Returns:
+        ``(A, F)``, both shape (N,).
+    """
+    g = _array(returns, "returns", (None, None), "(N, M)")
+    f = _flags(failed, "failed", g.shape, _sym("(N, M)", g.shape))
+    if g.shape[0] < 1 or g.shape[1] < 1:
+        raise InputError(f"returns: expected shape (N, M) with N, M >= 1, got {g.shape}")
+    mean = g.mean(axis=1)
+    return mean - mean.mean(), f.mean(axis=1)
 
 
 def failure_penalty_at(chunk_end: Any, failed: bool, t_fail: int, W: int = 20, kappa: float = 3.0) -> np.ndarray:

@@ -53,9 +53,11 @@ FAMILY_NOISE = {
     "two_stage": NoiseConfig(sigma_m=0.003, overshoot=0.04, wrong_direction=0.03, early_release=0.05),
 }
 
-#: Per-family noise of the ``slow`` profile (same failure modes, re-tuned for 30-60 % success at its pace).
+#: Per-family noise of the ``slow`` profile (same failure modes, re-tuned for 30-60 % success at its pace). Reach's
+#: jitter is 8 mm per step: at the 17 mm tuned under the ``ideal`` controller every reach episode ended in a limit
+#: reflex within 5 steps under the default ``reflex`` controller (docs/data.md).
 SLOW_FAMILY_NOISE = {
-    "reach": NoiseConfig(sigma_m=0.017, overshoot=0.13, wrong_direction=0.13, early_release=0.0),
+    "reach": NoiseConfig(sigma_m=0.008, overshoot=0.13, wrong_direction=0.13, early_release=0.0),
     "pick_place": NoiseConfig(sigma_m=0.003, overshoot=0.036, wrong_direction=0.03, early_release=0.048),
     "push": NoiseConfig(sigma_m=0.005, overshoot=0.15, wrong_direction=0.10, early_release=0.0),
     "two_stage": NoiseConfig(sigma_m=0.003, overshoot=0.024, wrong_direction=0.018, early_release=0.03),

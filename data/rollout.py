@@ -4,6 +4,8 @@ At every planning step t (every K steps) the policy draws N candidates from the 
 ξ_i (seeds derived from the episode seed, t and i). With counterfactual branches on, candidates 1..N-1 are each
 executed for K steps from a saved simulator state, recorded, and rolled back; candidate 0 — the base policy's first
 sample — is then executed for real. Every executed step carries its d^collision flag from the kinematic precheck.
+With ``outcomes`` set, every candidate (the executed one included) is instead scored by its own outcome: executed
+and then continued for a horizon from the saved state (:mod:`safefilter.data.outcomes`), the causal labels' input.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from safefilter.core import InputError
 from safefilter.data.episode import OBS_KEYS, CandidateGroup, Episode
+from safefilter.data.outcomes import BranchScorer, OutcomeConfig
 from safefilter.data.policy import DEFAULT_PROFILE, ScriptedPolicy, get_profile
 from safefilter.data.sim.env import TaskEnv
 from safefilter.data.sim.world import LIMIT_MODES
@@ -34,6 +37,8 @@ class RolloutConfig:
         limits: The simulated controller at the velocity and acceleration limits: ``reflex`` (a refused target is
             the failure ``limit_reflex``, which the labels see), ``clamp`` or ``ideal`` (the shipped datasets,
             which predate the modes).
+        outcomes: Score every candidate by its own execution and continuation (causal labels); None: the paper's
+            K-step branches only.
     """
 
     K: int = 5
@@ -43,9 +48,12 @@ class RolloutConfig:
     image_size: int = 64
     profile: str = DEFAULT_PROFILE
     limits: str = "reflex"
+    outcomes: OutcomeConfig | None = None
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
+        if self.outcomes is not None and not isinstance(self.outcomes, OutcomeConfig):
+            raise InputError(f"outcomes: expected an OutcomeConfig or None, got {type(self.outcomes).__name__}")
         if self.limits not in LIMIT_MODES:
             raise InputError(f"limits: expected one of {list(LIMIT_MODES)}, got {self.limits!r}")
 
@@ -97,13 +105,19 @@ def rollout_episode(
     actions, rewards, collisions, dones = [], [], [0.0], []
     groups: list[CandidateGroup] = []
     failure, t_fail, success, done = "", -1, False, False
+    scorer = BranchScorer(env, policy, config.outcomes) if config.outcomes is not None else None
+    gripper_command, q_previous = -1.0, env.world.q.copy()
     while not done:
         t = len(actions)
         chunks = np.stack([policy.sample(obs, candidate_seed(seed, t, i)) for i in range(config.n_candidates)])
-        if config.counterfactual and config.n_candidates > 1:
+        if scorer is not None:
+            state = env.filter_state(obs, False, gripper_command, q_previous)
+            groups.append(scorer.score(chunks, t, seed, state, collisions[-1]))
+        elif config.counterfactual and config.n_candidates > 1:
             groups.append(_branches(env, chunks, t, collisions[-1], K))
         executed_rewards, executed_flags, executed_failed = [], [], False
         for action in chunks[0]:
+            gripper_command, q_previous = float(action[6]), env.world.q.copy()
             obs, reward, terminated, truncated, info = env.step(action)
             if agreement is not None:
                 agreement.add(info["collision"], info["pybullet_contact"])

@@ -128,3 +128,35 @@ def test_bad_arguments_and_files(rollouts: Path, tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="no such rollouts file"):
         label_file(tmp_path / "missing.h5", critic, CONFIG)
     assert read_labels(rollouts, 0) is None  # nothing was written
+
+
+def test_causal_mode_labels_each_candidate_by_its_own_outcome(tmp_path: Path) -> None:
+    from safefilter.data.episode import BranchOutcomes
+    from safefilter.data.labels import LabelConfig
+
+    b = episode_b()
+    # Two continuations per candidate: candidate 0 succeeds in both (returns 0.5, 0.3), candidate 1 fails in one.
+    b.candidates[0].outcomes = BranchOutcomes(
+        failed=np.array([[False, False], [True, False]]),
+        t_fail=np.array([[-1, -1], [2, -1]]),
+        success=np.array([[True, True], [False, False]]),
+        returns=np.array([[0.5, 0.3], [0.0, 0.0]]),
+        precheck=np.array([True, False]),
+    )
+    path = tmp_path / "scored.hdf5"
+    write_episodes(path, [episode_a(), b])
+    config = LabelConfig(K=2, mode="causal")
+    summary = label_file(path, None, config)  # no critic enters
+    # G = [0.4, 0.0], A = G - mean(G) = [0.2, -0.2], F = [0, 0.5]; Ā = A - F = [0.2, -0.7]
+    labels, stored = read_labels(path, 1)
+    assert stored.mode == "causal"
+    np.testing.assert_allclose(labels["advantage"], [0.2, -0.7])
+    np.testing.assert_array_equal(labels["candidate_index"], [0, 1])
+    np.testing.assert_array_equal(labels["chunk_start"], [2, 2])
+    np.testing.assert_array_equal(labels["binary"], [1, 0])  # Ã = [1, -1]
+    assert summary["main_rows"] == 0 and summary["rows"] == 2
+    assert len(read_labels(path, 0)[0]["binary"]) == 0  # episode_a drew no groups: nothing to label causally
+    unscored = tmp_path / "unscored.hdf5"
+    write_episodes(unscored, [episode_b()])
+    with pytest.raises(DatasetError, match="--outcomes"):
+        label_file(unscored, None, config)

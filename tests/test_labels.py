@@ -153,3 +153,19 @@ def test_label_config() -> None:
 def test_bad_inputs_raise_input_error(call, pattern) -> None:
     with pytest.raises(InputError, match=pattern):
         call()
+
+
+def test_causal_advantage_is_group_relative() -> None:
+    from safefilter.data.labels import LabelConfig, causal_advantage
+
+    a, f = causal_advantage([[1.0, 0.0], [0.0, 0.0], [0.5, 0.5]], [[0, 1], [1, 1], [0, 0]])
+    np.testing.assert_allclose(a, [1 / 6, -1 / 3, 1 / 6])  # G = [0.5, 0, 0.5] minus the group mean 1/3
+    np.testing.assert_allclose(f, [0.5, 1.0, 0.0])
+    shifted, _ = causal_advantage([[11.0, 10.0], [10.0, 10.0], [10.5, 10.5]], [[0, 1], [1, 1], [0, 0]])
+    np.testing.assert_allclose(shifted, a)  # a shared offset of the returns (a shared V(x_t)) cancels
+    with pytest.raises(InputError, match="failed"):
+        causal_advantage([[1.0]], [[2]])
+    with pytest.raises(InputError, match="returns"):
+        causal_advantage([1.0, 2.0], [[0], [1]])
+    with pytest.raises(InputError, match="mode"):
+        LabelConfig(mode="oracle")

@@ -23,6 +23,12 @@ Layout (``format="safefilter-rollouts"``, ``format_version=1``)
             failed                      (G, N)
             executed                    (G,)            candidate the episode went on with
             end_obs/<key>               (G, N, ...)     x_{t+K} of each branch
+            outcomes/                   only when the rollout scored the candidates (causal labels; M continuations)
+                failed                  (G, N, M)       failure within the chunk and the horizon
+                t_fail                  (G, N, M)       its step after t (1..K+H), -1 when none
+                success                 (G, N, M)
+                returns                 (G, N, M)       discounted return of the K + H steps
+                precheck                (G, N)          the deployed precheck passed the candidate at x_t
         labels/                         written by :func:`~safefilter.data.label_file.label_file` or
                                         :func:`~safefilter.data.rollouts.write.write_labels_all` (M rows)
                                         attrs: the LabelConfig fields (K, gamma, W, kappa, lambda_fail, eps, tau_A,
@@ -77,7 +83,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from safefilter.core import InputError, check_int
-from safefilter.data.episode import CandidateGroup, Episode
+from safefilter.data.episode import BranchOutcomes, CandidateGroup, Episode
 from safefilter.data.labels import LabelConfig
 
 __all__ = [
@@ -202,6 +208,28 @@ def _check_candidates(episode: Episode, T: int, where: str) -> None:
         for key, value in group.end_obs.items():
             tail = np.asarray(episode.obs[key]).shape[1:]
             check_numeric_array(value, f"{name}.end_obs[{key!r}]", (N, *tail))
+        scored = group.outcomes is not None
+        if g > 0 and scored != (episode.candidates[0].outcomes is not None):
+            raise InputError(f"{name}.outcomes: either every group of an episode has outcomes or none")
+        if scored:
+            M = _check_outcomes(group.outcomes, N, f"{name}.outcomes")
+            first = np.shape(episode.candidates[0].outcomes.failed)[1]  # type: ignore[union-attr]
+            if M != first:
+                raise InputError(f"{name}.outcomes: every group of an episode needs the same M = {first}, got {M}")
+
+
+def _check_outcomes(outcomes: object, N: int, name: str) -> int:
+    """Shapes of one group's outcomes; returns M."""
+    if not isinstance(outcomes, BranchOutcomes):
+        raise InputError(f"{name}: expected BranchOutcomes, got {type(outcomes).__name__}")
+    failed = check_numeric_array(outcomes.failed, f"{name}.failed", (N, None))
+    M = failed.shape[1]
+    if M < 1:
+        raise InputError(f"{name}.failed: expected shape (N, M) with M >= 1, got {failed.shape}")
+    for field in ("t_fail", "success", "returns"):
+        check_numeric_array(getattr(outcomes, field), f"{name}.{field}", (N, M))
+    check_numeric_array(outcomes.precheck, f"{name}.precheck", (N,))
+    return M
 
 
 def check_episode(episode: Episode, where: str) -> int:

@@ -32,7 +32,7 @@ import h5py
 import numpy as np
 
 from safefilter.core import DatasetError, InputError, check_int
-from safefilter.data.episode import CandidateGroup, Episode
+from safefilter.data.episode import OUTCOME_FIELDS, BranchOutcomes, CandidateGroup, Episode
 from safefilter.data.labels import LabelConfig
 from safefilter.data.rollouts.format import (
     DEMO_NAME,
@@ -50,6 +50,7 @@ __all__ = [
     "Demo",
     "as_dataset_error",
     "candidate_arrays",
+    "candidate_outcomes",
     "candidate_shape",
     "demo_group",
     "demo_groups",
@@ -423,10 +424,40 @@ def candidate_shape(demo: h5py.Group) -> CandidateShape | None:
     return CandidateShape(t=t, N=int(chunks.shape[1]), K=int(chunks.shape[2]))
 
 
+@_reads_hdf5
+def candidate_outcomes(demo: h5py.Group) -> dict[str, np.ndarray] | None:
+    """The groups' :class:`~safefilter.data.episode.BranchOutcomes` as whole arrays (G, N, M) and precheck (G, N).
+
+    Returns:
+        field -> array, or None when the rollout did not score its candidates.
+
+    Raises:
+        DatasetError: when a field is missing or its shape does not match ``candidates/chunks``.
+    """
+    if "candidates" not in demo or "outcomes" not in demo["candidates"]:
+        return None
+    where = f"{location(demo)}/candidates/outcomes"
+    group = _group(demo["candidates"], "outcomes", f"{location(demo)}/candidates")
+    missing = [f for f in OUTCOME_FIELDS if f not in group]
+    if missing:
+        raise DatasetError(f"{where}: missing {missing}")
+    shape = candidate_shape(demo)
+    assert shape is not None
+    G, N = len(shape.t), shape.N
+    arrays = {}
+    with as_dataset_error():
+        failed = check_numeric_array(_dataset(group, "failed", where)[()], f"{where}/failed", (G, N, None))
+        for field in OUTCOME_FIELDS:
+            expected = (G, N) if field == "precheck" else (G, N, failed.shape[2])
+            arrays[field] = check_numeric_array(_dataset(group, field, where)[()], f"{where}/{field}", expected)
+    return arrays
+
+
 def _candidates(demo: h5py.Group) -> list[CandidateGroup]:
     arrays, end_obs = candidate_arrays(demo)
     if not arrays:
         return []
+    outcomes = candidate_outcomes(demo)
     return [
         CandidateGroup(
             t=int(arrays["t"][g]),
@@ -436,6 +467,7 @@ def _candidates(demo: h5py.Group) -> list[CandidateGroup]:
             end_obs={key: value[g] for key, value in end_obs.items()},
             failed=arrays["failed"][g],
             executed=int(arrays["executed"][g]),
+            outcomes=None if outcomes is None else BranchOutcomes(**{f: outcomes[f][g] for f in OUTCOME_FIELDS}),
         )
         for g in range(len(arrays["t"]))
     ]

@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 
 from safefilter.core import DatasetError, InputError
-from safefilter.data.episode import Episode
+from safefilter.data.episode import OUTCOME_FIELDS, Episode
 from safefilter.data.labels import LabelConfig
 from safefilter.data.rollouts.format import (
     FORMAT,
@@ -48,6 +48,10 @@ def _write_candidates(demo: h5py.Group, episode: Episode, compression: str | Non
     end_obs = cand.create_group("end_obs")
     for key in episode.obs:
         _create(end_obs, key, np.stack([np.asarray(g.end_obs[key]) for g in groups]), compression)
+    if groups[0].outcomes is not None:
+        outcomes = cand.create_group("outcomes")
+        for field in OUTCOME_FIELDS:
+            outcomes.create_dataset(field, data=np.stack([np.asarray(getattr(g.outcomes, field)) for g in groups]))
 
 
 def write_demo(data: h5py.Group, name: str, episode: Episode, compression: str | None = "gzip") -> int:

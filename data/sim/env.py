@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import gymnasium
 import numpy as np
 
-from safefilter.core import InputError, ViolationKind, as_float_array, check_int
+from safefilter.core import InputError, State, ViolationKind, as_float_array, check_int
 from safefilter.data.sim.tasks import FAMILIES, Layout, TaskFamily
 from safefilter.data.sim.world import BLEND_S, TABLE_TOP_Z, World, parked_pose
 from safefilter.kinematic.action_space import JointPosition
@@ -146,6 +146,30 @@ class TaskEnv(gymnasium.Env):
             "reflex": world.reflex,
         }
         return self._observation(), float(success), terminated, truncated, info
+
+    def filter_state(
+        self, obs: dict[str, np.ndarray], with_image: bool, gripper_command: float, q_previous: np.ndarray
+    ) -> State:
+        """The filter's view of the environment: commanded joints, their velocity, and the learned layer's extras.
+
+        The velocity is that of the last commanded step, :math:`(q_t - q_{t-1}) / \\Delta t` (the fingers': the
+        controller's own finger model). ``gripper_command`` is the last executed gripper action: the safe hold
+        repeats it, since this simulator's magnetic grasp reads the command's sign, not the finger opening.
+        """
+        world = self.world
+        dq = (world.q - q_previous) / world.action_space.dt
+        fingers = self.robot.gripper_indices
+        dq[fingers] = world._dq_commanded()[fingers]
+        extras = {key: obs[key] for key in ("ee_pose", "object_poses", "goal")}
+        extras["gripper_command"] = np.array([gripper_command])
+        return State(
+            q=world.q.copy(),
+            dq=dq,
+            image=obs["agentview_rgb"] if with_image else None,
+            instruction=self.instruction,
+            t=int(self.steps),
+            obs=extras,
+        )
 
     def snapshot(self) -> tuple[object, ...]:
         """Save the episode's state (simulator, grasp, step counter, held image) for a counterfactual branch."""

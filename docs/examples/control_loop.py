@@ -21,7 +21,7 @@ import safefilter as sf
 from safefilter.data.policy import env_and_policy
 from safefilter.data.rollout import candidate_seed
 from safefilter.data.sim.env import TaskEnv
-from safefilter.eval.closed_loop import checkpoint_profile, state_from_env
+from safefilter.eval.closed_loop import checkpoint_profile
 
 CONTROL_PERIOD_S = 0.05  # 20 Hz
 
@@ -73,7 +73,7 @@ def run(seconds: float, family: str = "pick_place", checkpoint: str | None = Non
     while time.perf_counter() < end:
         deadline = next_tick + CONTROL_PERIOD_S
         if not plan:
-            state = state_from_env(env, obs, False, gripper, q_previous)
+            state = env.filter_state(obs, False, gripper, q_previous)
             t = int(env.steps)
             start = time.perf_counter()
             decision = scheduler.step(

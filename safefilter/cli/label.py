@@ -18,6 +18,13 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--stride", type=int, default=1, help="label a chunk every STRIDE steps (K: planning steps)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tau-a", type=float, default=-0.21, help="τ_A, the label threshold on Ã (paper: -0.21)")
+    parser.add_argument(
+        "--mode",
+        choices=("paper", "causal"),
+        default="paper",
+        help="paper: the critic advantage and delayed penalty; causal: each scored candidate by its own outcome "
+        "(rollouts made with --outcomes; no critic)",
+    )
     parser.add_argument("--critic-rounds", type=int, default=10, help="PPO value rounds (returns recomputed)")
     parser.add_argument("--critic-epochs", type=int, default=20, help="passes over the data per round")
     parser.add_argument("--critic-hidden", default="256,256", help="hidden layer widths of the critic MLP")
@@ -56,6 +63,11 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.data.rollouts.read import iter_episodes
 
     path = Path(args.rollouts)
+    config = LabelConfig(tau_A=args.tau_a, mode=args.mode)
+    if args.mode == "causal":
+        summary = label_file(path, None, config=config, task_count=len(FAMILY_NAMES))
+        print(json.dumps(summary, indent=2, default=float))
+        return 0
     if args.critic_folds < 1:
         raise InputError(f"--critic-folds: expected an integer >= 1, got {args.critic_folds}")
     if args.critic:
@@ -78,7 +90,6 @@ def run(args: argparse.Namespace) -> int:
                 episodes, n_tasks=len(FAMILY_NAMES), config=critic_config, folds=args.critic_folds
             )
         critic.save(path.parent / "critic")
-    config = LabelConfig(tau_A=args.tau_a)
     summary = label_file(path, critic, config=config, task_count=len(FAMILY_NAMES), stride=args.stride)
     print(json.dumps(summary, indent=2, default=float))
     return 0

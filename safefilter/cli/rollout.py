@@ -27,6 +27,15 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="the base policy's pace (slow: 0.13 m/s; fast: 0.4 m/s, the v1 dataset the shipped verifier saw)",
     )
     add_limits_option(parser, "; ideal: the shipped datasets")
+    parser.add_argument(
+        "--outcomes",
+        choices=("none", "expert", "policy"),
+        default="none",
+        help="score every candidate by its own outcome (causal labels): executed, then continued by the noise-free "
+        "expert or by seeded base-policy samples",
+    )
+    parser.add_argument("--horizon", type=int, default=20, help="H, continuation steps after a scored chunk")
+    parser.add_argument("--continuations", type=int, default=1, help="M, continuations per scored candidate")
     parser.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
     parser.add_argument("--ray", default=None, metavar="auto|ADDRESS|local", help="run the shards on Ray")
     parser.set_defaults(run=run)
@@ -34,9 +43,15 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Generate (or resume) the run, merge its shards and print the summary as JSON."""
-    check_counts(args, 1, "episodes_per_family", "shard_size", "candidates", "image_size", "workers")
+    check_counts(args, 1, "episodes_per_family", "shard_size", "candidates", "image_size", "workers", "continuations")
+    check_counts(args, 0, "horizon")
+    from safefilter.data.outcomes import OutcomeConfig
     from safefilter.data.parallel import RunSpec, flag_agreement, generate, summarize_rollouts
     from safefilter.data.rollout import RolloutConfig
+
+    outcomes = None
+    if args.outcomes != "none":
+        outcomes = OutcomeConfig(args.outcomes, continuations=args.continuations, horizon=args.horizon)
 
     spec = RunSpec(
         families=tuple(f for f in args.families.split(",") if f),
@@ -50,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
             image_size=args.image_size,
             profile=args.profile,
             limits=args.limits,
+            outcomes=outcomes,
         ),
     )
     merged = generate(spec, args.out_dir, workers=args.workers, ray_address=args.ray)

@@ -142,31 +142,6 @@ class EpisodeResult:
 # ------------------------------------------------------------------------------------------------ one episode
 
 
-def state_from_env(
-    env: Any, obs: dict[str, np.ndarray], with_image: bool, gripper_command: float, q_previous: np.ndarray
-) -> State:
-    """The filter's view of the environment: commanded joints, their velocity, and the learned layer's extras.
-
-    The velocity is that of the last commanded step, :math:`(q_t - q_{t-1}) / \\Delta t` (the fingers': the
-    controller's own finger model). ``gripper_command`` is the last executed gripper action: the safe hold repeats
-    it, since this simulator's magnetic grasp reads the command's sign, not the finger opening.
-    """
-    world = env.world
-    dq = (world.q - q_previous) / world.action_space.dt
-    fingers = env.robot.gripper_indices
-    dq[fingers] = world._dq_commanded()[fingers]
-    extras = {key: obs[key] for key in ("ee_pose", "object_poses", "goal")}
-    extras["gripper_command"] = np.array([gripper_command])
-    return State(
-        q=world.q.copy(),
-        dq=dq,
-        image=obs["agentview_rgb"] if with_image else None,
-        instruction=env.instruction,
-        t=int(env.steps),
-        obs=extras,
-    )
-
-
 class _Method:
     """Chooses the chunk to execute at one planning step; times itself without the policy's sampling."""
 
@@ -259,7 +234,7 @@ def run_episode(
     done, gripper_command, q_previous = False, -1.0, env.world.q.copy()
     while not done:
         t = int(env.steps)
-        state = state_from_env(env, obs, with_image, gripper_command, q_previous)
+        state = env.filter_state(obs, with_image, gripper_command, q_previous)
         sampling = [0.0]
 
         def sample(

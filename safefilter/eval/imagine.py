@@ -24,7 +24,6 @@ from tqdm import tqdm
 from safefilter.core import State
 from safefilter.data.policy import env_and_policy, get_profile
 from safefilter.data.rollout import candidate_seed
-from safefilter.eval.closed_loop import state_from_env
 from safefilter.filter import SafetyFilter
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
@@ -107,13 +106,13 @@ def imagine_episode(
     """
     obs, _ = env.reset(seed=seed)
     scheduler = make_scheduler(env) if make_scheduler is not None else None
-    real = state_from_env(env, obs, False, -1.0, env.world.q.copy())
+    real = env.filter_state(obs, False, -1.0, env.world.q.copy())
     imagined = State(q=real.q, instruction=real.instruction, t=0, obs={k: real.obs[k] for k in IMAGINED_KEYS})
     stats.rollouts += 1
     gripper, q_previous = -1.0, env.world.q.copy()
     for h in range(horizon_chunks):
         # The filter checks against the simulator's scene and velocity; the policy sees the imagined state.
-        real = state_from_env(env, obs, False, gripper, q_previous)
+        real = env.filter_state(obs, False, gripper, q_previous)
         imagined_obs = _obs_of(imagined, obs)
         query = State(
             q=imagined.q,

@@ -182,7 +182,7 @@ def _run_step(run: RetimeRun, checker: sf.KinematicChecker, chunks: list[np.ndar
 
 def collect(episodes: int, seed: int, n_candidates: int = 5) -> RetimeRun:
     """Run the ``fast`` base policy's episodes (ideal controller) and the three repairs on their rate-only chunks."""
-    from safefilter.eval.closed_loop import EVAL_SEED_OFFSET, state_from_env
+    from safefilter.eval.closed_loop import EVAL_SEED_OFFSET
 
     run = RetimeRun()
     bar = tqdm(total=episodes * len(FAMILIES), desc="retime bench")
@@ -198,7 +198,7 @@ def collect(episodes: int, seed: int, n_candidates: int = 5) -> RetimeRun:
                 done, gripper, q_previous = False, -1.0, env.world.q.copy()
                 while not done:
                     t = int(env.steps)
-                    state = state_from_env(env, obs, False, gripper, q_previous)
+                    state = env.filter_state(obs, False, gripper, q_previous)
                     chunks = [policy.sample(obs, candidate_seed(episode_seed, t, i)) for i in range(n_candidates)]
                     _run_step(run, checker, chunks, state)
                     for action in chunks[0]:

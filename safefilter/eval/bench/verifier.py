@@ -17,7 +17,7 @@ import safefilter as sf
 from safefilter.data.policy import env_and_policy
 from safefilter.data.rollout import candidate_seed
 from safefilter.eval.bench.report import percentiles_ms, report_title
-from safefilter.eval.closed_loop import checkpoint_profile, state_from_env
+from safefilter.eval.closed_loop import checkpoint_profile
 from safefilter.learned.batch import StateSpec
 from safefilter.learned.model import VerifierConfig, build_model
 from safefilter.learned.verifier import LearnedVerifier
@@ -41,7 +41,7 @@ def recorded_states(n_states: int, seed: int = 0, profile: str | None = None) ->
         obs, _ = env.reset(seed=2_000_000 + seed + episode)
         done, gripper, q_previous = False, -1.0, env.world.q.copy()
         while not done and len(out) < n_states:
-            state = state_from_env(env, obs, False, gripper, q_previous)
+            state = env.filter_state(obs, False, gripper, q_previous)
             out.append((state, obs, env))
             for action in policy.sample(obs, candidate_seed(seed + episode, env.steps, 0)):
                 gripper, q_previous = float(action[6]), env.world.q.copy()
