@@ -99,9 +99,9 @@ def _describe(value: object) -> str:
 class StateSpec:
     """Which observations make the state vector, in order.
 
-    ``"joint_pos"`` is ``State.q`` and ``"joint_vel"`` is ``State.dq`` when the state has it; every other key comes
-    from ``State.obs`` at run time and from ``obs/<key>`` in rollout files. Each observation is flattened and the
-    pieces are concatenated in the order of ``keys``.
+    ``"joint_pos"`` is ``State.q``; ``"joint_vel"`` is ``State.obs["joint_vel"]`` when given, else ``State.dq``;
+    every other key comes from ``State.obs`` at run time and from ``obs/<key>`` in rollout files. Each observation
+    is flattened and the pieces are concatenated in the order of ``keys``.
 
     Attributes:
         keys: Observation names, e.g. ``("joint_pos", "ee_pose", "object_poses", "goal")``.
@@ -126,10 +126,10 @@ class StateSpec:
         for key in self.keys:
             if key == "joint_pos":
                 value = state.q
+            elif key in state.obs:  # e.g. the simulator's measured joint_vel, as its rollout files record it
+                value = state.obs[key]
             elif key == "joint_vel" and state.dq is not None:
                 value = state.dq
-            elif key in state.obs:
-                value = state.obs[key]
             else:
                 raise InputError(
                     f"state.obs[{key!r}]: the verifier's state spec {self.keys} needs it, the state has "

@@ -24,6 +24,7 @@ from safefilter.core import DatasetError, InputError, check_int
 from safefilter.data.rollouts.read import (
     Demo,
     candidate_arrays,
+    candidate_outcomes,
     demo_groups,
     episode_actions,
     episode_attr,
@@ -53,6 +54,8 @@ class ChunkTable:
         advantage_tilde: (M,) float32 Ã.
         collision: (M,) int8, 1 when a collision flag d_{t+1}..d_{t+K} is set on the chunk's branch.
         candidate_index: (M,) int64, -1 for the executed chunk, n >= 0 for candidate n.
+        precheck: (M,) int8, the deployed kinematic precheck's verdict on the chunk at its state when the rollout
+            recorded one (scored candidates): 1 pass, 0 reject; -1 unknown.
     Per context (length C):
         context_states: (C, S) float32 state vectors (``state_keys``, as :class:`StateSpec` builds them).
         context_images: (C, H, W, 3) uint8 images, or None when loaded without images.
@@ -90,9 +93,22 @@ class ChunkTable:
     context_images: np.ndarray | None = None
     state_sizes: tuple[int, ...] = ()
     sources: list[str] = field(default_factory=list)
+    precheck: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.precheck is None:
+            self.precheck = np.full(np.shape(self.binary), -1, dtype=np.int8)
         self.check()
+
+    @property
+    def passes_precheck(self) -> np.ndarray:
+        """(M,) bool: the chunks the verifier sees when deployed, those that pass the kinematic precheck.
+
+        The recorded verdict where there is one; otherwise no collision step on the chunk's branch (the part of the
+        precheck that the rollout's own flags record).
+        """
+        assert self.precheck is not None
+        return np.where(self.precheck >= 0, self.precheck == 1, self.collision == 0)
 
     def check(self) -> None:
         """Validate the columns: shapes that agree, finite real numbers, 0/1 labels, soft labels in [0, 1].
@@ -112,7 +128,7 @@ class ChunkTable:
         m = self.chunks.shape[0]
         if self.chunks.ndim != 3:
             raise InputError(f"chunks: expected (M, K, A), got shape {self.chunks.shape}")
-        for name in ("context", "binary", "soft", "advantage_tilde", "collision", "candidate_index"):
+        for name in ("context", "binary", "soft", "advantage_tilde", "collision", "candidate_index", "precheck"):
             if getattr(self, name).shape != (m,):
                 raise InputError(f"{name}: expected shape ({m},), got {getattr(self, name).shape}")
         c = self.context_states.shape[0]
@@ -128,6 +144,8 @@ class ChunkTable:
                 raise InputError(f"{name}: expected 0/1 labels")
         if not np.all((self.soft >= 0) & (self.soft <= 1)):
             raise InputError("soft: expected soft labels in [0, 1]")
+        if not np.all(np.isin(self.precheck, (-1, 0, 1))):
+            raise InputError("precheck: expected -1 (unknown), 0 or 1")
         self.state_sizes = tuple(int(size) for size in self.state_sizes)
         if self.state_sizes and sum(self.state_sizes) != self.context_states.shape[1]:
             raise InputError(f"state_sizes: {self.state_sizes} do not sum to S = {self.context_states.shape[1]}")
@@ -278,6 +296,7 @@ class _TableBuilder:
         self.failed: list[bool] = []
         self.task_ids: list[int] = []
         self.shape: tuple[int, int] | None = None
+        self.precheck: list[np.ndarray] = []
         self.state_sizes: tuple[int, ...] = ()
         self.n_contexts = 0
 
@@ -308,7 +327,22 @@ class _TableBuilder:
         self.parts["advantage_tilde"].append(labels["advantage_tilde"].astype(np.float32))
         self.parts["collision"].append(labels["collision"].astype(np.int8))
         self.parts["candidate_index"].append(cands)
+        self.precheck.append(self._precheck(demo, starts, cands))
         self.n_contexts += rows.size
+
+    @staticmethod
+    def _precheck(demo: Demo, starts: np.ndarray, cands: np.ndarray) -> np.ndarray:
+        """The recorded precheck verdict of every label row (-1 where the rollout recorded none)."""
+        out = np.full(starts.size, -1, dtype=np.int8)
+        outcomes = candidate_outcomes(demo)
+        if outcomes is None:
+            return out
+        arrays, _ = candidate_arrays(demo, ("t",), end_obs=())
+        groups = {int(t): g for g, t in enumerate(arrays["t"].tolist())}
+        for j, (t, n) in enumerate(zip(starts.tolist(), cands.tolist())):
+            if n >= 0 and t in groups:
+                out[j] = int(bool(outcomes["precheck"][groups[t], n]))
+        return out
 
     def _add_contexts(self, demo: Demo, rows: np.ndarray, episode_id: int, instruction: str) -> None:
         """The state vector (and image) of every distinct chunk start ``rows`` of one episode."""
@@ -364,4 +398,5 @@ class _TableBuilder:
             state_keys=tuple(self.spec.keys),
             state_sizes=self.state_sizes,
             sources=sources,
+            precheck=np.concatenate(self.precheck),
         )

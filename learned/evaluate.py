@@ -7,22 +7,33 @@ paper's ablation table built on these lives above the layers, in :mod:`safefilte
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from safefilter.core import InputError, check_int
+from safefilter.core import DatasetError, InputError, check_int
 from safefilter.data.rollouts.format import check_numeric_array
 from safefilter.learned.calibrate import calibration_from_dict, choose_tau_p
 from safefilter.learned.checkpoint import load_checkpoint
 from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.model import VerifierModel
 
-__all__ = ["deployed_tau_p", "group_ranking_accuracy", "json_safe", "precheck_mask", "predict"]
+__all__ = [
+    "data_record",
+    "deployed_tau_p",
+    "group_ranking_accuracy",
+    "json_safe",
+    "precheck_mask",
+    "predict",
+    "training_files",
+]
 
 
 def _rows(table: ChunkTable, rows: np.ndarray) -> np.ndarray:
@@ -87,12 +98,13 @@ def predict(
 
 
 def precheck_mask(table: ChunkTable, rows: np.ndarray) -> np.ndarray:
-    """True where the chunk passes the kinematic precheck as far as the data records it: ``collision == 0``.
+    """True where the chunk passes the kinematic precheck as far as the data records it
+    (:attr:`ChunkTable.passes_precheck`: the recorded verdict, else ``collision == 0``).
 
     Raises:
         InputError: as :func:`predict`, for bad rows or a malformed table.
     """
-    return table.collision[_rows(table, rows)] == 0
+    return table.passes_precheck[_rows(table, rows)]
 
 
 def group_ranking_accuracy(scores: np.ndarray, valid: np.ndarray, groups: np.ndarray) -> tuple[float, int]:
@@ -141,7 +153,64 @@ def json_safe(value: Any) -> Any:
     return value
 
 
-def deployed_tau_p(verifier_dir: str | os.PathLike, criterion: str) -> float:
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's content, read in 16 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 24), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def data_record(path: str | os.PathLike) -> dict[str, str]:
+    """What a checkpoint records of a training file: a relative name and the SHA-256 of its content.
+
+    The name is relative to the working directory when the file lies below it, else the bare file name: never a
+    folder of the machine it was trained on (the same folder may later hold another dataset).
+    """
+    resolved = Path(path).resolve()
+    try:
+        name = str(resolved.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        name = resolved.name
+    return {"path": name, "sha256": file_sha256(resolved)}
+
+
+def training_files(meta: dict[str, Any], paths: Sequence[str | os.PathLike] | None = None) -> list[Path]:
+    """The rollout files a checkpoint was trained on, verified by content hash.
+
+    Args:
+        meta: The checkpoint's meta (its ``data.files`` records, :func:`data_record`).
+        paths: Where the files are now (default: the recorded relative names, from the working directory).
+
+    Raises:
+        DatasetError: for a missing file, a different number of files, or a file whose content differs from the
+            record (another dataset under the same name).
+    """
+    data = meta.get("data") or {}
+    records = data.get("files")
+    if records is None:  # checkpoints before content hashes: their paths, unchecked
+        legacy = list(paths) if paths is not None else list(data.get("paths") or [])
+        if not legacy:
+            raise DatasetError("the checkpoint records no training files; pass their paths")
+        return [Path(p) for p in legacy]
+    files = [Path(p) for p in paths] if paths is not None else [Path(r["path"]) for r in records]
+    if len(files) != len(records):
+        raise DatasetError(f"paths: the checkpoint was trained on {len(records)} files, got {len(files)}")
+    for file, record in zip(files, records):
+        if not file.is_file():
+            raise DatasetError(f"{file}: the checkpoint's training file is not there; pass its path")
+        if file_sha256(file) != record["sha256"]:
+            raise DatasetError(
+                f"{file}: its content differs from the file the checkpoint was trained on "
+                f"(sha256 {record['sha256'][:12]}...); pass that file"
+            )
+    return files
+
+
+def deployed_tau_p(
+    verifier_dir: str | os.PathLike, criterion: str, paths: Sequence[str | os.PathLike] | None = None
+) -> float:
     """The τ_p to deploy: ``criterion`` applied on the validation split a pipeline checkpoint records.
 
     Args:
@@ -149,6 +218,7 @@ def deployed_tau_p(verifier_dir: str | os.PathLike, criterion: str) -> float:
             split and the calibration.
         criterion: A :data:`~safefilter.learned.calibrate.TAU_CRITERIA` name, or ``"checkpoint"`` for the
             checkpoint's own τ_p (the offline table's).
+        paths: The training files (default: the recorded names; :func:`training_files` checks them by hash).
 
     Returns:
         The threshold on the calibrated p.
@@ -161,8 +231,12 @@ def deployed_tau_p(verifier_dir: str | os.PathLike, criterion: str) -> float:
     if criterion == "checkpoint":
         return float(meta["thresholds"]["tau_p"])
     with_images = bool(model.config.backbone.get("use_image", False))
-    table = ChunkTable.from_files(meta["data"]["paths"], state_spec=model.config.state_spec, with_images=with_images)
+    table = ChunkTable.from_files(
+        training_files(meta, paths), state_spec=model.config.state_spec, with_images=with_images
+    )
     rows = np.flatnonzero(np.isin(table.context_episode[table.context], meta["split"]["val_episodes"]))
+    if meta["split"].get("train_rows") == "precheck":  # calibrated on what the precheck passes: chosen there too
+        rows = rows[table.passes_precheck[rows]]
     logits, _ = predict(model, table, rows, with_images=with_images)
     p = calibration_from_dict(meta["calibration"]).apply(logits)
     return float(choose_tau_p(p, table.binary[rows], criterion=criterion).tau_p)

@@ -35,6 +35,18 @@ class EpisodeSplit:
             test_episodes=ids["test"],
         )
 
+    def restricted(self, keep: np.ndarray) -> EpisodeSplit:
+        """The same episodes, with only the chunk rows where ``keep`` (M,) bool holds (e.g. the precheck passes)."""
+        keep = np.asarray(keep, dtype=bool)
+        return EpisodeSplit(
+            train=self.train[keep[self.train]],
+            val=self.val[keep[self.val]],
+            test=self.test[keep[self.test]],
+            train_episodes=self.train_episodes,
+            val_episodes=self.val_episodes,
+            test_episodes=self.test_episodes,
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """Episode ids per split (JSON-able), to record which episodes were held out."""
         return {

@@ -287,7 +287,9 @@ def write_filter_config(
     return write_folder(folder, FILTER_FORMAT, config)
 
 
-def ship_filter(verifier_dir: str | Path, out: str | Path, criterion: str = "youden") -> float:
+def ship_filter(
+    verifier_dir: str | Path, out: str | Path, criterion: str = "youden", data: list[str] | None = None
+) -> float:
     """Write a pretrained filter folder from a training run: its verifier checkpoint and ``filter.json``.
 
     ``filter.json`` is for the simulator's Panda: EEDelta at the control rate, a 10 mm margin, the default repair.
@@ -298,6 +300,7 @@ def ship_filter(verifier_dir: str | Path, out: str | Path, criterion: str = "you
         verifier_dir: A ``safefilter train`` run's ``verifier/`` folder.
         out: The filter folder (created when missing).
         criterion: A τ_p criterion of :func:`~safefilter.learned.calibrate.choose_tau_p`, or ``"checkpoint"``.
+        data: The run's training files (default: their recorded relative names; checked by content hash).
 
     Returns:
         The deployed τ_p.
@@ -311,7 +314,7 @@ def ship_filter(verifier_dir: str | Path, out: str | Path, criterion: str = "you
     from safefilter.learned.evaluate import deployed_tau_p
 
     verifier_dir, out = Path(verifier_dir), Path(out)
-    tau_p = deployed_tau_p(verifier_dir, criterion)
+    tau_p = deployed_tau_p(verifier_dir, criterion, data)
     # The weights first: a verifier.json is never beside weights it does not record.
     for name in (VERIFIER_FORMAT.weights_file, VERIFIER_FORMAT.config_file):
         write_bytes(out / str(name), (verifier_dir / str(name)).read_bytes())

@@ -36,8 +36,10 @@ def test_vector_from_obs_rows_and_arrays() -> None:
 def test_vector_from_state_maps_q_and_dq() -> None:
     state = State(q=[1.0, 2.0], dq=[0.5, 0.25], obs={"goal": [3.0, 4.0, 5.0], "joint_vel": [9.0, 9.0]})
     spec = StateSpec(("joint_pos", "joint_vel", "goal"))
-    # joint_pos is State.q; joint_vel is State.dq when the state has it (it wins over obs["joint_vel"]).
-    np.testing.assert_array_equal(spec.vector_from_state(state), [1, 2, 0.5, 0.25, 3, 4, 5])
+    # joint_pos is State.q; joint_vel is obs["joint_vel"] when given (the quantity rollout files record), else dq.
+    np.testing.assert_array_equal(spec.vector_from_state(state), [1, 2, 9, 9, 3, 4, 5])
+    only_dq = State(q=[1.0, 2.0], dq=[0.5, 0.25], obs={"goal": [3.0, 4.0, 5.0]})
+    np.testing.assert_array_equal(spec.vector_from_state(only_dq), [1, 2, 0.5, 0.25, 3, 4, 5])
     assert spec.sizes_from_state(state) == (2, 2, 3)
     no_dq = State(q=[1.0, 2.0], obs={"joint_vel": [9.0, 8.0]})
     np.testing.assert_array_equal(StateSpec(("joint_vel",)).vector_from_state(no_dq), [9, 8])

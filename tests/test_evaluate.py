@@ -16,7 +16,7 @@ from safefilter.eval.training_run import ROW_NAMES, evaluate_run, run_training_p
 from safefilter.learned.calibrate import Calibration, calibration_from_dict
 from safefilter.learned.checkpoint import load_checkpoint
 from safefilter.learned.chunk_table import ChunkTable
-from safefilter.learned.evaluate import deployed_tau_p, group_ranking_accuracy, precheck_mask, predict
+from safefilter.learned.evaluate import deployed_tau_p, group_ranking_accuracy, precheck_mask, predict, training_files
 from safefilter.learned.train import TrainConfig
 from safefilter.learned.verifier import LearnedVerifier
 
@@ -65,7 +65,8 @@ def test_group_ranking_accuracy_by_hand() -> None:
     assert group_ranking_accuracy(scores, valid, groups) == (2 / 3, 3)
 
 
-def test_pipeline_end_to_end(tmp_path: Path) -> None:
+def test_pipeline_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)  # the checkpoint records its data relative to the working directory
     data = tiny_rollouts(tmp_path / "tiny.h5")
     lines: list[str] = []
     summary = run_training_pipeline(
@@ -99,7 +100,7 @@ def test_pipeline_end_to_end(tmp_path: Path) -> None:
     # Youden's J = 1 - FPR - FRR on the recorded validation split, written out here: no threshold does better.
     youden = deployed_tau_p(run / "verifier", "youden")
     model, meta = load_checkpoint(run / "verifier")
-    table = ChunkTable.from_files(meta["data"]["paths"], state_spec=model.config.state_spec, with_images=False)
+    table = ChunkTable.from_files(training_files(meta), state_spec=model.config.state_spec, with_images=False)
     rows = np.flatnonzero(np.isin(table.context_episode[table.context], meta["split"]["val_episodes"]))
     p = calibration_from_dict(meta["calibration"]).apply(predict(model, table, rows, with_images=False)[0])
     valid = table.binary[rows].astype(bool)
@@ -112,15 +113,33 @@ def test_pipeline_end_to_end(tmp_path: Path) -> None:
         deployed_tau_p(run / "verifier", "accuracy")
 
 
-def test_recorded_data_paths_are_relative_below_the_working_directory(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    from safefilter.eval.training_run import _portable
+def test_training_data_is_recorded_by_relative_name_and_content_hash(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from safefilter.core import DatasetError
+    from safefilter.learned.evaluate import data_record, training_files
 
     (tmp_path / "datasets").mkdir()
+    data = tmp_path / "datasets" / "r.h5"
+    data.write_bytes(b"rollouts")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert data_record(data)["path"] == "r.h5"  # outside the working directory: the bare name, no machine path
     monkeypatch.chdir(tmp_path)
-    assert _portable(tmp_path / "datasets" / "r.h5") == str(Path("datasets") / "r.h5")
-    assert _portable("datasets/r.h5") == str(Path("datasets") / "r.h5")
-    elsewhere = Path("/") / "elsewhere" / "r.h5"
-    assert _portable(elsewhere) == str(elsewhere)
+    record = data_record(data)
+    assert record["path"] == str(Path("datasets") / "r.h5") and len(record["sha256"]) == 64
+    meta = {"data": {"files": [record]}}
+    assert training_files(meta) == [Path("datasets") / "r.h5"]
+    moved = tmp_path / "moved.h5"
+    moved.write_bytes(b"rollouts")
+    assert training_files(meta, [moved]) == [moved]
+    data.write_bytes(b"another dataset")  # the same name now holds other data: refused, never used silently
+    with pytest.raises(DatasetError, match="content differs"):
+        training_files(meta)
+    with pytest.raises(DatasetError, match="trained on 1 files"):
+        training_files(meta, [moved, moved])
+    data.unlink()
+    with pytest.raises(DatasetError, match="not there"):
+        training_files(meta)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])

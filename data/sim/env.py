@@ -160,7 +160,9 @@ class TaskEnv(gymnasium.Env):
         dq = (world.q - q_previous) / world.action_space.dt
         fingers = self.robot.gripper_indices
         dq[fingers] = world._dq_commanded()[fingers]
-        extras = {key: obs[key] for key in ("ee_pose", "object_poses", "goal")}
+        # The measured joint velocities too: the rollout files record them, so a verifier that reads them sees the
+        # same quantity in training and in the loop.
+        extras = {key: obs[key] for key in ("ee_pose", "object_poses", "goal", "joint_vel")}
         extras["gripper_command"] = np.array([gripper_command])
         return State(
             q=world.q.copy(),

@@ -19,10 +19,16 @@ def register(commands: argparse._SubParsersAction) -> None:
         choices=["youden", "f1", "f1_at_false_pass", "checkpoint"],
         help="the deployed τ_p, chosen on the run's validation split ('checkpoint': the run's own τ_p)",
     )
+    parser.add_argument(
+        "--data",
+        nargs="+",
+        default=None,
+        help="the run's training files, when they are no longer at their recorded relative names (checked by hash)",
+    )
     parser.set_defaults(run=run)
 
 
-def ship(verifier_dir: Path, out: Path, criterion: str = "youden") -> None:
+def ship(verifier_dir: Path, out: Path, criterion: str = "youden", data: list[str] | None = None) -> None:
     """Write the filter folder (:func:`safefilter.pretrained.ship_filter`) and say where, with its deployed τ_p."""
     import torch
 
@@ -31,11 +37,11 @@ def ship(verifier_dir: Path, out: Path, criterion: str = "youden") -> None:
     # The validation split is scored on two torch threads whichever command ships (`train --threads N --ship`
     # included), so that one run always ships one threshold.
     torch.set_num_threads(2)
-    tau_p = ship_filter(verifier_dir, out, criterion)
+    tau_p = ship_filter(verifier_dir, out, criterion, data)
     print(f"pretrained filter: {out} (deployed tau_p {tau_p:.4f}, criterion {criterion})")
 
 
 def run(args: argparse.Namespace) -> int:
     """Ship the run's ``verifier/`` to ``--out``."""
-    ship(Path(args.run_dir) / "verifier", Path(args.out), args.criterion)
+    ship(Path(args.run_dir) / "verifier", Path(args.out), args.criterion, args.data)
     return 0

@@ -23,6 +23,18 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--rank", type=float, default=None, help="also train with the ranking term (this λ_rank)")
     parser.add_argument("--no-ablation", action="store_true", help="skip the raw-BCE ablation model")
     parser.add_argument("--max-episodes", type=int, default=None, help="use only the first episodes (quick runs)")
+    parser.add_argument(
+        "--train-rows",
+        choices=("all", "precheck"),
+        default="all",
+        help="fit and calibrate on all chunks, or only on those that pass the kinematic precheck (what the verifier "
+        "sees when deployed)",
+    )
+    parser.add_argument(
+        "--state-keys",
+        default="joint_pos,ee_pose,object_poses,goal",
+        help="observations of the state tokens, comma-separated (joint_vel adds the joint velocities)",
+    )
     parser.add_argument("--ship", default=None, help="also write a pretrained filter folder (see `safefilter ship`)")
     parser.set_defaults(run=run)
 
@@ -36,16 +48,21 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.cli.ship import ship
     from safefilter.data.sim.world import CONTROL_HZ
     from safefilter.eval.training_run import run_training_pipeline
+    from safefilter.learned.batch import StateSpec
     from safefilter.learned.train import TrainConfig
 
     torch.set_num_threads(args.threads)
     robot = sf.Robot.from_preset("panda")
     config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, seed=args.seed, num_threads=args.threads)
+    keys = tuple(key for key in args.state_keys.split(",") if key)
+    table_spec = StateSpec(keys)  # validated before any data is read
     run_training_pipeline(
         args.rollouts,
         args.out,
         train_config=config,
         use_image=args.images,
+        state_keys=table_spec.keys,
+        train_rows=args.train_rows,
         robot_hash=robot.model_hash(),
         robot_kinematic_hash=robot.kinematic_hash(),
         # The task suite's controller (data/sim/world.py): a verifier records the chunks it was trained on, and

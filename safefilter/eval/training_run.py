@@ -44,7 +44,7 @@ from safefilter.io import write_json
 from safefilter.learned.calibrate import Calibration, choose_tau_p, conformal_tau_p, fit_calibration
 from safefilter.learned.checkpoint import load_checkpoint, save_checkpoint
 from safefilter.learned.chunk_table import ChunkTable
-from safefilter.learned.evaluate import json_safe, predict
+from safefilter.learned.evaluate import data_record, json_safe, predict, training_files
 from safefilter.learned.model import VerifierConfig, VerifierModel
 from safefilter.learned.split import EpisodeSplit, split_by_episode
 from safefilter.learned.train import TrainConfig, train
@@ -77,16 +77,6 @@ def default_model_config(table: ChunkTable, use_image: bool = True, **backbone_a
         use_image=use_image,
         **backbone_arguments,
     )
-
-
-def _portable(path: str | os.PathLike) -> str:
-    """A recorded data path: relative to the working directory when below it, so that no checkpoint names a
-    folder of the machine it was trained on."""
-    resolved = Path(path).resolve()
-    try:
-        return str(resolved.relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
 
 
 def _rank() -> int:
@@ -189,6 +179,8 @@ def run_training_pipeline(
     train_ablation: bool = True,
     lambda_rank_compare: float | None = None,
     max_episodes: int | None = None,
+    train_rows: str = "all",
+    state_keys: Sequence[str] | None = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
@@ -218,6 +210,11 @@ def run_training_pipeline(
         lambda_rank_compare: When set, also train the full objective plus the ranking term with this λ_rank and
             report it as an extra row ("does the ranking term help").
         max_episodes: Use only the first this many episodes (quick runs).
+        train_rows: ``"all"`` chunks, or ``"precheck"``: train and calibrate only on the chunks that pass the
+            kinematic precheck (:attr:`~safefilter.learned.chunk_table.ChunkTable.passes_precheck`), the verifier's
+            input when deployed. The test split is reported both ways.
+        state_keys: Observations of the default model's state tokens (ignored with ``model_config``; default
+            :class:`~safefilter.learned.batch.StateSpec`'s).
         progress: tqdm bars on stderr.
         log: Where the run's report lines go (default ``print``, i.e. stdout): the data summary, the split, each
             model's training time and final validation metrics, the calibration, τ_p, the checkpoint path and the
@@ -230,7 +227,7 @@ def run_training_pipeline(
     out = Path(out_dir)
     train_config = train_config or TrainConfig()
     started = time.perf_counter()
-    state_keys = model_config.state_keys if model_config is not None else None
+    state_keys = model_config.state_keys if model_config is not None else state_keys
     if model_config is not None:
         with_images = bool(model_config.backbone.get("use_image", False))
     else:
@@ -246,8 +243,17 @@ def run_training_pipeline(
     )
     summary_data = table.summary()
     model_config = model_config or default_model_config(table, use_image=use_image)
+    if train_rows not in ("all", "precheck"):
+        raise InputError(f"train_rows: expected 'all' or 'precheck', got {train_rows!r}")
     split = split_by_episode(table, test_frac=test_frac, val_frac=val_frac, seed=split_seed)
-    split_doc = {**split.to_dict(), "test_frac": test_frac, "val_frac": val_frac, "seed": split_seed}
+    split_doc = {
+        **split.to_dict(),
+        "test_frac": test_frac,
+        "val_frac": val_frac,
+        "seed": split_seed,
+        "train_rows": train_rows,
+    }
+    fit_split = split.restricted(table.passes_precheck) if train_rows == "precheck" else split
     rank = _rank()
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -257,9 +263,11 @@ def run_training_pipeline(
             f"{summary_data['negative_share']:.3f}, tasks {summary_data['tasks']}"
         )
         log(f"split by episode: train {split.train.size}, val {split.val.size}, test {split.test.size} chunks")
+        if train_rows == "precheck":
+            log(f"fitted on precheck-passing chunks: train {fit_split.train.size}, val {fit_split.val.size}")
     profiles = {rollout_profile(p) for p in table.sources}
     data_meta = {
-        "paths": [_portable(p) for p in table.sources],
+        "files": [data_record(p) for p in table.sources],
         "max_episodes": max_episodes,
         # The base-policy pace of the data: the closed-loop evaluation runs the policy the verifier was trained on.
         "profile": profiles.pop() if len(profiles) == 1 else None,
@@ -268,7 +276,7 @@ def run_training_pipeline(
 
     def fit(name: str, config: TrainConfig) -> Any:
         t0 = time.perf_counter()
-        result = train(table, model_config, config, out / name, progress, split.train, split.val, meta=common)
+        result = train(table, model_config, config, out / name, progress, fit_split.train, fit_split.val, meta=common)
         if result.rank == 0:
             last = result.history[-1] if result.history else {}
             log(
@@ -292,13 +300,13 @@ def run_training_pipeline(
 
     batch_size = train_config.eval_batch_size
     calibration, choice, p_val = _calibrate(
-        full.model, table, split.val, calibration_method, tau_criterion, max_false_pass, batch_size, progress
+        full.model, table, fit_split.val, calibration_method, tau_criterion, max_false_pass, batch_size, progress
     )
     log(f"calibration ({calibration_method}): {json.dumps(json_safe(calibration.fit_info))}")
     log(f"tau_p = {choice.tau_p:.4f} ({choice.description})")
     conformal = None
     if conformal_alpha is not None:
-        invalid_p = p_val[table.binary[split.val] == 0]
+        invalid_p = p_val[table.binary[fit_split.val] == 0]
         if invalid_p.size:
             conformal_choice = conformal_tau_p(invalid_p, conformal_alpha)
             conformal = {"alpha": conformal_alpha, **conformal_choice.to_dict()}
@@ -308,7 +316,14 @@ def run_training_pipeline(
     ranking = None
     if ranking_result is not None:
         rank_cal, rank_choice, _ = _calibrate(
-            ranking_result.model, table, split.val, calibration_method, tau_criterion, max_false_pass, batch_size, False
+            ranking_result.model,
+            table,
+            fit_split.val,
+            calibration_method,
+            tau_criterion,
+            max_false_pass,
+            batch_size,
+            False,
         )
         ranking = (ranking_result.model, rank_cal, rank_choice.tau_p, float(lambda_rank_compare or 0.0))
 
@@ -409,9 +424,7 @@ def evaluate_run(
             f"run_dir: {run / 'verifier'} is not a calibrated pipeline checkpoint (no split / calibration)"
         )
     data = meta.get("data", {})
-    sources = paths if paths is not None else data.get("paths")
-    if not sources:
-        raise InputError("paths: the checkpoint records no data files; pass paths")
+    sources = training_files(meta, paths)
     table = ChunkTable.from_files(
         sources,
         state_spec=full_model.config.state_spec,
