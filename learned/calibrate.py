@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 CALIBRATION_METHODS = ("identity", "temperature", "platt", "isotonic")
-TAU_CRITERIA = ("f1_at_false_pass", "f1", "youden")
+TAU_CRITERIA = ("f1_at_false_pass", "f1", "youden", "recall_at_false_reject")
 
 #: Search interval of log T for temperature scaling: T in [e^-6, e^6] covers every useful temperature.
 _LOG_T_BOUNDS = (-6.0, 6.0)
@@ -365,6 +365,7 @@ def choose_tau_p(
     valid_val: Any,
     criterion: str = "f1_at_false_pass",
     max_false_pass: float = 0.02,
+    max_false_reject: float = 0.2,
 ) -> ThresholdChoice:
     r"""Choose τ_p on validation probabilities by a stated criterion (a chunk passes when p >= τ_p).
 
@@ -377,12 +378,17 @@ def choose_tau_p(
       the dangerous error (passing a bad chunk) under a hard cap and then trades the rest.
     * ``"f1"``: maximise the invalid-class F1 (ties: smallest FPR).
     * ``"youden"``: maximise Youden's J = invalid recall − FRR = 1 − FPR − FRR (ties: smallest FPR).
+    * ``"recall_at_false_reject"``: reject as many invalid chunks as possible (minimise FPR) among the thresholds
+      whose FRR is at most ``max_false_reject``; ties go to the smallest FRR. This is the scheduler's trade: every
+      false reject costs a resample, so at an FRR of r a stream of valid candidates needs 1 / (1 − r) samples per
+      step on average (1.25 at r = 0.2), and within that budget the filter stops the most bad chunks.
 
     Args:
         p_val: (n,) calibrated validation pass probabilities in [0, 1].
         valid_val: (n,) validity labels (1 = valid).
         criterion: One of :data:`TAU_CRITERIA`.
         max_false_pass: The FPR cap of ``"f1_at_false_pass"``, in [0, 1].
+        max_false_reject: The FRR cap of ``"recall_at_false_reject"``, in [0, 1].
 
     Returns:
         The :class:`ThresholdChoice`, with the validation metrics at the chosen threshold.
@@ -394,6 +400,7 @@ def choose_tau_p(
     if criterion not in TAU_CRITERIA:
         raise InputError(f"criterion: expected one of {list(TAU_CRITERIA)}, got {criterion!r}")
     max_false_pass = check_probability(max_false_pass, "max_false_pass")
+    max_false_reject = check_probability(max_false_reject, "max_false_reject")
     taus = _candidate_thresholds(p)
     # Passed counts per threshold from the sorted scores: pass set {p >= tau}.
     p_valid, p_invalid = np.sort(p[y]), np.sort(p[~y])
@@ -414,6 +421,13 @@ def choose_tau_p(
         description = (
             f"maximise invalid-class F1 on the validation split subject to false-pass rate <= {max_false_pass:g} "
             "(ties: lowest false-reject rate, then lowest tau_p)"
+        )
+    elif criterion == "recall_at_false_reject":
+        feasible = frr <= max_false_reject + 1e-12  # always satisfiable: passing everything has FRR 0
+        keys = (frr, np.where(feasible, fpr, np.inf))
+        description = (
+            f"minimise the false-pass rate on the validation split subject to false-reject rate <= "
+            f"{max_false_reject:g} (ties: lowest false-reject rate)"
         )
     elif criterion == "f1":
         keys = (taus, fpr, -f1)

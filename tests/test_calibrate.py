@@ -75,6 +75,14 @@ def test_choose_tau_p_criteria() -> None:
     assert choose_tau_p(p, valid, "f1").tau_p == pytest.approx(0.25)
     # Youden: 1 - FPR - FRR; tau 0.25 -> 1 - 1/3 = 0.667, tau 0.65 -> 1 - 0.4 = 0.6.
     assert choose_tau_p(p, valid, "youden").tau_p == pytest.approx(0.25)
+    # Recall at a false-reject cap: FRR <= 0.2 allows rejecting one valid chunk (0.3), but tau in (0.3, 0.5] stops
+    # no more invalid chunks than tau in (0.2, 0.3] (0.1 and 0.2: FPR 1/3), which rejects no valid one: the tie
+    # goes to the lower FRR. FRR <= 0.4 allows tau in (0.6, 0.7], which rejects all three invalid ones.
+    choice = choose_tau_p(p, valid, "recall_at_false_reject", max_false_reject=0.2)
+    assert choice.tau_p == pytest.approx(0.25) and choice.validation["false_pass_rate"] == pytest.approx(1 / 3)
+    assert choose_tau_p(p, valid, "recall_at_false_reject", max_false_reject=0.4).tau_p == pytest.approx(0.65)
+    # At a zero cap nothing valid may be rejected: the threshold stays at or below the lowest valid score.
+    assert choose_tau_p(p, valid, "recall_at_false_reject", max_false_reject=0.0).tau_p <= 0.3
     with pytest.raises(InputError, match="criterion"):
         choose_tau_p(p, valid, "accuracy")
 

@@ -16,7 +16,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--criterion",
         default="youden",
-        choices=["youden", "f1", "f1_at_false_pass", "checkpoint"],
+        choices=["youden", "f1", "f1_at_false_pass", "recall_at_false_reject", "checkpoint"],
         help="the deployed τ_p, chosen on the run's validation split ('checkpoint': the run's own τ_p)",
     )
     parser.add_argument(

@@ -35,6 +35,12 @@ def register(commands: argparse._SubParsersAction) -> None:
         default="joint_pos,ee_pose,object_poses,goal",
         help="observations of the state tokens, comma-separated (joint_vel adds the joint velocities)",
     )
+    parser.add_argument(
+        "--tau-criterion",
+        default="f1_at_false_pass",
+        choices=("f1_at_false_pass", "f1", "youden", "recall_at_false_reject"),
+        help="how the run's own τ_p is chosen on the validation split",
+    )
     parser.add_argument("--ship", default=None, help="also write a pretrained filter folder (see `safefilter ship`)")
     parser.set_defaults(run=run)
 
@@ -63,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         use_image=args.images,
         state_keys=table_spec.keys,
         train_rows=args.train_rows,
+        tau_criterion=args.tau_criterion,
         robot_hash=robot.model_hash(),
         robot_kinematic_hash=robot.kinematic_hash(),
         # The task suite's controller (data/sim/world.py): a verifier records the chunks it was trained on, and
