@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import re
 import runpy
 import sys
@@ -75,13 +76,32 @@ def test_every_python_snippet_in_docs_runs_or_names_its_source() -> None:
         run_blocks(runnable, page.name)
 
 
-@pytest.mark.parametrize("script", ["label_statistics.py", "label_learnability.py"])
+@pytest.mark.parametrize("script", ["label_statistics.py", "label_learnability.py", "label_quality.py"])
 def test_the_label_examples_run_on_a_labelled_file(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], script: str
 ) -> None:
     rollouts = tiny_rollouts(tmp_path / "rollouts.h5")
-    arguments = [str(rollouts)] + (["--epochs", "1", "--threads", "1"] if script == "label_learnability.py" else [])
-    monkeypatch.setattr(sys, "argv", [script, *arguments])
+    options = {
+        "label_learnability.py": ["--epochs", "1", "--threads", "1"],
+        "label_quality.py": ["--epochs", "1", "--threads", "1", "--rows", "all"],
+    }
+    monkeypatch.setattr(sys, "argv", [script, str(rollouts), *options.get(script, [])])
     runpy.run_path(str(ROOT / "docs" / "examples" / script), run_name="__main__")
     out = capsys.readouterr().out
-    assert ("AUC" in out) if script == "label_learnability.py" else ("negative" in out.lower())
+    if script == "label_quality.py":
+        report = json.loads(out)
+        assert report["labels"] == "paper" and 0.0 <= report["test_auc"] <= 1.0
+        shares = [report[cause]["share_of_negatives"] for cause in ("chunk failure", "later failure", "no failure")]
+        assert sum(shares) == pytest.approx(1.0)
+    else:
+        assert ("AUC" in out) if script == "label_learnability.py" else ("negative" in out.lower())
+
+
+def test_label_noise_rescores_the_same_candidates(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    arguments = ["rescore", "--episodes-per-family", "1", "--horizon", "5", "--families", "reach"]
+    monkeypatch.setattr(sys, "argv", ["label_noise.py", *arguments])
+    runpy.run_path(str(ROOT / "docs" / "examples" / "label_noise.py"), run_name="__main__")
+    report = json.loads(capsys.readouterr().out)
+    assert report["scored_twice"] > 0 and 0.0 <= report["agreement"] <= 1.0
