@@ -85,6 +85,7 @@ def _group_rows(
         safety_aware_advantage(a, f, config.lambda_fail),
         d[:, 1:].any(axis=1).astype(np.int8),
         np.arange(N, dtype=np.int64),
+        f,
     )
 
 
@@ -134,6 +135,7 @@ def _causal_rows(episode: Episode, config: LabelConfig, name: str) -> list[tuple
                 safety_aware_advantage(a, f, config.lambda_fail),
                 d[:, 1:].any(axis=1).astype(np.int8),
                 np.arange(N, dtype=np.int64),
+                f,
             )
         )
     return parts
@@ -160,6 +162,7 @@ def _episode_rows(
                 safety_aware_advantage(a, f, config.lambda_fail),
                 np.array([collisions[s + 1 : s + K + 1].any() for s in t], dtype=np.int8),
                 np.full(t.shape, -1, dtype=np.int64),
+                f,
             )
         )
     for g in range(len(episode.candidates)):
@@ -168,7 +171,14 @@ def _episode_rows(
 
 
 def _columns(parts: list[tuple[np.ndarray, ...]]) -> dict[str, np.ndarray]:
-    columns = {"chunk_start": np.int64, "advantage": np.float64, "collision": np.int8, "candidate_index": np.int64}
+    # "failure" (F of each row) is the labeller's own: it sets the pass label under pass_label="failure".
+    columns = {
+        "chunk_start": np.int64,
+        "advantage": np.float64,
+        "collision": np.int8,
+        "candidate_index": np.int64,
+        "failure": np.float64,
+    }
     return {
         key: np.concatenate([part[i] for part in parts]).astype(dtype) if parts else np.zeros(0, dtype=dtype)
         for i, (key, dtype) in enumerate(columns.items())
@@ -293,13 +303,17 @@ def label_file(
     ids = np.repeat(np.array(task_ids, dtype=np.int64), sizes)
     a_tilde = standardize_by_task(advantage, ids, config.eps) if advantage.size else np.zeros(0)
     binary, soft = binary_and_soft_labels(a_tilde, config.tau_A, config.tau_temp)
+    if config.pass_label == "failure":
+        failure = np.concatenate([rows["failure"] for rows in per_episode]) if per_episode else np.zeros(0)
+        binary, soft = (failure < 0.5).astype(np.int8), 1.0 - failure
     stats = task_statistics(advantage, ids) if advantage.size else {}
 
     labels: dict[int, dict[str, np.ndarray]] = {}
     offset = 0
     for index, (rows, size) in enumerate(zip(per_episode, sizes)):
         part = slice(offset, offset + size)
-        labels[index] = {**rows, "advantage_tilde": a_tilde[part], "binary": binary[part], "soft": soft[part]}
+        columns = {key: value for key, value in rows.items() if key != "failure"}
+        labels[index] = {**columns, "advantage_tilde": a_tilde[part], "binary": binary[part], "soft": soft[part]}
         offset += size
     write_labels_all(path, labels, config)
 

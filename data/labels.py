@@ -29,6 +29,7 @@ from safefilter.core import InputError, as_float_array, check_int, check_real
 
 __all__ = [
     "LABEL_MODES",
+    "PASS_LABELS",
     "LabelConfig",
     "binary_and_soft_labels",
     "candidate_advantage",
@@ -44,6 +45,8 @@ __all__ = [
 
 #: How chunks are labelled: the paper's equations, or each candidate's own branch outcome.
 LABEL_MODES = ("paper", "causal")
+#: What sets the pass label: the standardized advantage (the paper's rule) or the failure estimate F.
+PASS_LABELS = ("advantage", "failure")
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,10 @@ class LabelConfig:
         mode: ``"paper"``: the paper's critic advantage and delayed penalty (the main trajectory's windows and the
             counterfactual groups); ``"causal"``: every candidate by its own branch outcome
             (:func:`causal_advantage`; needs rollouts that scored their candidates).
+        pass_label: What sets the pass label y: ``"advantage"``, the paper's y = 1[Ã ≥ τ_A]; or ``"failure"``,
+            y = 1[F < 0.5] and the soft label 1 − F (with causal labels, F is the Monte-Carlo failure probability
+            within the horizon, so p estimates "this chunk does not lead to a failure"). Ã stays the regression
+            target either way.
     """
 
     K: int = 5
@@ -73,8 +80,11 @@ class LabelConfig:
     tau_A: float = -0.21
     tau_temp: float = 0.25
     mode: str = "paper"
+    pass_label: str = "advantage"
 
     def __post_init__(self) -> None:
+        if self.pass_label not in PASS_LABELS:
+            raise InputError(f"pass_label: expected one of {list(PASS_LABELS)}, got {self.pass_label!r}")
         if self.mode not in LABEL_MODES:
             raise InputError(f"mode: expected one of {list(LABEL_MODES)}, got {self.mode!r}")
         check_int(self.K, "K", minimum=1)

@@ -156,6 +156,13 @@ def test_causal_mode_labels_each_candidate_by_its_own_outcome(tmp_path: Path) ->
     np.testing.assert_array_equal(labels["binary"], [1, 0])  # Ã = [1, -1]
     assert summary["main_rows"] == 0 and summary["rows"] == 2
     assert len(read_labels(path, 0)[0]["binary"]) == 0  # episode_a drew no groups: nothing to label causally
+    # The failure pass label: y = 1[F < 0.5], soft = 1 - F; Ã (the regression target) is unchanged.
+    label_file(path, None, LabelConfig(K=2, mode="causal", pass_label="failure"))
+    failure_labels, stored = read_labels(path, 1)
+    assert stored.pass_label == "failure"
+    np.testing.assert_array_equal(failure_labels["binary"], [1, 0])
+    np.testing.assert_allclose(failure_labels["soft"], [1.0, 0.5])
+    np.testing.assert_allclose(failure_labels["advantage_tilde"], labels["advantage_tilde"])
     unscored = tmp_path / "unscored.hdf5"
     write_episodes(unscored, [episode_b()])
     with pytest.raises(DatasetError, match="--outcomes"):

@@ -19,6 +19,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tau-a", type=float, default=-0.21, help="τ_A, the label threshold on Ã (paper: -0.21)")
     parser.add_argument(
+        "--pass-label",
+        choices=("advantage", "failure"),
+        default="advantage",
+        help="advantage: y = 1[Ã >= τ_A] (the paper); failure: y = 1[F < 0.5], soft label 1 - F",
+    )
+    parser.add_argument(
         "--mode",
         choices=("paper", "causal"),
         default="paper",
@@ -63,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.data.rollouts.read import iter_episodes
 
     path = Path(args.rollouts)
-    config = LabelConfig(tau_A=args.tau_a, mode=args.mode)
+    config = LabelConfig(tau_A=args.tau_a, mode=args.mode, pass_label=args.pass_label)
     if args.mode == "causal":
         summary = label_file(path, None, config=config, task_count=len(FAMILY_NAMES))
         print(json.dumps(summary, indent=2, default=float))
