@@ -155,6 +155,8 @@ def ablation_table(
     valid = table.binary[rows] == 1
     prechecked = precheck_mask(table, rows)
     executed = table.candidate_index[rows] < 0
+    if not executed.any():  # causal labels have no main-trajectory rows: the executed chunk is candidate 0
+        executed = table.candidate_index[rows] == 0
     episodes = table.episode[rows]
     success = table.episode_success[episodes]
     groups = table.context[rows]
@@ -192,7 +194,7 @@ def ablation_table(
     markdown = (
         f"All test chunks (n = {rows.size}, invalid share {np.mean(~valid):.3f}):\n\n"
         + markdown_table(documents, "all")
-        + f"\n\nTest chunks that pass the kinematic precheck (collision == 0; n = {int(prechecked.sum())}, "
+        + f"\n\nTest chunks that pass the kinematic precheck (n = {int(prechecked.sum())}, "
         f"invalid share {np.mean(~valid[prechecked]) if prechecked.any() else float('nan'):.3f}):\n\n"
         + markdown_table(documents, "precheck_passed")
         + "\n"
