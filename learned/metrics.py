@@ -36,6 +36,7 @@ import numpy as np
 from safefilter.core import InputError, check_int
 
 __all__ = [
+    "detection_curves",
     "expected_calibration_error",
     "reliability_bins",
     "roc_auc",
@@ -225,3 +226,35 @@ def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float:
     for s, e in zip(starts, ends):
         ranks[order[s:e]] = (s + e + 1) / 2.0
     return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+
+
+def detection_curves(p_pass: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
+    r"""ROC and precision-recall curves of rejecting a chunk when its pass probability is below a threshold.
+
+    The detected class is *invalid* (as in the module's conventions). Sweeping the threshold over every distinct
+    score gives, per operating point, the false-reject rate FP / (FP + TN), the invalid recall TP / (TP + FN) (the
+    ROC's true-positive rate) and the invalid precision TP / (TP + FP).
+
+    Args:
+        p_pass: (n,) pass probabilities (or any score, higher = more likely valid).
+        valid: (n,) bool labels.
+
+    Returns:
+        ``false_reject_rate``, ``invalid_recall``, ``invalid_precision``: (m,) arrays from the strictest threshold
+        that rejects nothing to the one that rejects everything; empty when a class is missing.
+    """
+    p_pass = np.asarray(p_pass, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    n_valid, n_invalid = int(valid.sum()), int((~valid).sum())
+    if n_valid == 0 or n_invalid == 0:
+        empty = np.zeros(0)
+        return {"false_reject_rate": empty, "invalid_recall": empty, "invalid_precision": empty}
+    order = np.argsort(p_pass, kind="mergesort")  # rejected first
+    last_of_run = np.r_[np.flatnonzero(np.diff(p_pass[order])), p_pass.size - 1]
+    caught = np.cumsum(~valid[order])[last_of_run]
+    false_alarms = np.cumsum(valid[order])[last_of_run]
+    return {
+        "false_reject_rate": np.r_[0.0, false_alarms / n_valid],
+        "invalid_recall": np.r_[0.0, caught / n_invalid],
+        "invalid_precision": np.r_[1.0, caught / (caught + false_alarms)],
+    }

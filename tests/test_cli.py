@@ -74,9 +74,14 @@ def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> Non
     counts = [agreement[key] for key in ("both", "neither", "checker_only", "pybullet_only")]
     assert sum(counts) == steps
     assert agreement["rate"] == (agreement["both"] + agreement["neither"]) / steps and agreement["rate"] >= 0.9
-    assert main(["label", str(rollouts), "--critic-folds", "2"]) == 0
+    # The rollout scored every candidate by its own outcome (the default), so the labels are causal by default.
+    assert main(["label", str(rollouts)]) == 0
     labels, config = read_labels(rollouts, 0)
-    assert config.tau_A == -0.21
+    assert (config.mode, config.pass_label) == ("causal", "failure")
+    assert not (tmp_path / "critic").exists()
+    assert main(["label", str(rollouts), "--mode", "paper", "--critic-folds", "2"]) == 0
+    labels, config = read_labels(rollouts, 0)
+    assert (config.mode, config.pass_label, config.tau_A) == ("paper", "advantage", -0.21)
     assert set(labels) >= {"advantage", "advantage_tilde", "binary", "soft", "collision", "candidate_index"}
     assert (tmp_path / "critic" / "folds.json").exists()  # two out-of-fold critics, one per episode here
     assert (tmp_path / "critic" / "fold_1" / "critic.safetensors").exists()

@@ -41,7 +41,8 @@ def test_ablation_table_writes_json_and_pngs(tmp_path: Path) -> None:
         AblationEntry("perfect", "oracle", perfect, Calibration(), 0.5),
         AblationEntry("tempered", "oracle, T = 2", perfect, Calibration("temperature", 2.0), 0.9),
     ]
-    document = ablation_table(table, rows, entries, tmp_path, extra={"note": "test"})
+    causes = np.where(valid, 2, np.arange(rows.size) % 2)  # invalid chunks alternate chunk / later failure
+    document = ablation_table(table, rows, entries, tmp_path, extra={"note": "test"}, causes=causes)
     on_disk = json.loads((tmp_path / "ablation.json").read_text())
     assert on_disk["note"] == "test" and [r["name"] for r in on_disk["rows"]] == ["pass all", "perfect", "tempered"]
     everything_row, perfect_row, tempered_row = document["rows"]
@@ -53,7 +54,15 @@ def test_ablation_table_writes_json_and_pngs(tmp_path: Path) -> None:
     assert perfect_row["precheck_passed"]["n"] == len(table) - 6 == int(precheck_mask(table, rows).sum())
     assert everything_row["trajectory"]["n_success_episodes"] + everything_row["trajectory"]["n_failed_episodes"] == 10
     assert "| perfect | 1.0000 | 1.0000 |" in (tmp_path / "ablation.md").read_text()
-    for name in ("reliability.png", "score_histogram.png"):
+    assert perfect_row["auc"] == perfect_row["auc_precheck_passed"] == 1.0 and everything_row["auc"] == 0.5  # all tied
+    by_cause = perfect_row["auc_by_cause"]["precheck_passed"]
+    assert by_cause["chunk failure"]["auc"] == by_cause["later failure"]["auc"] == 1.0
+    assert by_cause["no failure"]["negatives"] == 0
+    assert by_cause["chunk failure"]["negatives"] + by_cause["later failure"]["negatives"] == int(
+        (~valid & precheck_mask(table, rows)).sum()
+    )
+    assert "| perfect | 1.0000 | 1.0000 | 1.0000 (" in (tmp_path / "ablation.md").read_text()
+    for name in ("reliability.png", "score_histogram.png", "roc_pr.png"):
         assert (tmp_path / name).read_bytes()[:8] == PNG
 
 
@@ -85,8 +94,10 @@ def test_pipeline_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     names = [row["name"] for row in summary["rows"]]
     assert names[:3] == list(ROW_NAMES) and len(names) == 5  # + conformal row + ranking row
     assert summary["split"]["chunks"]["test"] >= 0.08 * summary["data"]["chunks"]
-    for name in ("ablation.json", "ablation.md", "reliability.png", "score_histogram.png"):
+    for name in ("ablation.json", "ablation.md", "reliability.png", "score_histogram.png", "roc_pr.png"):
         assert (run / "eval" / name).is_file()
+    causes = json.loads((run / "eval" / "ablation.json").read_text())["rows"][2]["auc_by_cause"]["all"]
+    assert sum(c["share_of_negatives"] for c in causes.values()) == pytest.approx(1.0)
     assert any("Raw Score Thresholding" in line for line in lines)
     verifier = LearnedVerifier.from_checkpoint(run / "verifier", robot_hash="abc123")
     assert verifier.tau_p == pytest.approx(summary["tau_p"])

@@ -9,8 +9,10 @@ import pytest
 
 from safefilter.core import InputError
 from safefilter.learned.metrics import (
+    detection_curves,
     expected_calibration_error,
     reliability_bins,
+    roc_auc,
     trajectory_pass_rates,
     verification_metrics,
 )
@@ -90,3 +92,23 @@ def test_reliability_and_ece() -> None:
     np.testing.assert_allclose(bins["frac_valid"], [0.5, 1.0])
     np.testing.assert_array_equal(bins["count"], [2, 2])
     assert expected_calibration_error(p, y, bins=2) == pytest.approx(0.5 * 0.4 + 0.5 * 0.1)
+
+
+def test_detection_curves_match_thresholds_and_auc() -> None:
+    rng = np.random.default_rng(0)
+    valid = rng.random(300) < 0.7
+    p = np.round(np.clip(0.6 * valid + 0.5 * rng.random(300), 0, 1), 2)  # ties on purpose
+    curves = detection_curves(p, valid)
+    frr, recall, precision = curves["false_reject_rate"], curves["invalid_recall"], curves["invalid_precision"]
+    assert (frr[0], recall[0], frr[-1], recall[-1]) == (0.0, 0.0, 1.0, 1.0)
+    assert np.all(np.diff(frr) >= 0) and np.all(np.diff(recall) >= 0)
+    # Each point is the confusion of "reject when p <= threshold" at one distinct score.
+    for threshold, i in ((np.unique(p)[3], 4), (np.unique(p)[-2], np.unique(p).size - 1)):
+        rejected = p <= threshold
+        m = verification_metrics(valid, ~rejected)
+        assert frr[i] == pytest.approx(m["false_reject_rate"])
+        assert recall[i] == pytest.approx(m["invalid_recall"])
+        assert precision[i] == pytest.approx(m["invalid_precision"])
+    # The trapezoid area under (FRR, recall) is the Mann-Whitney AUC (ties count one half).
+    assert np.trapezoid(recall, frr) == pytest.approx(roc_auc(p, valid))
+    assert detection_curves(p, np.ones(300, bool))["invalid_recall"].size == 0

@@ -61,6 +61,7 @@ __all__ = [
     "episode_labels",
     "episode_length",
     "episode_meta",
+    "has_outcomes",
     "iter_episodes",
     "location",
     "obs_keys",
@@ -581,6 +582,14 @@ def episode_count(path: PathLike | h5py.File) -> int:
     """Number of ``data/demo_<n>`` groups."""
     with open_rollouts(path) as handle:
         return len(demo_groups(handle))
+
+
+def has_outcomes(path: PathLike | h5py.File) -> bool:
+    """True when some episode of the file scored its candidates by their own outcomes (``--outcomes``)."""
+    with open_rollouts(path) as handle:
+        return any(
+            "candidates" in demo and "outcomes" in demo["candidates"] for demo in demo_groups(handle).values()
+        )
 
 
 def read_episode(path_or_h5file: PathLike | h5py.File, index: int) -> Episode:

@@ -2,14 +2,8 @@
 
 The verifier cannot separate the classes better than its labels allow; this gives a reference that has nothing to do
 with the verifier's architecture. Same split as ``safefilter train`` (by episode, seed 0). Each negative is put in
-one cause:
-
-- ``chunk failure``: a failure event (collision, drop, limit reflex, joint limit) inside the chunk's own K steps;
-- ``later failure``: a failure after them (causal labels: within the continuation's horizon; paper labels: the
-  delayed penalty F > 0 of the episode's failure);
-- ``no failure``: the label comes from the advantage alone (paper labels: the critic's V(x_{t+K}) − V(x_t)).
-
-Each cause's AUC ranks its negatives against all positives. ``--rows precheck`` trains and tests on the chunks
+one cause (:mod:`safefilter.eval.causes`: chunk failure, later failure, no failure). Each cause's AUC ranks its
+negatives against all positives. ``--rows precheck`` trains and tests on the chunks
 that pass the kinematic precheck only (the verifier's input when deployed).
 
 Run::
@@ -25,33 +19,12 @@ import json
 import numpy as np
 import torch
 
-from safefilter.data.rollouts.read import read_episode, read_labels
+from safefilter.data.rollouts.read import read_labels
+from safefilter.eval.causes import auc_by_cause, negative_causes
 from safefilter.learned.batch import StateSpec
 from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.metrics import roc_auc
 from safefilter.learned.split import split_by_episode
-
-
-def negative_causes(table: ChunkTable, path: str, causal: bool) -> np.ndarray:
-    """Per chunk: 0 chunk failure, 1 later failure, 2 no failure (meaningful for negatives)."""
-    cause = np.full(len(table), 2, dtype=np.int64)
-    episodes = table.episode
-    K = table.chunk_len
-    for e in np.unique(episodes):
-        episode = read_episode(path, int(e))
-        groups = {int(g.t): g for g in episode.candidates}
-        for row in np.flatnonzero(episodes == e):
-            t, n = int(table.chunk_start[row]), int(table.candidate_index[row])
-            executed = n < 0 or n == groups[t].executed
-            if n >= 0 and groups[t].failed[n]:
-                cause[row] = 0
-            elif causal:
-                cause[row] = 1 if groups[t].outcomes.failed[n].any() else 2
-            elif executed and episode.failed and 0 < episode.t_fail - t <= K:
-                cause[row] = 0  # the episode failed inside this chunk
-            elif executed and episode.failed and 0 <= episode.t_fail - (t + K) <= 20:
-                cause[row] = 1  # the paper's delayed penalty
-    return cause
 
 
 def fit_mlp(x: torch.Tensor, y: torch.Tensor, rows: np.ndarray, epochs: int) -> torch.nn.Module:
@@ -102,7 +75,7 @@ def main() -> None:
         scores = net(x[split.test])[:, 0].numpy()
     labels = table.binary[split.test]
     causal = read_labels(args.rollouts, int(table.episode[0]))[1].mode == "causal"
-    cause = negative_causes(table, args.rollouts, causal)[split.test]
+    cause = negative_causes(table)[split.test]
     report = {
         "labels": "causal" if causal else "paper",
         "rows": args.rows,
@@ -111,13 +84,7 @@ def main() -> None:
         "negative_share_test": float(1 - labels.mean()),
         "test_auc": roc_auc(scores, labels),
     }
-    for c, name in enumerate(("chunk failure", "later failure", "no failure")):
-        negatives = (labels == 0) & (cause == c)
-        keep = negatives | (labels == 1)
-        report[name] = {
-            "share_of_negatives": float(negatives.sum() / max((labels == 0).sum(), 1)),
-            "auc": roc_auc(scores[keep], labels[keep]) if negatives.any() else None,
-        }
+    report.update(auc_by_cause(scores, labels == 1, cause))
     print(json.dumps(report, indent=2))
 
 

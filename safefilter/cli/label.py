@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from safefilter.cli.names import FAMILY_NAMES
@@ -20,16 +21,17 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--tau-a", type=float, default=-0.21, help="τ_A, the label threshold on Ã (paper: -0.21)")
     parser.add_argument(
         "--pass-label",
-        choices=("advantage", "failure"),
-        default="advantage",
-        help="advantage: y = 1[Ã >= τ_A] (the paper); failure: y = 1[F < 0.5], soft label 1 - F",
+        choices=("auto", "advantage", "failure"),
+        default="auto",
+        help="advantage: y = 1[Ã >= τ_A] (the paper); failure: y = 1[F < 0.5], soft label 1 - F; auto: failure in "
+        "the causal mode, advantage in the paper mode (docs/data.md, 'Causal labels')",
     )
     parser.add_argument(
         "--mode",
-        choices=("paper", "causal"),
-        default="paper",
+        choices=("auto", "paper", "causal"),
+        default="auto",
         help="paper: the critic advantage and delayed penalty; causal: each scored candidate by its own outcome "
-        "(rollouts made with --outcomes; no critic)",
+        "(rollouts made with --outcomes, the default; no critic); auto: causal when the file has outcomes",
     )
     parser.add_argument("--critic-rounds", type=int, default=10, help="PPO value rounds (returns recomputed)")
     parser.add_argument("--critic-epochs", type=int, default=20, help="passes over the data per round")
@@ -66,11 +68,14 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.data.critic.train import train_critic
     from safefilter.data.label_file import label_file
     from safefilter.data.labels import LabelConfig
-    from safefilter.data.rollouts.read import iter_episodes
+    from safefilter.data.rollouts.read import has_outcomes, iter_episodes
 
     path = Path(args.rollouts)
-    config = LabelConfig(tau_A=args.tau_a, mode=args.mode, pass_label=args.pass_label)
-    if args.mode == "causal":
+    mode = args.mode if args.mode != "auto" else ("causal" if has_outcomes(path) else "paper")
+    pass_label = args.pass_label if args.pass_label != "auto" else {"causal": "failure", "paper": "advantage"}[mode]
+    config = LabelConfig(tau_A=args.tau_a, mode=mode, pass_label=pass_label)
+    print(f"labels: mode {mode}, pass label {pass_label}", file=sys.stderr)
+    if mode == "causal":
         summary = label_file(path, None, config=config, task_count=len(FAMILY_NAMES))
         print(json.dumps(summary, indent=2, default=float))
         return 0

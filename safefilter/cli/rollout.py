@@ -30,9 +30,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--outcomes",
         choices=("none", "expert", "policy"),
-        default="none",
+        default="expert",
         help="score every candidate by its own outcome (causal labels): executed, then continued by the noise-free "
-        "expert or by seeded base-policy samples",
+        "expert (default) or by seeded base-policy samples; none: the paper's K-step branches only",
     )
     parser.add_argument("--horizon", type=int, default=20, help="H, continuation steps after a scored chunk")
     parser.add_argument("--continuations", type=int, default=1, help="M, continuations per scored candidate")

@@ -17,11 +17,15 @@ Each row is reported on (a) all test chunks and (b) the test chunks that pass th
 files record, per labelled chunk, whether a collision flag d_{t+1}..d_{t+K} was set on its branch (the ``collision``
 label column), and nothing else the precheck decides on (joint-limit checks were not logged). Here "passes the
 precheck" therefore means ``collision == 0``: the chunk's executed (or simulated) branch had no collision. These are
-the chunks whose failures kinematics cannot see (wrong direction, early release, drift off the task).
+the chunks whose failures kinematics cannot see (wrong direction, early release, drift off the task). Rollouts
+with causal outcomes record the deployed precheck's own verdict on every scored candidate, and that is used instead
+(:attr:`~safefilter.learned.chunk_table.ChunkTable.passes_precheck`).
 
 Also reported: the trajectory pass rates (executed chunks only, per successful / failed test episode), the
-expected calibration error of each row's probabilities, the ROC AUC of the scores, and the within-group ranking
-accuracy (share of same-context candidate pairs with different labels that the score orders correctly).
+expected calibration error of each row's probabilities, the ROC AUC of the scores (all chunks, precheck-passing
+chunks, and per negative cause, :mod:`safefilter.eval.causes`), the within-group ranking accuracy (share of
+same-context candidate pairs with different labels that the score orders correctly), and the ROC and
+precision-recall curves (``roc_pr.png``).
 """
 
 from __future__ import annotations
@@ -40,11 +44,18 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from safefilter.core import InputError
+from safefilter.eval.causes import auc_by_cause
 from safefilter.io import atomic_path, write_json, write_text
 from safefilter.learned.calibrate import Calibration
 from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.evaluate import group_ranking_accuracy, json_safe, precheck_mask
-from safefilter.learned.metrics import expected_calibration_error, reliability_bins, roc_auc, verification_metrics
+from safefilter.learned.metrics import (
+    detection_curves,
+    expected_calibration_error,
+    reliability_bins,
+    roc_auc,
+    verification_metrics,
+)
 
 TABLE_METRICS = (
     ("f1_invalid", "F1"),
@@ -90,8 +101,28 @@ def markdown_table(rows: Sequence[dict[str, Any]], scope: str) -> str:
     return "\n".join(lines)
 
 
-def _plots(entries: Sequence[AblationEntry], probabilities: list[np.ndarray], valid: np.ndarray, out: Path) -> None:
-    """Reliability diagram and score histogram PNGs, written atomically."""
+def auc_table(rows: Sequence[dict[str, Any]]) -> str:
+    """ROC AUC of every row: all, precheck-passing, and per negative cause on precheck-passing chunks (Markdown)."""
+    causes = next((list(r["auc_by_cause"]["precheck_passed"]) for r in rows if r.get("auc_by_cause")), [])
+    names = ["Method", "AUC all", "AUC precheck-passing", *(f"AUC {c} (share)" for c in causes)]
+    lines = ["| " + " | ".join(names) + " |", "|---|" + "---:|" * (len(names) - 1)]
+    for row in rows:
+        cells = [_fmt(row["auc"]), _fmt(row["auc_precheck_passed"])]
+        for cause in causes:
+            entry = row["auc_by_cause"]["precheck_passed"][cause]
+            cells.append(f"{_fmt(entry['auc'])} ({entry['share_of_negatives']:.2f})")
+        lines.append(f"| {row['name']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _plots(
+    entries: Sequence[AblationEntry],
+    probabilities: list[np.ndarray],
+    valid: np.ndarray,
+    prechecked: np.ndarray,
+    out: Path,
+) -> None:
+    """Reliability diagram, score histogram and ROC / precision-recall PNGs, written atomically."""
 
     def save(figure: Any, name: str) -> None:
         with atomic_path(out / name) as temporary:
@@ -124,6 +155,30 @@ def _plots(entries: Sequence[AblationEntry], probabilities: list[np.ndarray], va
     axes[0][0].set_ylabel("test chunks")
     save(figure, "score_histogram.png")
 
+    figure, (roc, pr) = plt.subplots(1, 2, figsize=(10, 4.4))
+    roc.plot([0, 1], [0, 1], "k:", linewidth=1)
+    for k, (entry, p) in enumerate(zip(entries, probabilities)):
+        color = f"C{k}"
+        for rows, style, scope in ((prechecked, "-", "precheck-passing"), (slice(None), "--", "all")):
+            curves = detection_curves(p[rows], valid[rows])
+            if not curves["invalid_recall"].size:
+                continue
+            auc = np.trapezoid(curves["invalid_recall"], curves["false_reject_rate"])
+            label = f"{entry.name}, {scope} (AUC {auc:.3f})"
+            roc.plot(curves["false_reject_rate"], curves["invalid_recall"], style, color=color, label=label)
+            pr.plot(curves["invalid_recall"], curves["invalid_precision"], style, color=color, label=label)
+        if entry.tau_p <= 1.0 and prechecked.any():
+            m = verification_metrics(valid[prechecked], p[prechecked] >= entry.tau_p)
+            roc.plot(m["false_reject_rate"], m["invalid_recall"], "o", color=color)
+            pr.plot(m["invalid_recall"], m["invalid_precision"], "o", color=color)
+    roc.set(xlabel="false-reject rate (valid chunks rejected)", ylabel="invalid recall", title="ROC (test split)")
+    pr.set(xlabel="invalid recall", ylabel="invalid precision", title="Precision-recall of invalid chunks")
+    pr.set_ylim(0, 1.02)
+    roc.legend(fontsize=6, loc="lower right")
+    note = "dots: each row's operating point (τ_p) on precheck-passing chunks"
+    figure.text(0.5, -0.02, note, ha="center", fontsize=8)
+    save(figure, "roc_pr.png")
+
 
 def ablation_table(
     table: ChunkTable,
@@ -132,6 +187,7 @@ def ablation_table(
     out_dir: str | os.PathLike,
     extra: dict[str, Any] | None = None,
     plot_entries: int | None = None,
+    causes: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Compute every entry's metrics on ``rows`` and on their precheck-passing part, write JSON, Markdown, PNGs.
 
@@ -142,10 +198,13 @@ def ablation_table(
         out_dir: Output folder: ``ablation.json``, ``ablation.md``, ``reliability.png``, ``score_histogram.png``.
         extra: More JSON entries (e.g. the split or the τ_p choice).
         plot_entries: Plot only the first this many entries (default: all).
+        causes: (len(rows),) negative-cause codes of the rows (:func:`~safefilter.eval.causes.negative_causes`);
+            with them each entry also reports its AUC per cause, on all and on precheck-passing chunks.
 
     Returns:
         The JSON document (``rows``: per entry ``name``, ``description``, ``tau_p``, ``calibration``, ``all``,
-        ``precheck_passed``, ``trajectory``, ``ece``, ``auc``, ``group_ranking``; ``markdown``; counts).
+        ``precheck_passed``, ``trajectory``, ``ece``, ``auc``, ``auc_precheck_passed``, ``auc_by_cause``,
+        ``group_ranking``; ``markdown``; counts).
     """
     rows = np.asarray(rows, dtype=np.int64)
     if rows.size == 0:
@@ -153,6 +212,8 @@ def ablation_table(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     valid = table.binary[rows] == 1
+    if causes is not None and np.shape(causes) != rows.shape:
+        raise InputError(f"causes: expected shape {rows.shape}, got {np.shape(causes)}")
     prechecked = precheck_mask(table, rows)
     executed = table.candidate_index[rows] < 0
     if not executed.any():  # causal labels have no main-trajectory rows: the executed chunk is candidate 0
@@ -188,6 +249,13 @@ def ablation_table(
                 "trajectory": {k: v for k, v in trajectory.items() if "episodes" in k},
                 "ece": expected_calibration_error(p, valid),
                 "auc": roc_auc(logits, valid),
+                "auc_precheck_passed": roc_auc(logits[prechecked], valid[prechecked]),
+                "auc_by_cause": None
+                if causes is None
+                else {
+                    "all": auc_by_cause(logits, valid, causes),
+                    "precheck_passed": auc_by_cause(logits[prechecked], valid[prechecked], causes[prechecked]),
+                },
                 "group_ranking": {"accuracy": accuracy, "pairs": pairs},
             }
         )
@@ -197,7 +265,8 @@ def ablation_table(
         + f"\n\nTest chunks that pass the kinematic precheck (n = {int(prechecked.sum())}, "
         f"invalid share {np.mean(~valid[prechecked]) if prechecked.any() else float('nan'):.3f}):\n\n"
         + markdown_table(documents, "precheck_passed")
-        + "\n"
+        + "\n\n"
+        + auc_table(documents)
     )
     document = json_safe(
         {
@@ -205,7 +274,8 @@ def ablation_table(
             "test_chunks": int(rows.size),
             "test_invalid_share": float(np.mean(~valid)),
             "precheck_passed_chunks": int(prechecked.sum()),
-            "precheck_definition": "collision label == 0 (no collision flag d_{t+1}..d_{t+K} on the chunk's branch)",
+            "precheck_definition": "the recorded precheck verdict of the chunk where the rollout has one, else "
+            "collision label == 0 (no collision flag d_{t+1}..d_{t+K} on the chunk's branch)",
             "markdown": markdown,
             **(extra or {}),
         }
@@ -213,5 +283,5 @@ def ablation_table(
     write_json(out / "ablation.json", document)
     write_text(out / "ablation.md", markdown)
     count = len(entries) if plot_entries is None else plot_entries
-    _plots(list(entries)[:count], probabilities[:count], valid, out)
+    _plots(list(entries)[:count], probabilities[:count], valid, prechecked, out)
     return document

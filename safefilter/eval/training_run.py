@@ -11,7 +11,7 @@
 5. save the deployable checkpoint (``<out>/verifier``: weights, calibration, thresholds, tasks, action space,
    robot hash) through :func:`~safefilter.learned.checkpoint.save_checkpoint`;
 6. evaluate on the test split: the ablation table on all chunks and on precheck-passing chunks, as Markdown,
-   JSON and two PNGs (:func:`~safefilter.eval.ablation.ablation_table`).
+   JSON and three PNGs, and the AUC per negative cause (:func:`~safefilter.eval.ablation.ablation_table`).
 
 Run folder layout::
 
@@ -20,7 +20,7 @@ Run folder layout::
     <out>/train_raw_bce/        the same for the raw-score (BCE) ablation model
     <out>/train_ranking/        the same for the ranking-term variant (only with lambda_rank_compare)
     <out>/verifier/             the calibrated checkpoint to deploy (LearnedVerifier.from_checkpoint)
-    <out>/eval/                 ablation.json, ablation.md, reliability.png, score_histogram.png
+    <out>/eval/                 ablation.json, ablation.md, reliability.png, score_histogram.png, roc_pr.png
     <out>/summary.json          what the run printed, as JSON
 
 :func:`evaluate_run` recomputes ``<out>/eval`` (or another folder) from a finished run.
@@ -40,6 +40,7 @@ import numpy as np
 from safefilter.core import InputError
 from safefilter.data.rollouts.read import rollout_profile
 from safefilter.eval.ablation import AblationEntry, ablation_table
+from safefilter.eval.causes import negative_causes
 from safefilter.io import write_json
 from safefilter.learned.calibrate import Calibration, choose_tau_p, conformal_tau_p, fit_calibration
 from safefilter.learned.checkpoint import load_checkpoint, save_checkpoint
@@ -137,7 +138,15 @@ def _ablation(
             )
         )
     extra = {"tau_choice": tau_choice, "split": split.to_dict()}
-    return ablation_table(table, rows, entries, out, extra=extra, plot_entries=3 if raw_model is not None else 2)
+    return ablation_table(
+        table,
+        rows,
+        entries,
+        out,
+        extra=extra,
+        plot_entries=3 if raw_model is not None else 2,
+        causes=negative_causes(table)[rows],
+    )
 
 
 def _calibrate(
