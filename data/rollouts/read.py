@@ -587,9 +587,7 @@ def episode_count(path: PathLike | h5py.File) -> int:
 def has_outcomes(path: PathLike | h5py.File) -> bool:
     """True when some episode of the file scored its candidates by their own outcomes (``--outcomes``)."""
     with open_rollouts(path) as handle:
-        return any(
-            "candidates" in demo and "outcomes" in demo["candidates"] for demo in demo_groups(handle).values()
-        )
+        return any("candidates" in demo and "outcomes" in demo["candidates"] for demo in demo_groups(handle).values())
 
 
 def read_episode(path_or_h5file: PathLike | h5py.File, index: int) -> Episode:
