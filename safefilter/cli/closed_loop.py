@@ -6,7 +6,15 @@ import argparse
 import json
 from pathlib import Path
 
-from safefilter.cli.names import BLEND_S, FAMILY_NAMES, add_limits_option, check_counts, int_list, options
+from safefilter.cli.names import (
+    BLEND_S,
+    FAMILY_NAMES,
+    PROFILE_NAMES,
+    add_limits_option,
+    check_counts,
+    int_list,
+    options,
+)
 from safefilter.core import InputError
 from safefilter.paths import DEFAULT_FILTER
 
@@ -33,6 +41,12 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="first layout seed: episode e of every family uses offset + e (rerun on layouts nobody looked at)",
     )
     add_limits_option(parser)
+    parser.add_argument(
+        "--profile",
+        default="",
+        choices=["", *PROFILE_NAMES],
+        help="the base policy's pace (default: the one the checkpoint's verifier was trained on)",
+    )
     parser.add_argument(
         "--no-retime", action="store_true", help="layered: the QP repair only, no time-scaling pass (ablation)"
     )
@@ -77,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         methods=tuple(m for m in args.methods.split(",") if m),
         retime=not args.no_retime,
         **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
-        **options(args, "seed_offset", "limits", "blend_s"),
+        **options(args, "seed_offset", "limits", "blend_s", "profile"),
     )
     records = run_closed_loop(config)
     for previous in earlier:
