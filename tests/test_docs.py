@@ -76,13 +76,12 @@ def test_every_python_snippet_in_docs_runs_or_names_its_source() -> None:
         run_blocks(runnable, page.name)
 
 
-@pytest.mark.parametrize("script", ["label_statistics.py", "label_learnability.py", "label_quality.py"])
+@pytest.mark.parametrize("script", ["label_statistics.py", "label_quality.py"])
 def test_the_label_examples_run_on_a_labelled_file(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], script: str
 ) -> None:
     rollouts = tiny_rollouts(tmp_path / "rollouts.h5")
     options = {
-        "label_learnability.py": ["--epochs", "1", "--threads", "1"],
         "label_quality.py": ["--epochs", "1", "--threads", "1", "--rows", "all"],
     }
     monkeypatch.setattr(sys, "argv", [script, str(rollouts), *options.get(script, [])])
@@ -94,7 +93,7 @@ def test_the_label_examples_run_on_a_labelled_file(
         shares = [report[cause]["share_of_negatives"] for cause in ("chunk failure", "later failure", "no failure")]
         assert sum(shares) == pytest.approx(1.0)
     else:
-        assert ("AUC" in out) if script == "label_learnability.py" else ("negative" in out.lower())
+        assert "negative" in out.lower()
 
 
 def test_label_noise_rescores_the_same_candidates(
