@@ -104,3 +104,25 @@ def test_label_noise_rescores_the_same_candidates(
     runpy.run_path(str(ROOT / "docs" / "examples" / "label_noise.py"), run_name="__main__")
     report = json.loads(capsys.readouterr().out)
     assert report["scored_twice"] > 0 and 0.0 <= report["agreement"] <= 1.0
+
+
+def test_compare_runs_prints_one_row_per_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import numpy as np
+    from _learned_data import synthetic_table
+
+    from safefilter.eval.ablation import AblationEntry, ablation_table
+    from safefilter.learned.calibrate import Calibration
+
+    table = synthetic_table(contexts=40)
+    rows = np.arange(len(table))
+    logits = np.where(table.binary == 1, 2.0, -2.0) + np.linspace(-1.0, 1.0, rows.size)
+    for run in ("a", "b"):
+        entry = AblationEntry("Ours (full method)", "test", logits, Calibration(), 0.5)
+        ablation_table(table, rows, [entry], tmp_path / run / "eval", causes=np.full(rows.size, 2))
+    monkeypatch.setattr(sys, "argv", ["compare_runs.py", f"first={tmp_path / 'a'}", str(tmp_path / "b")])
+    runpy.run_path(str(ROOT / "docs" / "examples" / "compare_runs.py"), run_name="__main__")
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4 and lines[2].startswith("| first | ") and lines[3].startswith(f"| {tmp_path / 'b'} | ")
+    assert lines[2].split("|")[2:] == lines[3].split("|")[2:]  # the same table scores the same
