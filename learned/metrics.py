@@ -36,6 +36,7 @@ import numpy as np
 from safefilter.core import InputError, check_int
 
 __all__ = [
+    "auc_interval",
     "detection_curves",
     "expected_calibration_error",
     "reliability_bins",
@@ -258,3 +259,30 @@ def detection_curves(p_pass: np.ndarray, valid: np.ndarray) -> dict[str, np.ndar
         "invalid_recall": np.r_[0.0, caught / n_invalid],
         "invalid_precision": np.r_[1.0, caught / (caught + false_alarms)],
     }
+
+
+def auc_interval(
+    scores: np.ndarray, positive: np.ndarray, groups: np.ndarray, resamples: int = 1000, seed: int = 0
+) -> tuple[float, float]:
+    """95 % percentile-bootstrap interval of :func:`roc_auc`, resampling whole groups (episodes) with replacement.
+
+    Chunks of one episode are correlated, so the episode, not the chunk, is the unit of resampling. NaN bounds when
+    a class is empty.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    positive = np.asarray(positive, dtype=bool)
+    if positive.all() or not positive.any():
+        return float("nan"), float("nan")
+    unique, inverse = np.unique(np.asarray(groups), return_inverse=True)
+    members = [np.flatnonzero(inverse == g) for g in range(unique.size)]
+    rng = np.random.default_rng(seed)
+    values = []
+    for _ in range(check_int(resamples, "resamples", minimum=1)):
+        rows = np.concatenate([members[g] for g in rng.integers(0, unique.size, unique.size)])
+        value = roc_auc(scores[rows], positive[rows])
+        if np.isfinite(value):
+            values.append(value)
+    if not values:
+        return float("nan"), float("nan")
+    low, high = np.percentile(values, [2.5, 97.5])
+    return float(low), float(high)

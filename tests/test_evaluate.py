@@ -61,7 +61,7 @@ def test_ablation_table_writes_json_and_pngs(tmp_path: Path) -> None:
     assert by_cause["chunk failure"]["negatives"] + by_cause["later failure"]["negatives"] == int(
         (~valid & precheck_mask(table, rows)).sum()
     )
-    assert "| perfect | 1.0000 | 1.0000 | 1.0000 (" in (tmp_path / "ablation.md").read_text()
+    assert "| perfect | 1.0000 | 1.0000 [1.0000, 1.0000] | 1.0000 (" in (tmp_path / "ablation.md").read_text()
     for name in ("reliability.png", "score_histogram.png", "roc_pr.png"):
         assert (tmp_path / name).read_bytes()[:8] == PNG
 

@@ -9,6 +9,7 @@ import pytest
 
 from safefilter.core import InputError
 from safefilter.learned.metrics import (
+    auc_interval,
     detection_curves,
     expected_calibration_error,
     reliability_bins,
@@ -112,3 +113,14 @@ def test_detection_curves_match_thresholds_and_auc() -> None:
     # The trapezoid area under (FRR, recall) is the Mann-Whitney AUC (ties count one half).
     assert np.trapezoid(recall, frr) == pytest.approx(roc_auc(p, valid))
     assert detection_curves(p, np.ones(300, bool))["invalid_recall"].size == 0
+
+
+def test_auc_interval_resamples_episodes() -> None:
+    rng = np.random.default_rng(1)
+    episodes = np.repeat(np.arange(40), 10)
+    valid = rng.random(400) < 0.8
+    scores = valid + rng.normal(0.0, 0.8, 400)
+    low, high = auc_interval(scores, valid, episodes, resamples=300)
+    assert low < roc_auc(scores, valid) < high and high - low < 0.2
+    assert auc_interval(np.where(valid, 1.0, 0.0), valid, episodes, resamples=50) == (1.0, 1.0)
+    assert all(np.isnan(auc_interval(scores, np.ones(400, bool), episodes)))

@@ -41,7 +41,9 @@ def register(commands: argparse._SubParsersAction) -> None:
         choices=("f1_at_false_pass", "f1", "youden", "recall_at_false_reject"),
         help="how the run's own τ_p is chosen on the validation split",
     )
-    parser.add_argument("--ship", default=None, help="also write a pretrained filter folder (see `safefilter ship`)")
+    parser.add_argument(
+        "--ship", default=None, help="also write a pretrained filter folder at the run's τ_p (see `safefilter ship`)"
+    )
     parser.set_defaults(run=run)
 
 
@@ -80,5 +82,5 @@ def run(args: argparse.Namespace) -> int:
         max_episodes=args.max_episodes,
     )
     if args.ship:
-        ship(Path(args.out) / "verifier", Path(args.ship))
+        ship(Path(args.out) / "verifier", Path(args.ship), criterion=args.tau_criterion)
     return 0

@@ -50,6 +50,7 @@ from safefilter.learned.calibrate import Calibration
 from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.evaluate import group_ranking_accuracy, json_safe, precheck_mask
 from safefilter.learned.metrics import (
+    auc_interval,
     detection_curves,
     expected_calibration_error,
     reliability_bins,
@@ -104,10 +105,11 @@ def markdown_table(rows: Sequence[dict[str, Any]], scope: str) -> str:
 def auc_table(rows: Sequence[dict[str, Any]]) -> str:
     """ROC AUC of every row: all, precheck-passing, and per negative cause on precheck-passing chunks (Markdown)."""
     causes = next((list(r["auc_by_cause"]["precheck_passed"]) for r in rows if r.get("auc_by_cause")), [])
-    names = ["Method", "AUC all", "AUC precheck-passing", *(f"AUC {c} (share)" for c in causes)]
+    names = ["Method", "AUC all", "AUC precheck-passing [95 % CI]", *(f"AUC {c} (share)" for c in causes)]
     lines = ["| " + " | ".join(names) + " |", "|---|" + "---:|" * (len(names) - 1)]
     for row in rows:
-        cells = [_fmt(row["auc"]), _fmt(row["auc_precheck_passed"])]
+        low, high = row["auc_precheck_passed_ci95"]
+        cells = [_fmt(row["auc"]), f"{_fmt(row['auc_precheck_passed'])} [{_fmt(low)}, {_fmt(high)}]"]
         for cause in causes:
             entry = row["auc_by_cause"]["precheck_passed"][cause]
             cells.append(f"{_fmt(entry['auc'])} ({entry['share_of_negatives']:.2f})")
@@ -203,7 +205,8 @@ def ablation_table(
 
     Returns:
         The JSON document (``rows``: per entry ``name``, ``description``, ``tau_p``, ``calibration``, ``all``,
-        ``precheck_passed``, ``trajectory``, ``ece``, ``auc``, ``auc_precheck_passed``, ``auc_by_cause``,
+        ``precheck_passed``, ``trajectory``, ``ece``, ``auc``, ``auc_precheck_passed`` and its episode-bootstrap
+        ``auc_precheck_passed_ci95``, ``auc_by_cause``,
         ``group_ranking``; ``markdown``; counts).
     """
     rows = np.asarray(rows, dtype=np.int64)
@@ -250,6 +253,9 @@ def ablation_table(
                 "ece": expected_calibration_error(p, valid),
                 "auc": roc_auc(logits, valid),
                 "auc_precheck_passed": roc_auc(logits[prechecked], valid[prechecked]),
+                "auc_precheck_passed_ci95": auc_interval(
+                    logits[prechecked], valid[prechecked], episodes[prechecked], resamples=200
+                ),
                 "auc_by_cause": None
                 if causes is None
                 else {
