@@ -21,6 +21,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--images", action="store_true", help="the embedded backbone also reads the camera image")
     parser.add_argument("--rank", type=float, default=None, help="also train with the ranking term (this λ_rank)")
+    parser.add_argument(
+        "--negative-share",
+        type=float,
+        default=0.3,
+        help="share of negatives in every batch of the full objective (the paper: 0.3)",
+    )
     parser.add_argument("--no-ablation", action="store_true", help="skip the raw-BCE ablation model")
     parser.add_argument("--max-episodes", type=int, default=None, help="use only the first episodes (quick runs)")
     parser.add_argument(
@@ -61,7 +67,13 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     robot = sf.Robot.from_preset("panda")
-    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, seed=args.seed, num_threads=args.threads)
+    config = TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        num_threads=args.threads,
+        negative_share=args.negative_share,
+    )
     keys = tuple(key for key in args.state_keys.split(",") if key)
     table_spec = StateSpec(keys)  # validated before any data is read
     run_training_pipeline(
