@@ -100,13 +100,16 @@ def test_load_verifier_takes_the_deployed_tau_p_and_refuses_a_bad_one(tmp_path: 
 
 
 def test_the_policy_profile_follows_the_checkpoint(tmp_path: Path) -> None:
-    # The shipped verifier predates profiles: it was trained on the fast (v1) pace.
-    assert checkpoint_profile(DEFAULT_FILTER) == "fast"
+    # The shipped verifier was trained on the default (slow) pace; a checkpoint that records none predates profiles.
+    assert checkpoint_profile(DEFAULT_FILTER) == "slow"
     config = ClosedLoopConfig(methods=("layered",), checkpoint=str(DEFAULT_FILTER))
-    assert resolved_profile(config) == "fast"
-    assert resolved_profile(dataclasses.replace(config, profile="slow")) == "slow"
+    assert resolved_profile(config) == "slow"
+    assert resolved_profile(dataclasses.replace(config, profile="fast")) == "fast"
     assert resolved_profile(ClosedLoopConfig(methods=("base",))) == "slow"
     document = json.loads((DEFAULT_FILTER / "verifier.json").read_text())
+    del document["meta"]["data"]["profile"]
+    rewrite(tmp_path / "verifier.json", document)
+    assert checkpoint_profile(tmp_path) == "fast"
     document["meta"]["data"]["profile"] = "medium"
     rewrite(tmp_path / "verifier.json", document)
     with pytest.raises(InputError, match="profile"):

@@ -29,7 +29,8 @@ def ee_checker(panda: sf.Robot) -> sf.KinematicChecker:
 def task_state(panda: sf.Robot, shipped: LearnedVerifier, **obs_overrides: object) -> sf.State:
     """A State at home with every observation the shipped verifier reads, at plausible values."""
     obs = {"ee_pose": np.r_[panda.frame_pose(panda.home)[:3, 3], 0.0, 0.0, 0.0, 1.0], "goal": [0.5, 0.0, 0.1]}
-    n_objects = (shipped.model.config.state_dim - panda.nq - 7 - 3) // 7  # joint_pos, ee_pose, goal, 7 per object
+    # joint_pos and joint_vel (State.dq), ee_pose, goal, then 7 per object
+    n_objects = (shipped.model.config.state_dim - 2 * panda.nq - 7 - 3) // 7
     obs["object_poses"] = np.tile([0.5, 0.1, 0.02, 0.0, 0.0, 0.0, 1.0], n_objects)
     obs.update(obs_overrides)
     return sf.State(panda.home, dq=np.zeros(panda.nq), obs={k: v for k, v in obs.items() if v is not None})
@@ -39,7 +40,7 @@ def test_the_shipped_verifier_records_what_it_was_trained_on(shipped: LearnedVer
     assert shipped.robot_hash == panda.model_hash()
     assert shipped.action_space is not None and shipped.action_space["type"] == "EEDelta"
     assert (shipped.chunk_len, shipped.action_dim) == (5, 7)
-    assert set(shipped.required_obs_keys) == {"joint_pos", "ee_pose", "object_poses", "goal"}
+    assert set(shipped.required_obs_keys) == {"joint_pos", "joint_vel", "ee_pose", "object_poses", "goal"}
 
 
 def test_a_joint_position_checker_with_the_shipped_verifier_names_both_action_spaces(
@@ -71,8 +72,10 @@ def test_a_state_missing_an_observation_names_the_key(
     assert verdict.p is not None and [v.kind for v in verdict.reasons] != [sf.ViolationKind.VERIFIER_FAULT]
     with pytest.raises(sf.InputError, match=r"state.obs\[.goal.\]: the verifier reads"):
         flt.check(still, task_state(panda, shipped, goal=None))
-    with pytest.raises(sf.InputError, match=r"state.obs\['ee_pose'\]"):
+    with pytest.raises(sf.InputError, match=r"state.obs\['joint_vel'\]: .* comes from State.dq or State.obs"):
         flt.check(still, sf.State(panda.home))
+    with pytest.raises(sf.InputError, match=r"state.obs\['ee_pose'\]"):
+        flt.check(still, sf.State(panda.home, dq=np.zeros(panda.nq)))
     # During warm-up the verifier does not run, so its observations are not needed.
     assert flt.check(still, sf.State(panda.home), use_verifier=False).passed
 

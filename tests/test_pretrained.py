@@ -169,3 +169,18 @@ def test_a_repair_value_that_repair_refuses_names_the_repair_field(tmp_path: Pat
     with pytest.raises(sf.InputError, match="tau_p"):
         write_filter_config(tmp_path / "bad", "panda", sf.JointPosition(), tau_p=0.0)
     assert not (tmp_path / "bad").exists()
+
+
+def test_shipped_json_names_no_machine_path_and_records_its_data_by_hash() -> None:
+    from safefilter.paths import DEFAULT_FILTER
+
+    root = DEFAULT_FILTER.parent
+    for path in sorted(root.rglob("*.json")):
+        text = path.read_text()
+        for prefix in ("/tmp", "/home", "/work", "/root", "/Users", "C:\\\\"):
+            assert f'"{prefix}' not in text, f"{path.relative_to(root)} names a machine path ({prefix})"
+    data = json.loads((DEFAULT_FILTER / "verifier.json").read_text())["meta"]["data"]
+    assert data["profile"] == "slow" and data["files"]
+    for record in data["files"]:
+        assert set(record) == {"path", "sha256"} and not Path(record["path"]).is_absolute()
+        assert len(record["sha256"]) == 64 and int(record["sha256"], 16) >= 0
