@@ -53,6 +53,11 @@ def test_ablation_table_writes_json_and_pngs(tmp_path: Path) -> None:
     assert tempered_row["all"]["accuracy"] == 1.0
     assert perfect_row["precheck_passed"]["n"] == len(table) - 6 == int(precheck_mask(table, rows).sum())
     assert everything_row["trajectory"]["n_success_episodes"] + everything_row["trajectory"]["n_failed_episodes"] == 10
+    # The labels' own trajectory rates are the perfect row's: it agrees with every label.
+    assert document["labels_trajectory"] == {
+        k: v for k, v in perfect_row["trajectory"].items() if k.startswith("pass_rate")
+    }
+    assert set(document["labels_trajectory"]) == {"pass_rate_success_episodes", "pass_rate_failed_episodes"}
     assert "| perfect | 1.0000 | 1.0000 |" in (tmp_path / "ablation.md").read_text()
     assert perfect_row["auc"] == perfect_row["auc_precheck_passed"] == 1.0 and everything_row["auc"] == 0.5  # all tied
     by_cause = perfect_row["auc_by_cause"]["precheck_passed"]

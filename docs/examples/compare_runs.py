@@ -2,8 +2,9 @@
 
 Reads each run's ``eval/ablation.json`` (the full method's row, "Ours (full method)", at the run's own τ_p) and
 prints the label / training change named for the run beside its AUC on all and on precheck-passing test chunks, F1,
-false-pass and false-reject rates on precheck-passing chunks, and the trajectory pass rates of successful and
-failed test episodes. Runs on different labels are scored against their own labels.
+false-pass and false-reject rates on precheck-passing chunks, the trajectory pass rates of successful and failed
+test episodes, and those of the labels themselves (the ceiling of that separation). Runs on different labels are
+scored against their own labels.
 
 Run::
 
@@ -25,6 +26,7 @@ COLUMNS = (
     "false reject",
     "τ_p",
     "pass rate success / failed episodes",
+    "labels' own pass rate success / failed",
     "test negatives (precheck-passing)",
 )
 
@@ -35,7 +37,7 @@ def row(name: str, run: Path, entry: str) -> str:
     if not found:
         raise SystemExit(f"{run}: no row {entry!r} in eval/ablation.json")
     r = found[0]
-    m, t = r["precheck_passed"], r["trajectory"]
+    m, t, labels = r["precheck_passed"], r["trajectory"], document.get("labels_trajectory") or {}
     cells = (
         f"{r['auc']:.3f}",
         f"{r['auc_precheck_passed']:.3f}",
@@ -44,6 +46,7 @@ def row(name: str, run: Path, entry: str) -> str:
         f"{m['false_reject_rate']:.3f}",
         f"{r['tau_p']:.3f}",
         f"{t['pass_rate_success_episodes']:.2f} / {t['pass_rate_failed_episodes']:.2f}",
+        f"{labels['pass_rate_success_episodes']:.2f} / {labels['pass_rate_failed_episodes']:.2f}" if labels else "–",
         f"{m['n_invalid']} of {m['n']}",
     )
     return f"| {name} | " + " | ".join(cells) + " |"

@@ -21,7 +21,9 @@ the chunks whose failures kinematics cannot see (wrong direction, early release,
 with causal outcomes record the deployed precheck's own verdict on every scored candidate, and that is used instead
 (:attr:`~safefilter.learned.chunk_table.ChunkTable.passes_precheck`).
 
-Also reported: the trajectory pass rates (executed chunks only, per successful / failed test episode), the
+Also reported: the trajectory pass rates (executed chunks only, per successful / failed test episode) of every row
+and of the labels themselves (``labels_trajectory``: the separation a verifier that agreed with every label would
+reach), the
 expected calibration error of each row's probabilities, the ROC AUC of the scores (all chunks, precheck-passing
 chunks, and per negative cause, :mod:`safefilter.eval.causes`), the within-group ranking accuracy (share of
 same-context candidate pairs with different labels that the score orders correctly), and the ROC and
@@ -55,6 +57,7 @@ from safefilter.learned.metrics import (
     expected_calibration_error,
     reliability_bins,
     roc_auc,
+    trajectory_pass_rates,
     verification_metrics,
 )
 
@@ -265,6 +268,17 @@ def ablation_table(
                 "group_ranking": {"accuracy": accuracy, "pairs": pairs},
             }
         )
+    # The labels' own trajectory pass rates: what a verifier that agreed with every label would score, the ceiling
+    # of the separation of successful from failed episodes that these labels allow.
+    labels_trajectory = (
+        {
+            k: v
+            for k, v in trajectory_pass_rates(valid[executed], episodes[executed], success[executed]).items()
+            if k.startswith("pass_rate")
+        }
+        if executed.any()
+        else {}
+    )
     markdown = (
         f"All test chunks (n = {rows.size}, invalid share {np.mean(~valid):.3f}):\n\n"
         + markdown_table(documents, "all")
@@ -280,6 +294,7 @@ def ablation_table(
             "test_chunks": int(rows.size),
             "test_invalid_share": float(np.mean(~valid)),
             "precheck_passed_chunks": int(prechecked.sum()),
+            "labels_trajectory": labels_trajectory,
             "precheck_definition": "the recorded precheck verdict of the chunk where the rollout has one, else "
             "collision label == 0 (no collision flag d_{t+1}..d_{t+K} on the chunk's branch)",
             "markdown": markdown,
