@@ -217,3 +217,17 @@ def test_options_forwards_the_named_arguments() -> None:
     assert options(args, "batch_size", "lr") == {"batch_size": 8, "lr": 0.1}
     with pytest.raises(AttributeError):
         options(args, "epochs")
+
+
+def test_tau_p_overrides_the_checkpoint_threshold_in_closed_loop(tmp_path: Path) -> None:
+    from safefilter.eval.closed_loop import ClosedLoopConfig
+
+    with pytest.raises(InputError, match="tau_p"):
+        ClosedLoopConfig(methods=("verifier",), checkpoint="x", tau_p=1.5)
+    out = tmp_path / "cl"
+    argv = ["evaluate-closed-loop", "--methods", "verifier", "--families", "reach", "--episodes", "1", "--workers", "1"]
+    argv += ["--budgets", "", "--tau-p", "0", "--out", str(out)]
+    assert main(argv) == 0
+    (record,) = json.loads((out / "closed_loop.json").read_text())["episodes"]
+    assert record["attempts"] and set(record["attempts"]) == {1}  # τ_p = 0: the first candidate always passes
+    assert "τ_p = 0 (not the checkpoint's)" in (out / "closed_loop.md").read_text()

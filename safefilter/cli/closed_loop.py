@@ -53,6 +53,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--blend-s", type=float, default=BLEND_S, help="the controller's blend time T_b of a velocity change [s]"
     )
+    parser.add_argument(
+        "--tau-p",
+        type=float,
+        default=None,
+        help="τ_p of the learned methods instead of the checkpoint's deployed one (a threshold sweep)",
+    )
     parser.add_argument("--batched", action="store_true", help="score the N candidates in one verifier pass")
     parser.add_argument("--budgets", default="1,3,5,10", help="N values of the decision-time sweep ('' to skip)")
     parser.add_argument("--budget-episodes", type=int, default=25, help="episodes per family in the sweep")
@@ -91,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         methods=tuple(m for m in args.methods.split(",") if m),
         retime=not args.no_retime,
         **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
-        **options(args, "seed_offset", "limits", "blend_s", "profile"),
+        **options(args, "seed_offset", "limits", "blend_s", "profile", "tau_p"),
     )
     records = run_closed_loop(config)
     for previous in earlier:

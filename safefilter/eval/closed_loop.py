@@ -77,6 +77,8 @@ class ClosedLoopConfig:
             every method's checker share.
         retime: The layered filter's repair tries time-scaling first (False: the QP projection only, for the
             ablation).
+        tau_p: τ_p of the learned methods instead of the checkpoint's deployed one (None: the checkpoint's), for a
+            closed-loop sweep of the threshold on validation layouts.
     """
 
     families: tuple[str, ...] = ("pick_place", "push", "reach", "two_stage")
@@ -95,8 +97,11 @@ class ClosedLoopConfig:
     limits: str = "reflex"
     blend_s: float = BLEND_S
     retime: bool = True
+    tau_p: float | None = None
 
     def __post_init__(self) -> None:
+        if self.tau_p is not None:
+            check_probability(self.tau_p, "tau_p")
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown:
             raise InputError(f"methods: unknown {unknown}; expected some of {list(METHODS)}")
@@ -342,6 +347,8 @@ def resolved_profile(config: ClosedLoopConfig) -> str:
 def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[str, Any]]:
     config, family, method_name, seeds = args
     verifier = load_verifier(config.checkpoint) if method_name in NEEDS_VERIFIER else None
+    if verifier is not None and config.tau_p is not None:
+        verifier.tau_p = config.tau_p
     env, policy = env_and_policy(
         family,
         resolved_profile(config),

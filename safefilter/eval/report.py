@@ -212,7 +212,9 @@ def write_report(
         f"Episodes per family and method: {config.episodes}; N = {config.n_max}; T_w = {config.warmup} steps;"
         f" families: {', '.join(config.families)}; base-policy profile: {resolved_profile(config)};"
         f" simulated controller: `{config.limits}`, blend time T_b = {config.blend_s} s; first layout seed:"
-        f" {config.seed_offset}" + ("." if config.retime else "; the layered repair without time-scaling."),
+        f" {config.seed_offset}"
+        + ("" if config.tau_p is None else f"; τ_p = {config.tau_p:g} (not the checkpoint's)")
+        + ("." if config.retime else "; the layered repair without time-scaling."),
         "",
         "## All families",
         markdown_table(summary, "all"),
