@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from safefilter.core import CheckpointError, InputError, check_real
+from safefilter.core import CheckpointError, InputError, check_probability, check_real
 from safefilter.io import FolderFormat, read_folder, write_bytes, write_folder
 from safefilter.kinematic.action_space import ActionSpace, EEDelta, action_space_from_config
 from safefilter.kinematic.checker import KinematicChecker
@@ -288,7 +288,11 @@ def write_filter_config(
 
 
 def ship_filter(
-    verifier_dir: str | Path, out: str | Path, criterion: str = "youden", data: list[str] | None = None
+    verifier_dir: str | Path,
+    out: str | Path,
+    criterion: str = "youden",
+    data: list[str] | None = None,
+    tau_p: float | None = None,
 ) -> float:
     """Write a pretrained filter folder from a training run: its verifier checkpoint and ``filter.json``.
 
@@ -301,6 +305,8 @@ def ship_filter(
         out: The filter folder (created when missing).
         criterion: A τ_p criterion of :func:`~safefilter.learned.calibrate.choose_tau_p`, or ``"checkpoint"``.
         data: The run's training files (default: their recorded relative names; checked by content hash).
+        tau_p: The deployed τ_p as a number in [0, 1], chosen outside the run (for example by a closed-loop sweep,
+            ``safefilter evaluate-closed-loop --tau-p``, on validation layouts); ``criterion`` is then unused.
 
     Returns:
         The deployed τ_p.
@@ -314,7 +320,11 @@ def ship_filter(
     from safefilter.learned.evaluate import deployed_tau_p
 
     verifier_dir, out = Path(verifier_dir), Path(out)
-    tau_p = deployed_tau_p(verifier_dir, criterion, data)
+    if tau_p is not None:
+        tau_p = check_probability(tau_p, "tau_p")
+    # With τ_p given, the checkpoint's own τ_p is still read: the run must hold a verifier checkpoint that loads.
+    own = deployed_tau_p(verifier_dir, "checkpoint" if tau_p is not None else criterion, data)
+    tau_p = own if tau_p is None else tau_p
     # The weights first: a verifier.json is never beside weights it does not record.
     for name in (VERIFIER_FORMAT.weights_file, VERIFIER_FORMAT.config_file):
         write_bytes(out / str(name), (verifier_dir / str(name)).read_bytes())

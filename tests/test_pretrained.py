@@ -117,6 +117,14 @@ def test_ship_filter_copies_the_verifier_and_writes_filter_json(tmp_path: Path) 
     with pytest.raises(sf.CheckpointError, match="not found"):
         ship_filter(tmp_path / "nowhere", tmp_path / "never", criterion="checkpoint")
     assert not (tmp_path / "never").exists()
+    # A τ_p chosen outside the run (a closed-loop sweep) is deployed as given, and still needs a real checkpoint.
+    assert ship_filter(run, tmp_path / "given", tau_p=0.75) == 0.75
+    assert SafetyFilter.from_pretrained(tmp_path / "given").tau_p == 0.75
+    with pytest.raises(sf.InputError, match="tau_p"):
+        ship_filter(run, tmp_path / "bad", tau_p=1.5)
+    with pytest.raises(sf.CheckpointError, match="not found"):
+        ship_filter(tmp_path / "nowhere", tmp_path / "never", tau_p=0.5)
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "never").exists()
 
 
 @pytest.mark.parametrize(

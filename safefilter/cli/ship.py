@@ -20,6 +20,12 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="the deployed τ_p, chosen on the run's validation split ('checkpoint': the run's own τ_p)",
     )
     parser.add_argument(
+        "--tau-p",
+        type=float,
+        default=None,
+        help="the deployed τ_p as a number (e.g. from a closed-loop sweep on validation layouts), not --criterion",
+    )
+    parser.add_argument(
         "--data",
         nargs="+",
         default=None,
@@ -28,7 +34,13 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=run)
 
 
-def ship(verifier_dir: Path, out: Path, criterion: str = "youden", data: list[str] | None = None) -> None:
+def ship(
+    verifier_dir: Path,
+    out: Path,
+    criterion: str = "youden",
+    data: list[str] | None = None,
+    tau_p: float | None = None,
+) -> None:
     """Write the filter folder (:func:`safefilter.pretrained.ship_filter`) and say where, with its deployed τ_p."""
     import torch
 
@@ -37,11 +49,12 @@ def ship(verifier_dir: Path, out: Path, criterion: str = "youden", data: list[st
     # The validation split is scored on two torch threads whichever command ships (`train --threads N --ship`
     # included), so that one run always ships one threshold.
     torch.set_num_threads(2)
-    tau_p = ship_filter(verifier_dir, out, criterion, data)
-    print(f"pretrained filter: {out} (deployed tau_p {tau_p:.4f}, criterion {criterion})")
+    deployed = ship_filter(verifier_dir, out, criterion, data, tau_p=tau_p)
+    chosen = f"criterion {criterion}" if tau_p is None else "given by --tau-p"
+    print(f"pretrained filter: {out} (deployed tau_p {deployed:.4f}, {chosen})")
 
 
 def run(args: argparse.Namespace) -> int:
     """Ship the run's ``verifier/`` to ``--out``."""
-    ship(Path(args.run_dir) / "verifier", Path(args.out), args.criterion, args.data)
+    ship(Path(args.run_dir) / "verifier", Path(args.out), args.criterion, args.data, tau_p=args.tau_p)
     return 0
