@@ -30,7 +30,7 @@ from safefilter.data.sim.tasks import FAMILIES
 
 
 def rescore(episodes_per_family: int, horizon: int, families: list[str]) -> dict[str, object]:
-    agree, total, failed_first = 0, 0, 0
+    agree, total, failed_first, both_failed, either_failed = 0, 0, 0, 0, 0
     per_family = {}
     for family in families:
         env, policy = env_and_policy(family, render_images=False)
@@ -50,6 +50,8 @@ def rescore(episodes_per_family: int, horizon: int, families: list[str]) -> dict
                 fam_agree += int(same.sum())
                 fam_total += same.size
                 failed_first += int(first.failed.sum())
+                both_failed += int(np.sum(first.failed & second.failed))
+                either_failed += int(np.sum(first.failed | second.failed))
                 for action in chunks[0]:
                     gripper, q_previous = float(action[6]), env.world.q.copy()
                     obs, _, terminated, truncated, _ = env.step(action)
@@ -64,6 +66,9 @@ def rescore(episodes_per_family: int, horizon: int, families: list[str]) -> dict
         "agreement": agree / max(total, 1),
         "per_family": per_family,
         "failed_share": failed_first / max(total, 1),
+        # Agreement is dominated by the many chunks that pass; of the chunks either scoring calls failed, the share
+        # both call failed is the noise on the negatives themselves.
+        "failure_jaccard": both_failed / max(either_failed, 1),
     }
 
 
