@@ -110,6 +110,13 @@ def test_pipeline_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     assert verifier.meta["data"]["profile"] is None  # tiny_rollouts are not `safefilter rollout` files
     again = evaluate_run(run, out_dir=tmp_path / "eval2", progress=False, log=lambda _: None)
     assert [row["all"] for row in again["rows"][:3]] == [row["all"] for row in summary["rows"][:3]]
+    # At a given τ_p (a filter's deployed one) only the full method's threshold changes: τ_p = 0 passes everything.
+    given = evaluate_run(run, out_dir=tmp_path / "eval3", progress=False, log=lambda _: None, tau_p=0.0)
+    assert given["rows"][2]["tau_p"] == 0.0 and given["rows"][2]["all"]["false_reject_rate"] == 0.0
+    assert given["rows"][2]["all"]["false_pass_rate"] == 1.0 and given["rows"][:2] == again["rows"][:2]
+    assert given["tau_choice"]["criterion"] == "given (--tau-p)"
+    with pytest.raises(InputError, match="tau_p"):
+        evaluate_run(run, out_dir=tmp_path / "eval4", progress=False, log=lambda _: None, tau_p=2.0)
     # Shipping re-chooses tau_p on the recorded validation split: the pipeline's own criterion gives its own tau_p.
     assert deployed_tau_p(run / "verifier", "f1_at_false_pass") == verifier.tau_p
     assert deployed_tau_p(run / "verifier", "checkpoint") == verifier.tau_p

@@ -11,6 +11,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("run_dir", help="a `safefilter train` run folder")
     parser.add_argument("--rollouts", nargs="*", default=None, help="rollout files (default: the recorded ones)")
     parser.add_argument("--out", default=None, help="output folder (default RUN_DIR/eval)")
+    parser.add_argument(
+        "--tau-p",
+        type=float,
+        default=None,
+        help="the full method's τ_p (default: the run's own), e.g. a deployed one",
+    )
     parser.set_defaults(run=run)
 
 
@@ -18,5 +24,5 @@ def run(args: argparse.Namespace) -> int:
     """Re-evaluate the run's checkpoints and write the table."""
     from safefilter.eval.training_run import evaluate_run
 
-    evaluate_run(args.run_dir, paths=args.rollouts or None, out_dir=args.out)
+    evaluate_run(args.run_dir, paths=args.rollouts or None, out_dir=args.out, tau_p=args.tau_p)
     return 0

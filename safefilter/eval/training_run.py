@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from safefilter.core import InputError
+from safefilter.core import InputError, check_probability
 from safefilter.data.rollouts.read import rollout_profile
 from safefilter.eval.ablation import AblationEntry, ablation_table
 from safefilter.eval.causes import negative_causes
@@ -411,6 +411,7 @@ def evaluate_run(
     batch_size: int = 1024,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    tau_p: float | None = None,
 ) -> dict[str, Any]:
     """Recompute the ablation table of a finished :func:`run_training_pipeline` run on its test split.
 
@@ -422,6 +423,7 @@ def evaluate_run(
         batch_size: Chunks per forward pass.
         progress: tqdm bars.
         log: Receives the two Markdown tables (default ``print``).
+        tau_p: The full method's threshold (default: the run's own), e.g. the deployed τ_p of a filter folder.
 
     Returns:
         The ablation JSON document (:func:`~safefilter.eval.ablation.ablation_table`).
@@ -453,13 +455,13 @@ def evaluate_run(
         raw_model,
         full_model,
         calibration,
-        float(meta["thresholds"]["tau_p"]),
+        float(meta["thresholds"]["tau_p"]) if tau_p is None else check_probability(tau_p, "tau_p"),
         conformal if conformal and conformal.get("tau_p") is not None else None,
         None,
         batch_size,
         progress,
         out=Path(out_dir) if out_dir is not None else run / "eval",
-        tau_choice=meta.get("tau_choice"),
+        tau_choice=meta.get("tau_choice") if tau_p is None else {"criterion": "given (--tau-p)", "tau_p": tau_p},
     )
     log(document["markdown"])
     return document
