@@ -114,3 +114,29 @@ def test_the_policy_profile_follows_the_checkpoint(tmp_path: Path) -> None:
     rewrite(tmp_path / "verifier.json", document)
     with pytest.raises(InputError, match="profile"):
         checkpoint_profile(tmp_path)
+
+
+def test_a_verifier_that_reads_the_camera_gets_the_image(tmp_path: Path) -> None:
+    import safefilter as sf
+    from safefilter.learned.checkpoint import save_checkpoint
+    from safefilter.learned.model import VerifierConfig, build_model
+
+    # joint_pos 9, ee_pose 7, object_poses 4 x 7, goal 3: the task suite's default state, plus the camera.
+    config = VerifierConfig.embedded(
+        state_dim=47, state_groups=(9, 7, 28, 3), use_image=True, d_model=16, n_layers=1, n_heads=2, head_hidden=32
+    )
+    robot_hash = sf.Robot.from_preset("panda").model_hash()
+    save_checkpoint(
+        tmp_path, build_model(config, seed=0), config, {"thresholds": {"tau_p": 0.5}, "robot_hash": robot_hash}
+    )
+    loop = ClosedLoopConfig(
+        families=("reach",),
+        methods=("verifier",),
+        episodes=1,
+        workers=1,
+        checkpoint=str(tmp_path),
+        profile="slow",
+        tau_p=0.0,
+    )
+    (record,) = run_closed_loop(loop, progress=False)  # without the image the verifier would refuse the state
+    assert record["decisions"] >= 1 and set(record["attempts"]) == {1}  # τ_p = 0: the first candidate passes
