@@ -32,9 +32,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--train-rows",
         choices=("all", "precheck"),
-        default="all",
-        help="fit and calibrate on all chunks, or only on those that pass the kinematic precheck (what the verifier "
-        "sees when deployed)",
+        default="precheck",
+        help="fit and calibrate only on the chunks that pass the kinematic precheck (default: what the verifier sees "
+        "when deployed; +11 points in closed loop, docs/verifier.md), or on all chunks (the paper; the v1 verifier)",
     )
     parser.add_argument(
         "--state-keys",
