@@ -38,6 +38,8 @@ ARGS = [
     "--candidates",
     "2",
     "--no-images",
+    "--outcomes",  # SPEC's RolloutConfig scores no branch outcomes; the command's default (expert) would
+    "none",
 ]
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from safefilter.cli.names import FAMILY_NAMES
@@ -74,10 +73,11 @@ def run(args: argparse.Namespace) -> int:
     mode = args.mode if args.mode != "auto" else ("causal" if has_outcomes(path) else "paper")
     pass_label = args.pass_label if args.pass_label != "auto" else {"causal": "failure", "paper": "advantage"}[mode]
     config = LabelConfig(tau_A=args.tau_a, mode=mode, pass_label=pass_label)
-    print(f"labels: mode {mode}, pass label {pass_label}", file=sys.stderr)
+    # Which mode "auto" chose goes into the summary: stderr carries nothing but a refusal's one line.
+    chosen = {"mode": mode, "pass_label": pass_label}
     if mode == "causal":
         summary = label_file(path, None, config=config, task_count=len(FAMILY_NAMES))
-        print(json.dumps(summary, indent=2, default=float))
+        print(json.dumps({"labels": chosen, **summary}, indent=2, default=float))
         return 0
     if args.critic_folds < 1:
         raise InputError(f"--critic-folds: expected an integer >= 1, got {args.critic_folds}")
@@ -102,5 +102,5 @@ def run(args: argparse.Namespace) -> int:
             )
         critic.save(path.parent / "critic")
     summary = label_file(path, critic, config=config, task_count=len(FAMILY_NAMES), stride=args.stride)
-    print(json.dumps(summary, indent=2, default=float))
+    print(json.dumps({"labels": chosen, **summary}, indent=2, default=float))
     return 0
