@@ -38,7 +38,7 @@ ARGS = [
     "--candidates",
     "2",
     "--no-images",
-    "--outcomes",  # SPEC's RolloutConfig scores no branch outcomes; the command's default (expert) would
+    "--outcomes",  # as SPEC's RolloutConfig: no branch outcomes (the command's default is expert)
     "none",
 ]
 
