@@ -164,6 +164,18 @@ class LearnedVerifier:
         return self.model.config.action_dim
 
     @property
+    def uses_image(self) -> bool:
+        """Whether the verifier reads the camera: every :class:`State` it scores must then carry ``image``, an
+        (H, W, 3) uint8 array."""
+        return bool(self.model.backbone.uses_image)
+
+    @property
+    def image_size(self) -> int | None:
+        """The side of the square camera image the verifier reads [px] (None: it reads none, or any size)."""
+        size = getattr(self.model.backbone, "image_size", None) if self.uses_image else None
+        return int(size) if size is not None else None
+
+    @property
     def required_obs_keys(self) -> tuple[str, ...]:
         """The observations the state spec reads from every :class:`State`, in order: ``"joint_pos"`` is
         ``State.q`` [rad], ``"joint_vel"`` is ``State.dq`` [rad/s] (or ``obs["joint_vel"]``), every other key is

@@ -43,7 +43,13 @@ from safefilter.kinematic.hold import hold_chunk
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
 from safefilter.pretrained import filter_parts
-from safefilter.scheduler.compatibility import check_chunk_len, check_state_has, check_verifier_fits, required_obs
+from safefilter.scheduler.compatibility import (
+    check_chunk_len,
+    check_state_has,
+    check_state_image,
+    check_verifier_fits,
+    required_obs,
+)
 
 
 class Verifier(Protocol):
@@ -124,6 +130,13 @@ class SafetyFilter:
     def action_space(self) -> ActionSpace:
         return self.checker.action_space
 
+    @property
+    def uses_image(self) -> bool:
+        """Whether the filter's verifier reads the camera: then every :class:`State` passed to :meth:`check` with
+        the verifier on must carry ``image`` (an (H, W, 3) uint8 array), or the check raises
+        :class:`InputError`."""
+        return bool(getattr(self.verifier, "uses_image", False))
+
     # ------------------------------------------------------------------------------------------- checking
     def check(self, chunk: object, state: State, use_verifier: bool = True, use_repair: bool = True) -> Verdict:
         """Run the layers on one chunk. Malformed input raises :class:`~safefilter.InputError`.
@@ -192,6 +205,8 @@ class SafetyFilter:
         if use_verifier and self.verifier is not None:
             # Input the verifier cannot read is malformed input, said plainly, not a verifier_fault on every call.
             check_state_has(state, self._verifier_obs)
+            if self.uses_image:
+                check_state_image(state, getattr(self.verifier, "image_size", None))
             for verdict in kinematic:
                 if verdict.chunk is not None:
                     check_chunk_len(self._verifier_chunk_len, len(verdict.chunk), "the verifier")

@@ -7,7 +7,8 @@ observations a ``State`` does not carry, cannot say anything about this one. Eac
 construction, naming both sides.
 
 The layers are duck-typed: a verifier or world model that does not declare an attribute (``robot_hash``,
-``action_space``, ``action_dim``, ``chunk_len``, ``required_obs_keys``) is not checked on it.
+``action_space``, ``action_dim``, ``chunk_len``, ``required_obs_keys``, ``uses_image``, ``image_size``) is not
+checked on it.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 from safefilter.core import InputError, State
 
@@ -90,6 +93,27 @@ def check_state_has(state: State, keys: Sequence[str]) -> None:
         raise InputError(
             f"state.obs[{missing[0]!r}]: the verifier reads {list(keys)}; {missing[0]!r} comes from {where}, and "
             f"this state has obs {sorted(state.obs)}"
+        )
+
+
+def check_state_image(state: State, image_size: int | None) -> None:
+    """Raise an :class:`InputError` when a verifier that reads the camera gets a state without a usable image.
+
+    Args:
+        state: The state to score.
+        image_size: The side of the square image the verifier reads [px], or None if any (H, W, 3) size will do.
+    """
+    image = state.image
+    if image is None:
+        raise InputError(
+            "state.image: the verifier reads the camera image, an (H, W, 3) uint8 array; the state has none"
+        )
+    if image.dtype != np.uint8:
+        raise InputError(f"state.image: the verifier reads a uint8 camera image, got dtype {image.dtype}")
+    if image_size is not None and image.shape[:2] != (image_size, image_size):
+        raise InputError(
+            f"state.image: the verifier reads {image_size} x {image_size} camera images, got {image.shape[0]} x"
+            f" {image.shape[1]}"
         )
 
 

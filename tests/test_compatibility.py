@@ -10,7 +10,7 @@ import pytest
 import safefilter as sf
 from safefilter.filter import SafetyFilter
 from safefilter.learned.verifier import LearnedVerifier
-from safefilter.paths import DEFAULT_FILTER
+from safefilter.paths import DEFAULT_FILTER, DEFAULT_STATE_FILTER
 from safefilter.scheduler.compatibility import describe_action_space
 from safefilter.scheduler.scheduler import Scheduler
 from safefilter.scheduler.world_model import StaticWorldModel
@@ -26,14 +26,17 @@ def ee_checker(panda: sf.Robot) -> sf.KinematicChecker:
     return sf.KinematicChecker(panda, sf.Scene(), sf.EEDelta(dt=0.05))
 
 
-def task_state(panda: sf.Robot, shipped: LearnedVerifier, **obs_overrides: object) -> sf.State:
-    """A State at home with every observation the shipped verifier reads, at plausible values."""
+def task_state(panda: sf.Robot, shipped: LearnedVerifier, image: bool = True, **obs_overrides: object) -> sf.State:
+    """A State at home with every observation the shipped verifier reads, at plausible values (and a camera image
+    when it reads one, unless ``image`` is False)."""
     obs = {"ee_pose": np.r_[panda.frame_pose(panda.home)[:3, 3], 0.0, 0.0, 0.0, 1.0], "goal": [0.5, 0.0, 0.1]}
     # joint_pos and joint_vel (State.dq), ee_pose, goal, then 7 per object
     n_objects = (shipped.model.config.state_dim - 2 * panda.nq - 7 - 3) // 7
     obs["object_poses"] = np.tile([0.5, 0.1, 0.02, 0.0, 0.0, 0.0, 1.0], n_objects)
     obs.update(obs_overrides)
-    return sf.State(panda.home, dq=np.zeros(panda.nq), obs={k: v for k, v in obs.items() if v is not None})
+    camera = np.full((64, 64, 3), 128, dtype=np.uint8) if image and shipped.uses_image else None
+    obs = {k: v for k, v in obs.items() if v is not None}
+    return sf.State(panda.home, dq=np.zeros(panda.nq), image=camera, obs=obs)
 
 
 def test_the_shipped_verifier_records_what_it_was_trained_on(shipped: LearnedVerifier, panda: sf.Robot) -> None:
@@ -41,6 +44,15 @@ def test_the_shipped_verifier_records_what_it_was_trained_on(shipped: LearnedVer
     assert shipped.action_space is not None and shipped.action_space["type"] == "EEDelta"
     assert (shipped.chunk_len, shipped.action_dim) == (5, 7)
     assert set(shipped.required_obs_keys) == {"joint_pos", "joint_vel", "ee_pose", "object_poses", "goal"}
+    assert shipped.uses_image
+
+
+def test_the_state_only_default_reads_the_same_observations_and_no_image(shipped: LearnedVerifier) -> None:
+    state_only = LearnedVerifier.from_checkpoint(DEFAULT_STATE_FILTER)
+    assert not state_only.uses_image
+    assert state_only.required_obs_keys == shipped.required_obs_keys
+    assert state_only.robot_kinematic_hash == shipped.robot_kinematic_hash
+    assert state_only.action_space == shipped.action_space
 
 
 def test_a_joint_position_checker_with_the_shipped_verifier_names_both_action_spaces(
@@ -72,6 +84,17 @@ def test_a_state_missing_an_observation_names_the_key(
     assert verdict.p is not None and [v.kind for v in verdict.reasons] != [sf.ViolationKind.VERIFIER_FAULT]
     with pytest.raises(sf.InputError, match=r"state.obs\[.goal.\]: the verifier reads"):
         flt.check(still, task_state(panda, shipped, goal=None))
+    assert flt.uses_image and not SafetyFilter(ee_checker).uses_image
+    with pytest.raises(sf.InputError, match=r"state.image: the verifier reads the camera image, .* has none"):
+        flt.check(still, task_state(panda, shipped, image=False))
+    small = sf.State(
+        panda.home, dq=np.zeros(panda.nq), image=np.zeros((32, 48, 3), np.uint8), obs=task_state(panda, shipped).obs
+    )
+    with pytest.raises(sf.InputError, match=r"state.image: the verifier reads 64 x 64 camera images, got 32 x 48"):
+        flt.check(still, small)
+    grey = sf.State(panda.home, dq=np.zeros(panda.nq), image=np.zeros((64, 64, 3)), obs=task_state(panda, shipped).obs)
+    with pytest.raises(sf.InputError, match=r"state.image: the verifier reads a uint8 camera image, got dtype float64"):
+        flt.check(still, grey)
     with pytest.raises(sf.InputError, match=r"state.obs\['joint_vel'\]: .* comes from State.dq or State.obs"):
         flt.check(still, sf.State(panda.home))
     with pytest.raises(sf.InputError, match=r"state.obs\['ee_pose'\]"):

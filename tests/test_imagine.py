@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
-from safefilter.core import State
+from safefilter.core import InputError, State
 from safefilter.eval.imagine import clamp_model_error, world_model_gate_report
 from safefilter.learned.batch import StateSpec
 from safefilter.learned.dynamics.model import LearnedDynamics
 from safefilter.learned.model import VerifierConfig, build_model
 from safefilter.learned.verifier import LearnedVerifier
-from safefilter.paths import DEFAULT_DYNAMICS
+from safefilter.paths import DEFAULT_DYNAMICS, DEFAULT_FILTER, DEFAULT_STATE_FILTER
 
 
 class CountingModel:
@@ -50,3 +51,10 @@ def test_clamp_model_error_moves_only_small_overshoots_onto_the_limits() -> None
     np.testing.assert_array_equal(clamped, [1.0, -1.2, 0.5, 0.02])
     # Exactly at the tolerance still counts as model error.
     np.testing.assert_array_equal(clamp_model_error(np.array([1.25]), lower[:1], upper[:1], 0.25), [1.0])
+
+
+def test_an_image_verifier_cannot_gate_imagined_rollouts_and_the_default_gate_reads_the_state() -> None:
+    # The learned dynamics predict no pixels: an imagined state has no image to score.
+    with pytest.raises(InputError, match="verifier: reads the camera image, which the learned dynamics do not"):
+        world_model_gate_report(LearnedVerifier.from_checkpoint(DEFAULT_FILTER), CountingModel(), episodes=1)
+    assert not LearnedVerifier.from_checkpoint(DEFAULT_STATE_FILTER).uses_image

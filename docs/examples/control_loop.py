@@ -46,26 +46,29 @@ class LoopReport:
         )
 
 
-def build_filter(env: TaskEnv, checkpoint: str | None) -> sf.SafetyFilter:
+def build_filter(env: TaskEnv, verifier: object | None) -> sf.SafetyFilter:
     """The layered filter on the environment's robot and (synced) scene."""
     checker = sf.KinematicChecker(
         env.robot, env.checker.scene, env.world.action_space, margin=0.01, attached_margin=0.0
     )
-    verifier = None
-    if checkpoint:
-        from safefilter.eval.closed_loop import load_verifier
-
-        verifier = load_verifier(checkpoint)  # with the deployed τ_p of the folder's filter.json
     return sf.SafetyFilter(checker, verifier=verifier, repair=sf.Repair(checker))
 
 
 def run(seconds: float, family: str = "pick_place", checkpoint: str | None = None, seed: int = 0) -> LoopReport:
     """Run the loop for ``seconds`` of wall time; episodes restart when they end."""
-    # The base policy runs at the pace the verifier was trained on.
-    env, policy = env_and_policy(family, checkpoint_profile(checkpoint) if checkpoint else None, render_images=False)
+    verifier = None
+    if checkpoint:
+        from safefilter.eval.closed_loop import load_verifier
+
+        verifier = load_verifier(checkpoint)  # with the deployed τ_p of the folder's filter.json
+    with_image = bool(getattr(verifier, "uses_image", False))
+    # The base policy runs at the pace the verifier was trained on; the camera renders only for a verifier that
+    # reads it, since a rendered frame costs more than a step's physics.
+    profile = checkpoint_profile(checkpoint) if checkpoint else None
+    env, policy = env_and_policy(family, profile, render_images=with_image)
     report = LoopReport()
     obs, _ = env.reset(seed=seed)
-    scheduler = sf.Scheduler(build_filter(env, checkpoint), n_max=5, warmup=20)
+    scheduler = sf.Scheduler(build_filter(env, verifier), n_max=5, warmup=20)
     plan: list[np.ndarray] = []
     gripper, q_previous, episode_seed = -1.0, env.world.q.copy(), seed
     next_tick = time.perf_counter()
@@ -73,7 +76,7 @@ def run(seconds: float, family: str = "pick_place", checkpoint: str | None = Non
     while time.perf_counter() < end:
         deadline = next_tick + CONTROL_PERIOD_S
         if not plan:
-            state = env.filter_state(obs, False, gripper, q_previous)
+            state = env.filter_state(obs, with_image, gripper, q_previous)
             t = int(env.steps)
             start = time.perf_counter()
             decision = scheduler.step(
@@ -95,7 +98,7 @@ def run(seconds: float, family: str = "pick_place", checkpoint: str | None = Non
             report.successes += bool(info["success"])
             episode_seed += 1
             obs, _ = env.reset(seed=episode_seed)
-            scheduler = sf.Scheduler(build_filter(env, checkpoint), n_max=5, warmup=20)
+            scheduler = sf.Scheduler(build_filter(env, verifier), n_max=5, warmup=20)
             plan, gripper, q_previous = [], -1.0, env.world.q.copy()
         next_tick += CONTROL_PERIOD_S
         time.sleep(max(0.0, next_tick - time.perf_counter()))

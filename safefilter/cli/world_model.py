@@ -7,13 +7,17 @@ import json
 from pathlib import Path
 
 from safefilter.cli.names import add_limits_option, check_counts
-from safefilter.paths import DEFAULT_DYNAMICS, DEFAULT_FILTER
+from safefilter.paths import DEFAULT_DYNAMICS, DEFAULT_STATE_FILTER
 
 
 def register(commands: argparse._SubParsersAction) -> None:
     """Add the ``evaluate-world-model`` parser to ``commands``."""
     parser = commands.add_parser("evaluate-world-model", help="imagined rollouts with and without the filter's gate")
-    parser.add_argument("--checkpoint", default=str(DEFAULT_FILTER), help="pretrained filter folder")
+    parser.add_argument(
+        "--checkpoint",
+        default=str(DEFAULT_STATE_FILTER),
+        help="pretrained filter folder; its verifier must read the state only (the dynamics predict no pixels)",
+    )
     parser.add_argument("--dynamics", default=str(DEFAULT_DYNAMICS), help="learned dynamics folder")
     parser.add_argument("--episodes", type=int, default=25, help="rollouts per family")
     parser.add_argument("--horizon", type=int, default=10, help="imagined chunks per rollout")

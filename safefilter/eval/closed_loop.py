@@ -349,7 +349,7 @@ def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[
     verifier = load_verifier(config.checkpoint) if method_name in NEEDS_VERIFIER else None
     if verifier is not None and config.tau_p is not None:
         verifier.tau_p = config.tau_p
-    if verifier is not None and verifier.model.backbone.uses_image and not config.render_images:
+    if verifier is not None and verifier.uses_image and not config.render_images:
         # A verifier that reads the camera gets it: without the image it refuses every state (InputError).
         config = replace(config, render_images=True)
     env, policy = env_and_policy(

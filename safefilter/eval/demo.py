@@ -119,8 +119,14 @@ def strip_episodes(checkpoint: Path, family: str, seed: int, out_path: Path) -> 
         run_episode,
     )
 
-    config = ClosedLoopConfig(families=(family,), methods=("base", "layered"), episodes=1, checkpoint=str(checkpoint))
     verifier = load_verifier(str(checkpoint))
+    config = ClosedLoopConfig(
+        families=(family,),
+        methods=("base", "layered"),
+        episodes=1,
+        checkpoint=str(checkpoint),
+        render_images=verifier.uses_image,  # the strip renders anyway; the states carry the image if it is read
+    )
     env, policy = env_and_policy(family, checkpoint_profile(checkpoint), render_images=True)
     rows = {}
     for name in ("base", "layered"):

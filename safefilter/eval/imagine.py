@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from safefilter.core import State
+from safefilter.core import InputError, State
 from safefilter.data.policy import env_and_policy, get_profile
 from safefilter.data.rollout import candidate_seed
 from safefilter.filter import SafetyFilter
@@ -183,6 +183,11 @@ def world_model_gate_report(
             the verifier's (:func:`~safefilter.eval.closed_loop.checkpoint_profile`).
         limits: The simulator's controller at its limits (``reflex``, ``clamp`` or ``ideal``).
     """
+    if getattr(verifier, "uses_image", False):
+        raise InputError(
+            "verifier: reads the camera image, which the learned dynamics do not predict; gate imagined rollouts"
+            " with a state-only verifier (safefilter.paths.DEFAULT_STATE_FILTER)"
+        )
     stats = {"ungated": ImagineStats(), "gated": ImagineStats()}
 
     def gated_scheduler(env: Any) -> Scheduler:

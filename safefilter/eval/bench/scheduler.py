@@ -34,7 +34,7 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
         n_states = 20
     verifier, source = bench_verifier_model(checkpoint)
     profile = bench_profile(checkpoint)
-    recorded = recorded_states(n_states, profile=profile)
+    recorded = recorded_states(n_states, profile=profile, with_image=verifier.uses_image)
     lines = [report_title("scheduler"), "", f"- {source}"]
     results = []
     for env in dict.fromkeys(e for _, _, e in recorded):

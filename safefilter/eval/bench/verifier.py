@@ -26,22 +26,24 @@ from safefilter.learned.verifier import LearnedVerifier
 Recorded = tuple[sf.State, dict[str, np.ndarray], Any]
 
 
-def recorded_states(n_states: int, seed: int = 0, profile: str | None = None) -> list[Recorded]:
+def recorded_states(
+    n_states: int, seed: int = 0, profile: str | None = None, with_image: bool = False
+) -> list[Recorded]:
     """(state, obs, env) at the planning steps of base-policy episodes: the verifier's and scheduler's real input.
 
     The episodes' environments stay open (the scheduler bench reads their robots and scenes); close them with
-    :func:`close_envs`.
+    :func:`close_envs`. ``with_image``: render the camera into each state, for a verifier that reads it.
     """
     out: list[Recorded] = []
     families = ("pick_place", "push", "reach", "two_stage")
     episode = 0
     while len(out) < n_states:
         family = families[episode % len(families)]
-        env, policy = env_and_policy(family, profile, render_images=False)
+        env, policy = env_and_policy(family, profile, render_images=with_image)
         obs, _ = env.reset(seed=2_000_000 + seed + episode)
         done, gripper, q_previous = False, -1.0, env.world.q.copy()
         while not done and len(out) < n_states:
-            state = env.filter_state(obs, False, gripper, q_previous)
+            state = env.filter_state(obs, with_image, gripper, q_previous)
             out.append((state, obs, env))
             for action in policy.sample(obs, candidate_seed(seed + episode, env.steps, 0)):
                 gripper, q_previous = float(action[6]), env.world.q.copy()
@@ -93,7 +95,7 @@ def bench_verifier(checkpoint: str, quick: bool = False, n_calls: int = 2000) ->
     if quick:
         n_calls = 100
     verifier, source = bench_verifier_model(checkpoint)
-    recorded = recorded_states(20, profile=bench_profile(checkpoint))
+    recorded = recorded_states(20, profile=bench_profile(checkpoint), with_image=verifier.uses_image)
     rng = np.random.default_rng(0)
     chunks = rng.normal(0.0, 0.01, (n_calls, 5, 5, 7))
     for state, _, _ in recorded[:5]:
