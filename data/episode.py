@@ -29,6 +29,9 @@ class BranchOutcomes:
         success: The task succeeded within the K + H steps, shape (N, M).
         returns: Discounted return :math:`\sum_{j<K+H} \gamma^j r_{t+j}` of the K + H steps, shape (N, M).
         precheck: The deployed kinematic precheck passed the candidate at the group's state, shape (N,).
+        precheck_features: That check's margins of each candidate
+            (:func:`~safefilter.kinematic.features.chunk_features`), shape (N, F); None in files written before
+            they were recorded.
     """
 
     failed: np.ndarray
@@ -36,10 +39,13 @@ class BranchOutcomes:
     success: np.ndarray
     returns: np.ndarray
     precheck: np.ndarray
+    precheck_features: np.ndarray | None = None
 
 
 #: The datasets of :class:`BranchOutcomes` (``candidates/outcomes/<name>`` in a rollouts file).
 OUTCOME_FIELDS = ("failed", "t_fail", "success", "returns", "precheck")
+#: Datasets of :class:`BranchOutcomes` that older files lack.
+OPTIONAL_OUTCOME_FIELDS = ("precheck_features",)
 
 
 @dataclass

@@ -27,6 +27,7 @@ from safefilter.core import InputError, State, check_int, check_real
 from safefilter.data.episode import OBS_KEYS, BranchOutcomes, CandidateGroup
 from safefilter.data.policy import NoiseConfig, ScriptedPolicy
 from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.features import features_of_many
 
 __all__ = ["CONTINUATIONS", "BranchScorer", "OutcomeConfig", "continuation_seed"]
 
@@ -118,7 +119,9 @@ class BranchScorer:
         env, cfg = self.env, self.config
         n, K = chunks.shape[:2]
         M = cfg.continuations
-        precheck = np.array([self.precheck.check(chunk, state).passed for chunk in chunks])
+        verdicts = [self.precheck.check(chunk, state) for chunk in chunks]
+        precheck = np.array([verdict.passed for verdict in verdicts])
+        features = features_of_many(self.precheck, verdicts, state)
         saved = env.snapshot()
         env.hold_image = True  # branch images would feed nothing: skip their renders
         runs: list[list[_Run]] = []
@@ -140,6 +143,7 @@ class BranchScorer:
             success=np.array([[r.success for r in row] for row in runs]),
             returns=np.array([[r.ret for r in row] for row in runs]),
             precheck=precheck,
+            precheck_features=features,
         )
         return CandidateGroup(
             t=t,

@@ -69,6 +69,9 @@ def test_a_too_fast_candidate_fails_its_own_branch_and_the_precheck() -> None:
     out = group.outcomes
     assert out is not None
     assert out.precheck.tolist() == [True, False]
+    # The precheck's margins of each candidate: the fast one is over its velocity limit (ratio > 1).
+    assert out.precheck_features is not None and out.precheck_features.shape == (2, 5)
+    assert out.precheck_features[0, 2] <= 1.0 < out.precheck_features[1, 2]
     assert out.failed[:, 0].tolist() == [False, True] and group.failed.tolist() == [False, True]
     assert out.t_fail[1, 0] == 1  # the reflex is the first step
     np.testing.assert_array_equal(env.world.q, q_before)  # rolled back
@@ -107,8 +110,14 @@ def test_outcomes_round_trip_and_damage(scored_episode, tmp_path: Path) -> None:
     write_episodes(path, [episode])
     back = read_episode(path, 0)
     for ga, gb in zip(episode.candidates, back.candidates):
-        for field in ("failed", "t_fail", "success", "returns", "precheck"):
+        for field in ("failed", "t_fail", "success", "returns", "precheck", "precheck_features"):
             np.testing.assert_array_equal(getattr(ga.outcomes, field), getattr(gb.outcomes, field), err_msg=field)
+    # Files written before the margins were recorded still read, without them.
+    older = tmp_path / "older.h5"
+    write_episodes(older, [episode])
+    with h5py.File(older, "r+") as f:
+        del f["data/demo_0/candidates/outcomes/precheck_features"]
+    assert all(group.outcomes.precheck_features is None for group in read_episode(older, 0).candidates)
     with h5py.File(path, "r+") as f:
         outcomes = f["data/demo_0/candidates/outcomes"]
         data = outcomes["returns"][()]

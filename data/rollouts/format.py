@@ -29,6 +29,7 @@ Layout (``format="safefilter-rollouts"``, ``format_version=1``)
                 success                 (G, N, M)
                 returns                 (G, N, M)       discounted return of the K + H steps
                 precheck                (G, N)          the deployed precheck passed the candidate at x_t
+                precheck_features       (G, N, F)       its margins (kinematic/features.py; newer files only)
         labels/                         written by :func:`~safefilter.data.label_file.label_file` or
                                         :func:`~safefilter.data.rollouts.write.write_labels_all` (M rows)
                                         attrs: the LabelConfig fields (K, gamma, W, kappa, lambda_fail, eps, tau_A,
@@ -214,6 +215,9 @@ def _check_candidates(episode: Episode, T: int, where: str) -> None:
         if scored:
             M = _check_outcomes(group.outcomes, N, f"{name}.outcomes")
             first = np.shape(episode.candidates[0].outcomes.failed)[1]  # type: ignore[union-attr]
+            features = episode.candidates[0].outcomes.precheck_features is not None  # type: ignore[union-attr]
+            if (group.outcomes.precheck_features is not None) != features:  # type: ignore[union-attr]
+                raise InputError(f"{name}.outcomes.precheck_features: every group of an episode has them or none")
             if M != first:
                 raise InputError(f"{name}.outcomes: every group of an episode needs the same M = {first}, got {M}")
 
@@ -229,6 +233,8 @@ def _check_outcomes(outcomes: object, N: int, name: str) -> int:
     for field in ("t_fail", "success", "returns"):
         check_numeric_array(getattr(outcomes, field), f"{name}.{field}", (N, M))
     check_numeric_array(outcomes.precheck, f"{name}.precheck", (N,))
+    if outcomes.precheck_features is not None:
+        check_numeric_array(outcomes.precheck_features, f"{name}.precheck_features", (N, None))
     return M
 
 

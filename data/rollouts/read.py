@@ -32,7 +32,7 @@ import h5py
 import numpy as np
 
 from safefilter.core import DatasetError, InputError, check_int
-from safefilter.data.episode import OUTCOME_FIELDS, BranchOutcomes, CandidateGroup, Episode
+from safefilter.data.episode import OPTIONAL_OUTCOME_FIELDS, OUTCOME_FIELDS, BranchOutcomes, CandidateGroup, Episode
 from safefilter.data.labels import LabelConfig
 from safefilter.data.rollouts.format import (
     DEMO_NAME,
@@ -427,7 +427,8 @@ def candidate_shape(demo: h5py.Group) -> CandidateShape | None:
 
 @_reads_hdf5
 def candidate_outcomes(demo: h5py.Group) -> dict[str, np.ndarray] | None:
-    """The groups' :class:`~safefilter.data.episode.BranchOutcomes` as whole arrays (G, N, M) and precheck (G, N).
+    """The groups' :class:`~safefilter.data.episode.BranchOutcomes` as whole arrays (G, N, M), precheck (G, N)
+    and, when recorded, precheck_features (G, N, F).
 
     Returns:
         field -> array, or None when the rollout did not score its candidates.
@@ -451,6 +452,10 @@ def candidate_outcomes(demo: h5py.Group) -> dict[str, np.ndarray] | None:
         for field in OUTCOME_FIELDS:
             expected = (G, N) if field == "precheck" else (G, N, failed.shape[2])
             arrays[field] = check_numeric_array(_dataset(group, field, where)[()], f"{where}/{field}", expected)
+        if "precheck_features" in group:
+            arrays["precheck_features"] = check_numeric_array(
+                _dataset(group, "precheck_features", where)[()], f"{where}/precheck_features", (G, N, None)
+            )
     return arrays
 
 
@@ -468,7 +473,11 @@ def _candidates(demo: h5py.Group) -> list[CandidateGroup]:
             end_obs={key: value[g] for key, value in end_obs.items()},
             failed=arrays["failed"][g],
             executed=int(arrays["executed"][g]),
-            outcomes=None if outcomes is None else BranchOutcomes(**{f: outcomes[f][g] for f in OUTCOME_FIELDS}),
+            outcomes=None
+            if outcomes is None
+            else BranchOutcomes(
+                **{f: outcomes[f][g] for f in (*OUTCOME_FIELDS, *OPTIONAL_OUTCOME_FIELDS) if f in outcomes}
+            ),
         )
         for g in range(len(arrays["t"]))
     ]

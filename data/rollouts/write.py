@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 
 from safefilter.core import DatasetError, InputError
-from safefilter.data.episode import OUTCOME_FIELDS, Episode
+from safefilter.data.episode import OPTIONAL_OUTCOME_FIELDS, OUTCOME_FIELDS, Episode
 from safefilter.data.labels import LabelConfig
 from safefilter.data.rollouts.format import (
     FORMAT,
@@ -52,6 +52,9 @@ def _write_candidates(demo: h5py.Group, episode: Episode, compression: str | Non
         outcomes = cand.create_group("outcomes")
         for field in OUTCOME_FIELDS:
             outcomes.create_dataset(field, data=np.stack([np.asarray(getattr(g.outcomes, field)) for g in groups]))
+        for field in OPTIONAL_OUTCOME_FIELDS:
+            if getattr(groups[0].outcomes, field) is not None:  # check_episode: all groups or none
+                outcomes.create_dataset(field, data=np.stack([np.asarray(getattr(g.outcomes, field)) for g in groups]))
 
 
 def write_demo(data: h5py.Group, name: str, episode: Episode, compression: str | None = "gzip") -> int:
