@@ -14,6 +14,10 @@ import torch
 
 from safefilter.core import InputError, State, as_float_array
 
+#: The state-spec key of the kinematic precheck's margins of each candidate (kinematic/features.py). Unlike the
+#: other keys it belongs to the chunk, not to the state: it is the last piece of the state vector, one row each.
+PRECHECK_FEATURES = "precheck_features"
+
 # The modality names of the pooling masks, in the order of the pooled feature z = [z_text; z_image; z_state; z_action].
 MODALITIES: tuple[str, ...] = ("text", "image", "state", "action")
 
@@ -101,7 +105,10 @@ class StateSpec:
 
     ``"joint_pos"`` is ``State.q``; ``"joint_vel"`` is ``State.obs["joint_vel"]`` when given, else ``State.dq``;
     every other key comes from ``State.obs`` at run time and from ``obs/<key>`` in rollout files. Each observation
-    is flattened and the pieces are concatenated in the order of ``keys``.
+    is flattened and the pieces are concatenated in the order of ``keys``. :data:`PRECHECK_FEATURES`, if named, is
+    the last key: the precheck's margins of each candidate, which the filter computes and the rollout files record
+    per candidate (``candidates/outcomes/precheck_features``); the ``*_from_state`` and ``*_from_obs`` methods build
+    the state's part, the :attr:`context_keys`.
 
     Attributes:
         keys: Observation names, e.g. ``("joint_pos", "ee_pose", "object_poses", "goal")``.
@@ -114,7 +121,19 @@ class StateSpec:
             raise InputError(f"StateSpec.keys: expected a tuple of non-empty str, got {self.keys!r}")
         if len(set(self.keys)) != len(self.keys):
             raise InputError(f"StateSpec.keys: duplicate names in {self.keys!r}")
+        if PRECHECK_FEATURES in self.keys[:-1]:
+            raise InputError(f"StateSpec.keys: {PRECHECK_FEATURES!r} must be the last key, got {self.keys!r}")
         object.__setattr__(self, "keys", tuple(self.keys))
+
+    @property
+    def reads_precheck_features(self) -> bool:
+        """Whether the state vector ends with the precheck's margins of each candidate."""
+        return bool(self.keys) and self.keys[-1] == PRECHECK_FEATURES
+
+    @property
+    def context_keys(self) -> tuple[str, ...]:
+        """The keys read from the state (or the file's ``obs``): every key but :data:`PRECHECK_FEATURES`."""
+        return self.keys[:-1] if self.reads_precheck_features else self.keys
 
     def pieces_from_state(self, state: State) -> list[np.ndarray]:
         """The flattened observation of each key, read from a run-time :class:`State`.
@@ -123,7 +142,7 @@ class StateSpec:
             InputError: naming a key the state does not carry.
         """
         pieces = []
-        for key in self.keys:
+        for key in self.context_keys:
             if key == "joint_pos":
                 value = state.q
             elif key in state.obs:  # e.g. the simulator's measured joint_vel, as its rollout files record it
@@ -132,7 +151,7 @@ class StateSpec:
                 value = state.dq
             else:
                 raise InputError(
-                    f"state.obs[{key!r}]: the verifier's state spec {self.keys} needs it, the state has "
+                    f"state.obs[{key!r}]: the verifier's state spec {self.context_keys} needs it, the state has "
                     f"obs keys {sorted(state.obs)}"
                 )
             pieces.append(np.ravel(value))
@@ -164,7 +183,7 @@ class StateSpec:
         if not np.issubdtype(rows.dtype, np.integer):
             raise InputError(f"t: expected an int or an integer array, got dtype {rows.dtype}")
         pieces = []
-        for key in self.keys:
+        for key in self.context_keys:
             if key not in obs:
                 raise InputError(f"obs[{key!r}]: the state spec {self.keys} needs it, the file has {sorted(obs)}")
             array = np.asarray(obs[key])
@@ -182,7 +201,7 @@ class StateSpec:
 
     def sizes_from_obs(self, obs: Mapping[str, np.ndarray]) -> tuple[int, ...]:
         """The flattened size of each key's observation row in rollout ``obs`` arrays (T+1, ...)."""
-        return tuple(int(np.prod(np.asarray(obs[key]).shape[1:], dtype=np.int64)) for key in self.keys)
+        return tuple(int(np.prod(np.asarray(obs[key]).shape[1:], dtype=np.int64)) for key in self.context_keys)
 
 
 def batch_from_state(
@@ -192,6 +211,7 @@ def batch_from_state(
     chunk_len: int,
     action_dim: int,
     need_image: bool,
+    precheck_features: np.ndarray | None = None,
 ) -> ContextBatch:
     """One batch of the N candidate chunks of one run-time state (all rows share the context).
 
@@ -202,9 +222,11 @@ def batch_from_state(
         chunk_len: K expected by the model.
         action_dim: A expected by the model.
         need_image: Whether the backbone reads the image (then ``state.image`` must be (H, W, 3) uint8).
+        precheck_features: (N, F) the precheck's margins of each chunk, when the spec reads them.
 
     Raises:
-        InputError: on a wrong chunk shape, a non-finite value, a missing state key or a missing image.
+        InputError: on a wrong chunk shape, a non-finite value, a missing state key, a missing image, or missing
+            precheck features.
     """
     array = np.asarray(chunks) if not isinstance(chunks, (str, bytes)) else chunks
     if isinstance(array, np.ndarray) and array.ndim == 2:
@@ -216,6 +238,15 @@ def batch_from_state(
     vector = state_spec.vector_from_state(state)
     if not np.all(np.isfinite(vector)):
         raise InputError("state: the state vector holds NaN or inf")
+    states = torch.from_numpy(vector)[None].expand(n, -1)
+    if state_spec.reads_precheck_features:
+        if precheck_features is None:
+            raise InputError(
+                "precheck_features: the verifier reads the precheck's margins of each chunk; pass them"
+                " (safefilter.kinematic.features.features_of_many), as SafetyFilter does"
+            )
+        features = as_float_array(precheck_features, "precheck_features", (n, None)).astype(np.float32)
+        states = torch.cat([states, torch.from_numpy(features)], dim=1)
     images = None
     if need_image:
         if state.image is None:
@@ -228,7 +259,7 @@ def batch_from_state(
     instruction = state.instruction if state.instruction is not None else ""
     return ContextBatch(
         instructions=[instruction] * n,
-        states=torch.from_numpy(vector)[None].expand(n, -1),
+        states=states,
         chunks=torch.from_numpy(array.astype(np.float32)),
         images=images,
     )

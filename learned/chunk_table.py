@@ -35,7 +35,8 @@ from safefilter.data.rollouts.read import (
     obs_rows,
     open_rollouts,
 )
-from safefilter.learned.batch import ContextBatch, StateSpec
+from safefilter.kinematic.features import FEATURE_NAMES
+from safefilter.learned.batch import PRECHECK_FEATURES, ContextBatch, StateSpec
 
 PathLike = str | os.PathLike
 #: Image observation keys tried in order (ours, then robomimic's).
@@ -56,8 +57,11 @@ class ChunkTable:
         candidate_index: (M,) int64, -1 for the executed chunk, n >= 0 for candidate n.
         precheck: (M,) int8, the deployed kinematic precheck's verdict on the chunk at its state when the rollout
             recorded one (scored candidates): 1 pass, 0 reject; -1 unknown.
+        precheck_features: (M, F) float32, that check's margins of the chunk, when the state keys end with
+            :data:`~safefilter.learned.batch.PRECHECK_FEATURES`; else None.
     Per context (length C):
-        context_states: (C, S) float32 state vectors (``state_keys``, as :class:`StateSpec` builds them).
+        context_states: (C, S_c) float32 state vectors (``state_keys``, as :class:`StateSpec` builds them; without
+            the per-chunk precheck features, which :meth:`row_states` appends).
         context_images: (C, H, W, 3) uint8 images, or None when loaded without images.
         context_episode: (C,) int64 episode id.
         context_t: (C,) int64 planning step t.
@@ -94,6 +98,7 @@ class ChunkTable:
     state_sizes: tuple[int, ...] = ()
     sources: list[str] = field(default_factory=list)
     precheck: np.ndarray | None = None
+    precheck_features: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.precheck is None:
@@ -146,9 +151,25 @@ class ChunkTable:
             raise InputError("soft: expected soft labels in [0, 1]")
         if not np.all(np.isin(self.precheck, (-1, 0, 1))):
             raise InputError("precheck: expected -1 (unknown), 0 or 1")
+        self._check_precheck_features(m)
         self.state_sizes = tuple(int(size) for size in self.state_sizes)
-        if self.state_sizes and sum(self.state_sizes) != self.context_states.shape[1]:
-            raise InputError(f"state_sizes: {self.state_sizes} do not sum to S = {self.context_states.shape[1]}")
+        if self.state_sizes and sum(self.state_sizes) != self.state_dim:
+            raise InputError(f"state_sizes: {self.state_sizes} do not sum to S = {self.state_dim}")
+
+    def _check_precheck_features(self, m: int) -> None:
+        reads = StateSpec(self.state_keys).reads_precheck_features
+        features = self.precheck_features
+        if reads != (features is not None):
+            raise InputError(
+                f"precheck_features: the state keys {self.state_keys} "
+                + ("need them, the table has none" if reads else "do not name them, the table has them")
+            )
+        if features is not None and (
+            not isinstance(features, np.ndarray) or features.ndim != 2 or features.shape[0] != m
+        ):
+            raise InputError(f"precheck_features: expected shape ({m}, F), got {np.shape(features)}")
+        if features is not None and not np.all(np.isfinite(features)):
+            raise InputError("precheck_features: expected finite values, got NaN or inf")
 
     # ----------------------------------------------------------------------------------------------- per chunk
 
@@ -180,7 +201,17 @@ class ChunkTable:
 
     @property
     def state_dim(self) -> int:
-        return int(self.context_states.shape[1])
+        """S, the width of the state vector the model reads (the per-chunk precheck features included)."""
+        extra = 0 if self.precheck_features is None else int(self.precheck_features.shape[1])
+        return int(self.context_states.shape[1]) + extra
+
+    def row_states(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), S) float32: each chunk row's state vector, its precheck features appended when read."""
+        rows = np.asarray(rows, dtype=np.int64)
+        states = self.context_states[self.context[rows]]
+        if self.precheck_features is None:
+            return states
+        return np.concatenate([states, self.precheck_features[rows]], axis=1)
 
     def batch(self, rows: np.ndarray, with_images: bool = True) -> ContextBatch:
         """The :class:`ContextBatch` of chunk rows ``rows`` (images only when loaded and ``with_images``)."""
@@ -193,7 +224,7 @@ class ChunkTable:
             images = torch.from_numpy(self.context_images[ctx])
         return ContextBatch(
             instructions=[self.instructions[i] for i in self.context_instruction[ctx].tolist()],
-            states=torch.from_numpy(self.context_states[ctx]),
+            states=torch.from_numpy(self.row_states(rows)),
             chunks=torch.from_numpy(self.chunks[rows]),
             images=images,
         )
@@ -297,6 +328,7 @@ class _TableBuilder:
         self.task_ids: list[int] = []
         self.shape: tuple[int, int] | None = None
         self.precheck: list[np.ndarray] = []
+        self.features: list[np.ndarray] = []
         self.state_sizes: tuple[int, ...] = ()
         self.n_contexts = 0
 
@@ -328,6 +360,8 @@ class _TableBuilder:
         self.parts["collision"].append(labels["collision"].astype(np.int8))
         self.parts["candidate_index"].append(cands)
         self.precheck.append(self._precheck(demo, starts, cands))
+        if self.spec.reads_precheck_features:
+            self.features.append(self._features(demo, starts, cands))
         self.n_contexts += rows.size
 
     @staticmethod
@@ -344,12 +378,35 @@ class _TableBuilder:
                 out[j] = int(bool(outcomes["precheck"][groups[t], n]))
         return out
 
+    @staticmethod
+    def _features(demo: Demo, starts: np.ndarray, cands: np.ndarray) -> np.ndarray:
+        """The recorded precheck features (M, F) of every label row; every row needs them."""
+        outcomes = candidate_outcomes(demo)
+        if outcomes is None or "precheck_features" not in outcomes:
+            raise DatasetError(
+                f"{location(demo)}: no candidates/outcomes/precheck_features (the state keys name"
+                f" {PRECHECK_FEATURES!r}; files written before they were recorded lack them: roll out again)"
+            )
+        if np.any(cands < 0):
+            raise DatasetError(f"{location(demo)}/labels: executed-chunk rows have no recorded precheck features")
+        arrays, _ = candidate_arrays(demo, ("t",), end_obs=())
+        groups = {int(t): g for g, t in enumerate(arrays["t"].tolist())}
+        features = outcomes["precheck_features"]
+        if features.shape[-1] != len(FEATURE_NAMES):
+            raise DatasetError(
+                f"{location(demo)}/candidates/outcomes/precheck_features: {features.shape[-1]} features per chunk,"
+                f" this version computes {len(FEATURE_NAMES)} ({', '.join(FEATURE_NAMES)})"
+            )
+        return np.stack([features[groups[t], n] for t, n in zip(starts.tolist(), cands.tolist())]).astype(np.float32)
+
     def _add_contexts(self, demo: Demo, rows: np.ndarray, episode_id: int, instruction: str) -> None:
         """The state vector (and image) of every distinct chunk start ``rows`` of one episode."""
         keys = obs_keys(demo)
         obs = {key: obs_rows(demo, key, rows) for key in self.spec.keys if key in keys}
         states = self.spec.vector_from_obs(obs, np.arange(rows.size))  # raises on a missing key
         sizes = self.spec.sizes_from_obs(obs)
+        if self.spec.reads_precheck_features:
+            sizes = (*sizes, len(FEATURE_NAMES))
         if self.state_sizes and sizes != self.state_sizes:
             raise DatasetError(f"{location(demo)}/obs: state pieces of sizes {sizes}, earlier ones {self.state_sizes}")
         self.state_sizes = sizes
@@ -399,4 +456,5 @@ class _TableBuilder:
             state_sizes=self.state_sizes,
             sources=sources,
             precheck=np.concatenate(self.precheck),
+            precheck_features=np.concatenate(self.features) if self.spec.reads_precheck_features else None,
         )

@@ -210,8 +210,12 @@ def _normalization(model: VerifierModel, table: ChunkTable, rows: np.ndarray) ->
     """Standardize states and actions with the training split's statistics (saved in the model's buffers)."""
     contexts = np.unique(table.context[rows])
     states = table.context_states[contexts].astype(np.float64)
+    mean, std = states.mean(0), states.std(0)
+    if table.precheck_features is not None:  # a piece per chunk, so its statistics are over the chunk rows
+        features = table.precheck_features[rows].astype(np.float64)
+        mean, std = np.concatenate([mean, features.mean(0)]), np.concatenate([std, features.std(0)])
     actions = table.chunks[rows].reshape(-1, table.action_dim).astype(np.float64)
-    model.set_input_normalization(states.mean(0), states.std(0), actions.mean(0), actions.std(0))
+    model.set_input_normalization(mean, std, actions.mean(0), actions.std(0))
 
 
 def _losses(

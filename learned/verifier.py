@@ -179,8 +179,15 @@ class LearnedVerifier:
     def required_obs_keys(self) -> tuple[str, ...]:
         """The observations the state spec reads from every :class:`State`, in order: ``"joint_pos"`` is
         ``State.q`` [rad], ``"joint_vel"`` is ``State.dq`` [rad/s] (or ``obs["joint_vel"]``), every other key is
-        ``State.obs[key]``."""
-        return tuple(self.state_spec.keys)
+        ``State.obs[key]``. The precheck's margins, if the spec reads them, are not an observation: see
+        :attr:`reads_precheck_features`."""
+        return tuple(self.state_spec.context_keys)
+
+    @property
+    def reads_precheck_features(self) -> bool:
+        """Whether :meth:`score` needs ``precheck_features``, the kinematic check's margins of each chunk
+        (:func:`~safefilter.kinematic.features.features_of_many`; :class:`~safefilter.SafetyFilter` passes them)."""
+        return self.state_spec.reads_precheck_features
 
     def make_batch(
         self,
@@ -188,6 +195,7 @@ class LearnedVerifier:
         state: State,
         hidden_states: np.ndarray | torch.Tensor | None = None,
         masks: dict[str, np.ndarray | torch.Tensor] | None = None,
+        precheck_features: np.ndarray | None = None,
     ) -> ContextBatch:
         """The :class:`ContextBatch` of ``score`` (all N rows share the state's context).
 
@@ -197,7 +205,15 @@ class LearnedVerifier:
         if not isinstance(state, State):
             raise InputError(f"state: expected a safefilter State, got {type(state).__name__}")
         backbone = self.model.backbone
-        batch = batch_from_state(chunks, state, self.state_spec, self.chunk_len, self.action_dim, backbone.uses_image)
+        batch = batch_from_state(
+            chunks,
+            state,
+            self.state_spec,
+            self.chunk_len,
+            self.action_dim,
+            backbone.uses_image,
+            precheck_features=precheck_features,
+        )
         if backbone.uses_hidden_states:
             if hidden_states is None or masks is None:
                 raise InputError(
@@ -232,6 +248,7 @@ class LearnedVerifier:
         state: State,
         hidden_states: np.ndarray | torch.Tensor | None = None,
         masks: dict[str, np.ndarray | torch.Tensor] | None = None,
+        precheck_features: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Score N candidate chunks of one state in one forward pass.
 
@@ -240,6 +257,8 @@ class LearnedVerifier:
             state: The current state (instruction, image, q and the obs the state spec names).
             hidden_states: (N, T, D) from your model, only for a hidden-states backbone.
             masks: Modality masks (N, T) going with ``hidden_states``.
+            precheck_features: (N, F) the kinematic check's margins of each chunk, only for a verifier that
+                reads them (:attr:`reads_precheck_features`).
 
         Returns:
             ``(p, a_hat)``, each (N,) float64: the calibrated pass probability and the predicted advantage.
@@ -248,7 +267,8 @@ class LearnedVerifier:
             InputError: on bad shapes, non-finite chunks, missing state keys, or a missing image when the
                 backbone needs one.
         """
-        logits, a_hat = self.score_logits(self.make_batch(chunks, state, hidden_states, masks))
+        batch = self.make_batch(chunks, state, hidden_states, masks, precheck_features=precheck_features)
+        logits, a_hat = self.score_logits(batch)
         return self.probabilities(logits), np.where(np.isfinite(a_hat), a_hat, -np.inf)
 
     def passes(self, p: np.ndarray) -> np.ndarray:

@@ -39,6 +39,7 @@ from safefilter.core import InputError, State, Status, Verdict, Violation, Viola
 from safefilter.deadline import DeadlineRunner, Outcome
 from safefilter.kinematic.action_space import ActionSpace
 from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.features import features_of_many
 from safefilter.kinematic.hold import hold_chunk
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
@@ -121,6 +122,8 @@ class SafetyFilter:
         self.verifier_calls = 0
         self._verifier_obs = required_obs(verifier) if verifier is not None else ()
         self._verifier_chunk_len = getattr(verifier, "chunk_len", None)
+        # A verifier that reads the precheck's margins gets them from this filter's own kinematic verdicts.
+        self._reads_features = bool(getattr(verifier, "reads_precheck_features", False))
 
     @property
     def robot(self) -> Robot:
@@ -229,7 +232,8 @@ class SafetyFilter:
         if run_verifier:
             scored = [i for i, v in enumerate(admissible) if v is not None]
             if scored:
-                results, elapsed = self._score([admissible[i].chunk for i in scored], state)  # type: ignore[union-attr]
+                chosen = [admissible[i] for i in scored]
+                results, elapsed = self._score([v.chunk for v in chosen], state, chosen)  # type: ignore[union-attr,misc]
                 for i, result in zip(scored, results):
                     scores[i] = result
                     verifier_time[i] = elapsed / len(scored)  # the batched call's time, shared evenly
@@ -272,9 +276,12 @@ class SafetyFilter:
         return repaired
 
     def _score(
-        self, chunks: list[np.ndarray], state: State
+        self, chunks: list[np.ndarray], state: State, verdicts: list[Verdict]
     ) -> tuple[list[tuple[float | None, float | None, str | None]], float]:
-        """One verifier call per chunk shape (one call in all for equal shapes): (p, Â, fault) each, and seconds."""
+        """One verifier call per chunk shape (one call in all for equal shapes): (p, Â, fault) each, and seconds.
+
+        ``verdicts`` are the chunks' passing kinematic verdicts, whose margins a verifier may read.
+        """
         assert self.verifier is not None
         results: list[tuple[float | None, float | None, str | None]] = [(None, None, None)] * len(chunks)
         groups: dict[tuple[int, ...], list[int]] = {}
@@ -283,19 +290,27 @@ class SafetyFilter:
         start = time.perf_counter()
         for indices in groups.values():
             batch = np.stack([np.asarray(chunks[i], dtype=np.float64) for i in indices])
-            for i, result in zip(indices, self._score_batch(batch, state)):
+            features = None
+            if self._reads_features:
+                features = features_of_many(self.checker, [verdicts[i] for i in indices], state)
+            for i, result in zip(indices, self._score_batch(batch, state, features)):
                 results[i] = result
         return results, time.perf_counter() - start
 
-    def _score_batch(self, batch: np.ndarray, state: State) -> list[tuple[float | None, float | None, str | None]]:
+    def _score_batch(
+        self, batch: np.ndarray, state: State, features: np.ndarray | None = None
+    ) -> list[tuple[float | None, float | None, str | None]]:
         assert self.verifier is not None
         n = len(batch)
         start = time.perf_counter()
         self.verifier_calls += 1
         verifier = self.verifier
+        extra = {} if features is None else {"precheck_features": features}
         if self._deadline is not None:
             assert self.verifier_budget_s is not None
-            outcome, output = self._deadline.run(lambda: verifier.score(batch.copy(), state), self.verifier_budget_s)
+            outcome, output = self._deadline.run(
+                lambda: verifier.score(batch.copy(), state, **extra), self.verifier_budget_s
+            )
             if outcome is Outcome.LATE:
                 return [(None, None, f"verifier missed its {self.verifier_budget_s * 1e3:.1f} ms deadline")] * n
             if outcome is Outcome.BUSY:
@@ -304,7 +319,7 @@ class SafetyFilter:
                 return [(None, None, f"verifier raised {type(output).__name__}: {output}")] * n
         else:
             try:
-                output = verifier.score(batch.copy(), state)
+                output = verifier.score(batch.copy(), state, **extra)
             except Exception as error:  # fail closed: any verifier error rejects its chunks
                 return [(None, None, f"verifier raised {type(error).__name__}: {error}")] * n
         elapsed = time.perf_counter() - start

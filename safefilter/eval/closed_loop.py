@@ -38,6 +38,7 @@ from safefilter.data.rollout import candidate_seed
 from safefilter.data.sim.world import BLEND_S, LIMIT_MODES
 from safefilter.filter import SafetyFilter
 from safefilter.kinematic.checker import KinematicChecker
+from safefilter.kinematic.features import features_of_many
 from safefilter.kinematic.repair import Repair
 from safefilter.learned.checkpoint import read_checkpoint_json
 from safefilter.learned.verifier import LearnedVerifier
@@ -153,15 +154,22 @@ class _Method:
     def __init__(self, name: str, config: ClosedLoopConfig, env: Any, verifier: Any, rng: np.random.Generator):
         self.name, self.config, self.env, self.verifier, self.rng = name, config, env, verifier, rng
         self.scheduler: Scheduler | None = None
-        if name in ("layered", "kinematic"):
-            checker = KinematicChecker(
-                env.robot,
-                env.checker.scene,
-                env.world.action_space,
-                margin=config.margin_m,
-                attached_margin=config.attached_margin_m,
-                sweep=True,
-            )
+        self.feature_checker: KinematicChecker | None = None
+        reads_features = name in ("best_of_n", "verifier") and getattr(verifier, "reads_precheck_features", False)
+        if name not in ("layered", "kinematic") and not reads_features:
+            return
+        checker = KinematicChecker(
+            env.robot,
+            env.checker.scene,
+            env.world.action_space,
+            margin=config.margin_m,
+            attached_margin=config.attached_margin_m,
+            sweep=True,
+        )
+        if reads_features:
+            # The learned-only baselines do not filter on the check, but this verifier reads its margins.
+            self.feature_checker = checker
+        else:
             layered = name == "layered"
             repair = Repair(checker, retime=config.retime) if layered else None
             safety = SafetyFilter(checker, verifier=verifier if layered else None, repair=repair)
@@ -197,7 +205,7 @@ class _Method:
             return chunks[int(self.rng.integers(n))], {"attempts": n, "outcome": "accept"}
         if self.name == "best_of_n":
             chunks = np.stack([sample(state, i) for i in range(n)])
-            _, a_hat = self.verifier.score(chunks, state)
+            _, a_hat = self._score(chunks, state)
             return chunks[_argmax_finite(a_hat)], {"attempts": n, "outcome": "accept"}
         # The paper's scheduler, learned layer only.
         if state.t < self.config.warmup:
@@ -205,12 +213,20 @@ class _Method:
         chunks, scores = [], []
         for i in range(n):
             chunk = sample(state, i)
-            p, a_hat = self.verifier.score(chunk[None], state)
+            p, a_hat = self._score(chunk[None], state)
             chunks.append(chunk)
             scores.append(float(a_hat[0]))
             if np.isfinite(p[0]) and p[0] >= self.verifier.tau_p:
                 return chunk, {"attempts": i + 1, "outcome": "accept"}
         return chunks[_argmax_finite(np.array(scores))], {"attempts": n, "outcome": "fallback"}
+
+    def _score(self, chunks: np.ndarray, state: State) -> tuple[np.ndarray, np.ndarray]:
+        """The verifier's (p, Â) of the chunks, with the precheck's margins when it reads them."""
+        if self.feature_checker is None:
+            return self.verifier.score(chunks, state)
+        verdicts = [self.feature_checker.check(chunk, state) for chunk in chunks]
+        features = features_of_many(self.feature_checker, verdicts, state)
+        return self.verifier.score(chunks, state, precheck_features=features)
 
 
 def _argmax_finite(values: np.ndarray) -> int:
