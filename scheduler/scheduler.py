@@ -301,14 +301,16 @@ class Scheduler:
     ) -> list[Verdict]:
         t = time.perf_counter()
         try:
-            chunks = np.asarray(sample_batch(state, self.n_max), dtype=np.float64)
+            try:
+                chunks = np.asarray(sample_batch(state, self.n_max), dtype=np.float64)
+            finally:
+                # Only the draw is sampling time: the checks below are the decision's.
+                timings["sample"] += time.perf_counter() - t
             if chunks.ndim != 3 or chunks.shape[0] != self.n_max:
                 raise InputError(f"sample_batch: expected shape ({self.n_max}, K, action_dim), got {chunks.shape}")
             verdicts = self.filter.check_many(chunks, state, use_verifier=use_verifier, use_repair=False)
         except Exception as error:  # a failed batch is N rejected candidates: the step still decides (hold)
             return [_invalid_candidate(f"{type(error).__name__}: {error}")] * self.n_max
-        finally:
-            timings["sample"] += time.perf_counter() - t
         for verdict in verdicts:
             _add_timings(timings, verdict)
         return verdicts

@@ -330,6 +330,22 @@ def test_batched_and_sequential_decide_alike(setup: tuple) -> None:
     assert {(False, False, False), (True, True, False)} <= outcomes
 
 
+def test_batched_draws_count_as_sampling_and_their_checks_as_the_decision(setup: tuple) -> None:
+    checker, _, q0 = setup
+    spec = [("near", i) for i in range(5)]  # all rejected: every candidate is checked, then the hold
+    _, sample_batch, _, _ = samplers(checker, q0, spec)
+
+    def slow_batch(state: sf.State, n: int) -> np.ndarray:
+        time.sleep(0.02)
+        return sample_batch(state, n)
+
+    decision = scheduler(checker, None, None, warmup=0, batched=True).step(slow_batch, sf.State(q0))
+    timings = decision.timings
+    assert decision.used_hold and 0.02 <= timings["sample"] < 0.03
+    # The N checks are the decision's: it takes at least as long as the kinematic stage it ran.
+    assert timings["decision"] >= timings["kinematic"] > 0.0
+
+
 def test_bench_scheduler_batching_runs(setup: tuple) -> None:
     checker, repair, q0 = setup
     spec = [("ok", i) for i in range(5)]
