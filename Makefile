@@ -13,7 +13,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml install-overrides.txt
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q uv==0.13.8
-	UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --system-certs --python $(PY) --override install-overrides.txt -e ".[dev]"
+	UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --system-certs --python $(PY) --override install-overrides.txt -e ".[dev,libero]"
 	touch $(STAMP)
 
 demo: $(STAMP)
