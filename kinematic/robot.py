@@ -140,6 +140,41 @@ def _read_xml(path: Path, field: str) -> str:
     return text
 
 
+def _add_tool_frames(model: pin.Model, frames: Mapping[str, tuple[str, object]]) -> dict[str, tuple[str, np.ndarray]]:
+    """Add each tool frame ``name -> (parent frame, 4 x 4 pose in it)`` to ``model``; returns them validated.
+
+    A tool centre point the URDF does not name (a grip site, a camera) becomes a frame like any other, so the action
+    space's IK and :meth:`Robot.frame_pose` can use it.
+    """
+    out: dict[str, tuple[str, np.ndarray]] = {}
+    for name, spec in frames.items():
+        if not isinstance(name, str) or not name or model.existFrame(name):
+            raise InputError(f"tool_frames: {name!r} is empty or already a frame of the model")
+        if not isinstance(spec, (tuple, list)) or len(spec) != 2 or not isinstance(spec[0], str):
+            raise InputError(f"tool_frames[{name!r}]: expected (parent frame name, 4x4 pose in it)")
+        parent, pose = spec
+        if not model.existFrame(parent):
+            raise InputError(f"tool_frames[{name!r}]: parent frame {parent!r} is not in the model")
+        matrix = as_float_array(pose, f"tool_frames[{name!r}] pose", (4, 4))
+        rotation = matrix[:3, :3]
+        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9) or np.linalg.det(rotation) < 0:
+            raise InputError(f"tool_frames[{name!r}] pose: the 3x3 block is not a rotation")
+        parent_frame = model.frames[model.getFrameId(parent)]
+        placement = parent_frame.placement * pin.SE3(rotation, matrix[:3, 3])
+        model.addFrame(
+            pin.Frame(name, parent_frame.parentJoint, model.getFrameId(parent), placement, pin.FrameType.OP_FRAME)
+        )
+        out[name] = (parent, matrix.copy())
+    return out
+
+
+def _hash_tool_frames(digest: object, frames: Mapping[str, tuple[str, np.ndarray]]) -> None:
+    """Tool frames enter the robot's hashes (nothing, for a robot without them: the older hashes hold)."""
+    for name, (parent, pose) in sorted(frames.items()):
+        digest.update(f"tool {name} {parent}".encode())  # type: ignore[attr-defined]
+        digest.update(np.round(pose, 9).tobytes())  # type: ignore[attr-defined]
+
+
 def _check_robot_keywords(kwargs: Mapping[str, object]) -> None:
     """Refuse keywords that :class:`Robot` does not take, naming them and the ones it does."""
     allowed = {
@@ -189,6 +224,8 @@ class Robot:
         gripper: The gripper, or None.
         home: A default configuration, shape (nq,).
         touch_links: Links allowed to touch a grasped object.
+        tool_frames: Frames added to the URDF's, ``name -> (parent frame, 4x4 pose in it)``: a tool centre point
+            the URDF does not name (e.g. a simulator's grip site), usable as ``ee_frame``. They enter both hashes.
         urdf_path: The URDF loaded.
         package_dirs: Folders that resolve ``package://`` URIs.
     """
@@ -213,6 +250,7 @@ class Robot:
         gripper: GripperSpec | None = None,
         home: Sequence[float] | np.ndarray | None = None,
         touch_links: Sequence[str] = (),
+        tool_frames: Mapping[str, tuple[str, object]] | None = None,
     ) -> None:
         if model.nq != model.nv:
             raise InputError(
@@ -221,6 +259,7 @@ class Robot:
             )
         self.name = name
         self.model = model
+        self.tool_frames = _add_tool_frames(model, tool_frames or {})
         self.data = model.createData()
         self.collision_model = collision_model
         self.urdf_path = Path(urdf_path)
@@ -436,6 +475,7 @@ class Robot:
             digest.update(np.round(array, 9).tobytes())
         if self.acceleration_blend_s is not None:  # absent from the hashes of robots that predate it
             digest.update(f"blend {self.acceleration_blend_s:.9f}".encode())
+        _hash_tool_frames(digest, self.tool_frames)
         return digest.hexdigest()
 
     def kinematic_hash(self) -> str:
@@ -450,6 +490,7 @@ class Robot:
         if self.srdf_path is not None:
             digest.update(self.srdf_path.read_bytes())
         digest.update("\n".join(self.joint_names).encode())
+        _hash_tool_frames(digest, self.tool_frames)
         return digest.hexdigest()
 
     def urdf_with_absolute_paths(self, out_dir: str | Path) -> Path:

@@ -18,6 +18,7 @@ libero_suite = pytest.importorskip("safefilter.integrations.libero.suite")
 pytest.importorskip("libero.libero")
 mujoco = pytest.importorskip("mujoco")
 
+from safefilter.integrations.libero.robot import libero_panda  # noqa: E402
 from safefilter.integrations.libero.scene import (  # noqa: E402
     ROBOT_BODY_PREFIXES,
     MujocoScene,
@@ -46,6 +47,16 @@ def test_the_suite_has_ten_tasks_of_fifty_init_states() -> None:
     assert all(len(suite.get_task_init_states(i)) == 50 for i in range(10))
     with pytest.raises(sf.InputError, match="unknown LIBERO suite"):
         libero_suite.get_suite("libero_nonsense")
+
+
+def test_a_reset_settles_to_the_same_joints(task_env) -> None:  # type: ignore[no-untyped-def]
+    env, model, data = task_env
+    suite = libero_suite.get_suite()
+    settled = robot_q(model, data)
+    for seed in (0, 0, 1):
+        libero_suite.reset_to_init(env, suite, TASK, 0, seed=seed)
+        np.testing.assert_allclose(robot_q(model, data), settled, atol=3e-4)  # [rad], [m]
+    mujoco.mj_kinematics(model, data)
 
 
 def test_the_scene_is_boxes_in_the_robot_base_frame(task_env) -> None:  # type: ignore[no-untyped-def]
@@ -121,3 +132,31 @@ def test_the_checkers_collisions_agree_with_mujoco_contacts(task_env) -> None:  
     # The checker may see more (robosuite's Panda has no collision geom on link 7), never miss a MuJoCo contact.
     assert counts["mujoco only"] == 0
     assert agreement >= 0.95
+
+
+def test_the_grip_site_frame_matches_mujocos_site(task_env) -> None:  # type: ignore[no-untyped-def]
+    _, model, data = task_env
+    robot = libero_panda()
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "gripper0_grip_site")
+    base_inverse = np.linalg.inv(base_transform(model, data))
+    saved = data.qpos.copy()
+    rng = np.random.default_rng(2)
+    worst_m, worst_deg = 0.0, 0.0
+    for _ in range(20):
+        q = rng.uniform(robot.lower, robot.upper)
+        set_robot_q(model, data, q)
+        mujoco.mj_kinematics(model, data)
+        in_world = np.eye(4)
+        in_world[:3, :3] = data.site_xmat[site].reshape(3, 3)
+        in_world[:3, 3] = data.site_xpos[site]
+        expected = base_inverse @ in_world
+        pose = robot.frame_pose(q)
+        worst_m = max(worst_m, float(np.linalg.norm(pose[:3, 3] - expected[:3, 3])))
+        cos = (np.trace(pose[:3, :3].T @ expected[:3, :3]) - 1.0) / 2.0
+        worst_deg = max(worst_deg, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
+    data.qpos[:] = saved
+    mujoco.mj_forward(model, data)
+    print(f"grip site, 20 configurations: position error {worst_m * 1e3:.4f} mm, rotation error {worst_deg:.4f} deg")
+    # robosuite rounds the hand's mounting quaternion to (0.924, 0, 0, -0.383): 0.028 deg.
+    assert worst_m < 1e-5 and worst_deg < 0.05
+    assert robot.ee_frame == "libero_grip_site" and robot.model_hash() != sf.Robot.from_preset("panda").model_hash()

@@ -165,3 +165,20 @@ def test_binary_or_malformed_robot_files_name_the_file(tmp_path: Path, panda: sf
     binary_srdf.write_bytes(b"\xff\xfe\x00\x01" * 8)
     with pytest.raises(sf.InputError, match=r"srdf: .*binary\.srdf is not a readable UTF-8 XML file"):
         sf.Robot.from_urdf(panda.urdf_path, binary_srdf, panda.package_dirs)
+
+
+def test_a_tool_frame_becomes_the_end_effector_and_enters_the_hashes(panda: sf.Robot) -> None:
+    offset = np.eye(4)
+    offset[2, 3] = 0.05
+    tool = sf.Robot.from_preset("panda", tool_frames={"tip": ("panda_hand_tcp", offset)}, ee_frame="tip")
+    np.testing.assert_allclose(tool.frame_pose(tool.home), panda.frame_pose(panda.home) @ offset, atol=1e-12)
+    assert tool.model_hash() != panda.model_hash() and tool.kinematic_hash() != panda.kinematic_hash()
+    assert sf.Robot.from_preset("panda").model_hash() == panda.model_hash()  # no tool frame: the old hash
+    with pytest.raises(sf.InputError, match="already a frame"):
+        sf.Robot.from_preset("panda", tool_frames={"panda_hand": ("panda_hand", offset)})
+    with pytest.raises(sf.InputError, match="parent frame 'nowhere' is not in the model"):
+        sf.Robot.from_preset("panda", tool_frames={"tip": ("nowhere", offset)})
+    sheared = offset.copy()
+    sheared[0, 1] = 0.5
+    with pytest.raises(sf.InputError, match="not a rotation"):
+        sf.Robot.from_preset("panda", tool_frames={"tip": ("panda_hand", sheared)})

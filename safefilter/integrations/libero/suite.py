@@ -51,14 +51,22 @@ def make_env(task_index: int, suite: Any, **overrides: Any) -> Any:
     return ControlEnv(**options)
 
 
-def reset_to_init(env: Any, suite: Any, task_index: int, init_index: int, settle_steps: int = SETTLE_STEPS) -> Any:
+def reset_to_init(
+    env: Any, suite: Any, task_index: int, init_index: int, settle_steps: int = SETTLE_STEPS, seed: int = 0
+) -> Any:
     """Reset to the shipped init state ``init_index`` of the task, then let the objects settle (gripper open).
+
+    robosuite's reset draws from numpy's global generator, and the settled state differs from process to process
+    unless it is seeded: ``seed`` seeds it (``np.random.seed``) before the reset. Within one process, the first
+    reset of an environment settles the fingers 0.2 mm away from later ones (measured; the cause is inside
+    robosuite's reset), so a comparison that needs bit-equal states should reset once before it starts.
 
     Returns:
         The observation after the settling steps.
     """
     states = suite.get_task_init_states(task_index)
     check_int(init_index, "init_index", 0, len(states) - 1)
+    np.random.seed(check_int(seed, "seed", 0))  # noqa: NPY002 (robosuite draws from the legacy global generator)
     env.reset()
     obs = env.set_init_state(states[init_index])
     noop = np.zeros(7)
