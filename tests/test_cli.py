@@ -164,6 +164,7 @@ def test_every_subcommand_module_registers_and_runs() -> None:
         "evaluate-closed-loop",
         "evaluate-world-model",
         "dynamics",
+        "libero-calibrate",
     ]
     for name, command in zip(names, COMMANDS):
         assert commands.choices[name].get_default("run") is command.run

@@ -18,6 +18,7 @@ libero_suite = pytest.importorskip("safefilter.integrations.libero.suite")
 pytest.importorskip("libero.libero")
 mujoco = pytest.importorskip("mujoco")
 
+from safefilter.integrations.libero.osc import measure, osc_action_space  # noqa: E402
 from safefilter.integrations.libero.robot import libero_panda  # noqa: E402
 from safefilter.integrations.libero.scene import (  # noqa: E402
     ROBOT_BODY_PREFIXES,
@@ -160,3 +161,15 @@ def test_the_grip_site_frame_matches_mujocos_site(task_env) -> None:  # type: ig
     # robosuite rounds the hand's mounting quaternion to (0.924, 0, 0, -0.383): 0.028 deg.
     assert worst_m < 1e-5 and worst_deg < 0.05
     assert robot.ee_frame == "libero_grip_site" and robot.model_hash() != sf.Robot.from_preset("panda").model_hash()
+
+
+def test_the_calibrated_osc_action_space_follows_mujoco_closer_than_the_nominal_one(task_env) -> None:  # type: ignore[no-untyped-def]
+    env, model, data = task_env
+    calibration = measure(env, libero_panda(), chunks=20)
+    libero_suite.reset_to_init(env, libero_suite.get_suite(), TASK, 0)
+    mujoco.mj_kinematics(model, data)
+    print(calibration)
+    # robosuite's OSC moves the grip site a fifth of the nominal 0.05 m per unit within a 5-step chunk.
+    assert 0.1 < calibration.translation_gain < 0.35 and 0.1 < calibration.rotation_gain < 0.35
+    assert calibration.calibrated_ee_error_mm[0] < 0.3 * calibration.nominal_ee_error_mm[0]
+    assert osc_action_space(0.2, 0.2).translation_scale == pytest.approx(0.01)

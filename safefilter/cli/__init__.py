@@ -5,14 +5,26 @@ from __future__ import annotations
 import argparse
 import sys
 
-from safefilter.cli import bench, closed_loop, demo, dynamics, evaluate, label, rollout, ship, train, world_model
+from safefilter.cli import (
+    bench,
+    closed_loop,
+    demo,
+    dynamics,
+    evaluate,
+    label,
+    libero,
+    rollout,
+    ship,
+    train,
+    world_model,
+)
 from safefilter.core import InputError
 
 #: The subcommand modules, in the order ``safefilter --help`` lists them; a new subcommand is one more module here.
 #: Each has ``register(commands)``, which adds its parser to the sub-parsers and sets its ``run`` as the default,
 #: and ``run(args) -> int``, which returns the exit code. Heavy imports (torch, Pinocchio, PyBullet) stay inside
 #: ``run``, so that ``safefilter --help`` and ``safefilter X --help`` load none of them.
-COMMANDS = (demo, bench, rollout, label, train, ship, evaluate, closed_loop, world_model, dynamics)
+COMMANDS = (demo, bench, rollout, label, train, ship, evaluate, closed_loop, world_model, dynamics, libero)
 
 
 #: The exit status of a run refused for bad input (argparse uses the same one for a bad command line).

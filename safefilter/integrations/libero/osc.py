@@ -1,0 +1,135 @@
+"""LIBERO's ``OSC_POSE`` actions as safefilter's :class:`~safefilter.EEDelta`, calibrated on what MuJoCo executes.
+
+An OSC action of ±1 nominally asks for ±0.05 m of grip-site translation and ±0.5 rad of rotation per 20 Hz step,
+but robosuite's operational-space controller (kp 150, kd 24.5) moves the arm only part of the way within the step
+and lags behind. The filter's joint waypoints must follow the arm, not the nominal target: the calibrated action
+space scales the deltas by the gains measured here,
+
+.. math::
+
+    s_t = 0.05\\,g_t, \\qquad s_r = 0.5\\,g_r, \\qquad
+    g_t = \\frac{\\sum_k \\Delta p_k \\cdot 0.05\\,a^{p}_k}{\\sum_k \\|0.05\\,a^{p}_k\\|^2},
+
+the least-squares ratio of the executed grip-site displacement :math:`\\Delta p_k` to the commanded one over random
+chunks (:math:`g_r` likewise for the rotation vector). :func:`measure` then predicts each executed chunk's joint
+waypoints from its first state with both action spaces and reports the error against MuJoCo.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from safefilter.core import check_int
+from safefilter.kinematic.action_space import EEDelta
+from safefilter.kinematic.robot import Robot
+
+#: The OSC_POSE controller's output limits: an action of ±1 is ±0.05 m and ±0.5 rad per step.
+OSC_TRANSLATION_M = 0.05
+OSC_ROTATION_RAD = 0.5
+
+
+def osc_action_space(translation_gain: float = 1.0, rotation_gain: float = 1.0) -> EEDelta:
+    """LIBERO's 7-D OSC actions as an :class:`~safefilter.EEDelta` (gains 1: the nominal scale)."""
+    return EEDelta(
+        dt=0.05,
+        translation_scale=OSC_TRANSLATION_M * translation_gain,
+        rotation_scale=OSC_ROTATION_RAD * rotation_gain,
+    )
+
+
+@dataclass
+class OscCalibration:
+    """What :func:`measure` found. Errors: mean and max over chunks, at the chunk's last waypoint."""
+
+    chunks: int
+    translation_gain: float
+    rotation_gain: float
+    nominal_ee_error_mm: tuple[float, float]
+    calibrated_ee_error_mm: tuple[float, float]
+    nominal_joint_error_rad: tuple[float, float]
+    calibrated_joint_error_rad: tuple[float, float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _random_chunk(rng: np.random.Generator, K: int) -> np.ndarray:
+    """A policy-like chunk: a constant direction plus per-step noise, gripper open."""
+    chunk = np.zeros((K, 7))
+    chunk[:, :3] = np.clip(rng.normal(0.0, 0.4, 3) + rng.normal(0.0, 0.1, (K, 3)), -1.0, 1.0)
+    chunk[:, 3:6] = np.clip(rng.normal(0.0, 0.15, 3) + rng.normal(0.0, 0.05, (K, 3)), -1.0, 1.0)
+    chunk[:, 6] = -1.0
+    return chunk
+
+
+def _site_pose(robot: Robot, q: np.ndarray) -> np.ndarray:
+    return robot.frame_pose(q)
+
+
+def _rollout(env: Any, robot: Robot, chunks: list[np.ndarray]) -> list[np.ndarray]:
+    """Execute the chunks; the executed joints q_0..q_K of each."""
+    from safefilter.integrations.libero.scene import robot_q
+    from safefilter.integrations.libero.suite import mujoco_handles
+
+    model, data = mujoco_handles(env)
+    paths = []
+    for chunk in chunks:
+        path = [robot_q(model, data)]
+        for action in chunk:
+            env.step(action)
+            path.append(robot_q(model, data))
+        paths.append(np.stack(path))
+    return paths
+
+
+def _gains(robot: Robot, chunks: list[np.ndarray], paths: list[np.ndarray]) -> tuple[float, float]:
+    num_t = den_t = num_r = den_r = 0.0
+    for chunk, path in zip(chunks, paths):
+        for k, action in enumerate(chunk):
+            before, after = _site_pose(robot, path[k]), _site_pose(robot, path[k + 1])
+            moved = after[:3, 3] - before[:3, 3]
+            turned = pin.log3(after[:3, :3] @ before[:3, :3].T)
+            asked_t, asked_r = OSC_TRANSLATION_M * action[:3], OSC_ROTATION_RAD * action[3:6]
+            num_t, den_t = num_t + float(moved @ asked_t), den_t + float(asked_t @ asked_t)
+            num_r, den_r = num_r + float(turned @ asked_r), den_r + float(asked_r @ asked_r)
+    return num_t / max(den_t, 1e-12), num_r / max(den_r, 1e-12)
+
+
+def _errors(
+    robot: Robot, space: EEDelta, chunks: list[np.ndarray], paths: list[np.ndarray]
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    ee, joints = [], []
+    for chunk, path in zip(chunks, paths):
+        predicted = space.waypoints(space.validate(chunk, robot), path[0], robot, np.zeros_like(path[0]))
+        ee.append(1e3 * np.linalg.norm(_site_pose(robot, predicted[-1])[:3, 3] - _site_pose(robot, path[-1])[:3, 3]))
+        joints.append(float(np.max(np.abs(predicted[-1, :7] - path[-1, :7]))))
+    return (float(np.mean(ee)), float(np.max(ee))), (float(np.mean(joints)), float(np.max(joints)))
+
+
+def measure(env: Any, robot: Robot, chunks: int = 40, K: int = 5, seed: int = 0) -> OscCalibration:
+    """Fit the OSC gains on random chunks from the env's current state, then measure both action spaces.
+
+    Half of the chunks fit the gains, the other half measure the errors (each chunk predicted from its executed
+    first state, open loop over its K steps). The env is stepped; reset it afterwards.
+    """
+    check_int(chunks, "chunks", 2)
+    rng = np.random.default_rng(seed)
+    drawn = [_random_chunk(rng, check_int(K, "K", 1)) for _ in range(chunks)]
+    paths = _rollout(env, robot, drawn)
+    half = chunks // 2
+    g_t, g_r = _gains(robot, drawn[:half], paths[:half])
+    nominal = _errors(robot, osc_action_space(), drawn[half:], paths[half:])
+    calibrated = _errors(robot, osc_action_space(g_t, g_r), drawn[half:], paths[half:])
+    return OscCalibration(
+        chunks=chunks - half,
+        translation_gain=g_t,
+        rotation_gain=g_r,
+        nominal_ee_error_mm=nominal[0],
+        calibrated_ee_error_mm=calibrated[0],
+        nominal_joint_error_rad=nominal[1],
+        calibrated_joint_error_rad=calibrated[1],
+    )
