@@ -292,7 +292,12 @@ class SafetyFilter:
             batch = np.stack([np.asarray(chunks[i], dtype=np.float64) for i in indices])
             features = None
             if self._reads_features:
-                features = features_of_many(self.checker, [verdicts[i] for i in indices], state)
+                try:
+                    features = features_of_many(self.checker, [verdicts[i] for i in indices], state)
+                except Exception as error:  # fail closed: no margins, no score
+                    for i in indices:
+                        results[i] = (None, None, f"precheck features failed: {type(error).__name__}: {error}")
+                    continue
             for i, result in zip(indices, self._score_batch(batch, state, features)):
                 results[i] = result
         return results, time.perf_counter() - start

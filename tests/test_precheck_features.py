@@ -98,3 +98,30 @@ def test_the_filter_hands_a_trained_verifier_the_margins_of_its_own_check(scored
     with pytest.raises(InputError, match="precheck_features: the verifier reads the precheck's margins"):
         verifier.score(chunk[None], state)
     env.close()
+
+
+def test_failing_margins_reject_the_chunk(scored: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import safefilter.filter as filter_module
+
+    torch.set_num_threads(1)
+    table = ChunkTable.from_files(scored, state_spec=SPEC, with_images=False, progress=False)
+    config = VerifierConfig.embedded(
+        state_dim=table.state_dim, state_keys=SPEC.keys, state_groups=table.state_sizes, use_image=False
+    )
+    trained = train(table, config, TrainConfig(epochs=1, batch_size=32), tmp_path, progress=False)
+    verifier = LearnedVerifier(trained.model, SPEC, tau_p=0.0)
+    env, policy = env_and_policy("reach", render_images=False)
+    obs, _ = env.reset(seed=3)
+    checker = sf.KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.01)
+    state = env.filter_state(obs, False, -1.0, env.world.q.copy())
+    chunk = policy.sample(obs, seed=0)
+    flt = SafetyFilter(checker, verifier=verifier)
+    assert flt.check(chunk, state).passed  # tau_p = 0: any score passes
+
+    def broken(*args: object, **kwargs: object) -> np.ndarray:
+        raise FloatingPointError("margin")
+
+    monkeypatch.setattr(filter_module, "features_of_many", broken)
+    verdict = flt.check(chunk, state)
+    assert not verdict.passed and [v.kind for v in verdict.reasons] == [sf.ViolationKind.VERIFIER_FAULT]
+    env.close()
