@@ -18,7 +18,7 @@ libero_suite = pytest.importorskip("safefilter.integrations.libero.suite")
 pytest.importorskip("libero.libero")
 mujoco = pytest.importorskip("mujoco")
 
-from safefilter.integrations.libero.osc import measure, osc_action_space  # noqa: E402
+from safefilter.integrations.libero.osc import LaggedOscDelta, measure, osc_action_space  # noqa: E402
 from safefilter.integrations.libero.robot import libero_panda  # noqa: E402
 from safefilter.integrations.libero.scene import (  # noqa: E402
     ROBOT_BODY_PREFIXES,
@@ -173,3 +173,27 @@ def test_the_calibrated_osc_action_space_follows_mujoco_closer_than_the_nominal_
     assert 0.1 < calibration.translation_gain < 0.35 and 0.1 < calibration.rotation_gain < 0.35
     assert calibration.calibrated_ee_error_mm[0] < 0.3 * calibration.nominal_ee_error_mm[0]
     assert osc_action_space(0.2, 0.2).translation_scale == pytest.approx(0.01)
+    # The lag: about 0.57 of each step's motion carries into the next, and 0.11 of the command is added.
+    assert all(0.3 < lag < 0.8 for lag in calibration.lag) and all(0.05 < g < 0.2 for g in calibration.lag_gain)
+    assert calibration.lagged_ee_error_mm[0] < 0.3 * calibration.nominal_ee_error_mm[0]
+
+
+def test_the_lagged_model_without_lag_is_the_scaled_eedelta_and_carries_the_arms_motion() -> None:
+    robot = libero_panda()
+    rng = np.random.default_rng(3)
+    chunk = np.clip(rng.normal(0.0, 0.5, (5, 7)), -1.0, 1.0)
+    chunk[:, 6] = -1.0
+    q0, still = robot.home, np.zeros(robot.nq)
+    no_lag = LaggedOscDelta(lag=(0.0, 0.0), gain=(0.2, 0.3)).waypoints(chunk, q0, robot, still)
+    np.testing.assert_allclose(no_lag, osc_action_space(0.2, 0.3).waypoints(chunk, q0, robot, still), atol=1e-12)
+    # Moving at the start, a lagged arm keeps going under a zero command; at rest it stays.
+    zero = np.zeros((5, 7))
+    zero[:, 6] = -1.0
+    lagged = LaggedOscDelta(lag=(0.5, 0.5), gain=(0.1, 0.1))
+    moving = still.copy()
+    moving[0] = 0.5  # [rad/s], joint 1
+    np.testing.assert_allclose(lagged.waypoints(zero, q0, robot, still)[:, :7], np.tile(q0[:7], (5, 1)), atol=1e-9)
+    coasting = lagged.waypoints(zero, q0, robot, moving)
+    steps = np.diff(np.vstack([q0, coasting])[:, 0])
+    assert steps[0] > 0 and np.all(np.diff(steps) < 0)  # it slows by half each step
+    np.testing.assert_allclose(steps[1:] / steps[:-1], 0.5, atol=0.05)

@@ -17,6 +17,7 @@ waypoints from its first state with both action spaces and reports the error aga
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -42,16 +43,57 @@ def osc_action_space(translation_gain: float = 1.0, rotation_gain: float = 1.0) 
 
 
 @dataclass
+class LaggedOscDelta(EEDelta):
+    """OSC actions through a first-order lag: each step's end-effector motion keeps a share of the last one's.
+
+    .. math::
+
+        d_k = \\alpha\\, d_{k-1} + \\beta \\, S a_k, \\qquad S = \\mathrm{diag}(0.05\\,I_3, 0.5\\,I_3),
+
+    per 6-D motion :math:`d` (translation [m], rotation vector [rad]) with :math:`\\alpha, \\beta` fitted for
+    translation and rotation apart (:func:`measure`); :math:`d_{-1} = J(q_0)\\,\\dot q_0\\,\\Delta t` comes from the
+    state's velocity. The waypoints then track :math:`d_k` as :class:`~safefilter.EEDelta` with unit scales.
+
+    Attributes:
+        lag: :math:`(\alpha_t, \alpha_r)`.
+        gain: :math:`(\beta_t, \beta_r)`.
+    """
+
+    lag: tuple[float, float] = (0.0, 0.0)
+    gain: tuple[float, float] = (1.0, 1.0)
+
+    def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
+        motion = np.zeros(6)
+        if dq0 is not None:
+            model, data = robot.model, self._robot_data(robot)
+            pin.framesForwardKinematics(model, data, q0)
+            jacobian = pin.computeFrameJacobian(model, data, q0, robot.ee_frame_id, pin.LOCAL_WORLD_ALIGNED)
+            motion = jacobian[:, robot.arm_indices] @ dq0[robot.arm_indices] * self.dt
+        alpha = np.repeat(np.asarray(self.lag, dtype=np.float64), 3)
+        beta = np.repeat(np.asarray(self.gain, dtype=np.float64), 3)
+        scale = np.repeat([OSC_TRANSLATION_M, OSC_ROTATION_RAD], 3)
+        effective = np.array(chunk, dtype=np.float64)
+        for k in range(len(effective)):
+            motion = alpha * motion + beta * scale * effective[k, :6]
+            effective[k, :6] = motion
+        return super().waypoints(effective, q0, robot, dq0)
+
+
+@dataclass
 class OscCalibration:
     """What :func:`measure` found. Errors: mean and max over chunks, at the chunk's last waypoint."""
 
     chunks: int
     translation_gain: float
     rotation_gain: float
+    lag: tuple[float, float]
+    lag_gain: tuple[float, float]
     nominal_ee_error_mm: tuple[float, float]
     calibrated_ee_error_mm: tuple[float, float]
+    lagged_ee_error_mm: tuple[float, float]
     nominal_joint_error_rad: tuple[float, float]
     calibrated_joint_error_rad: tuple[float, float]
+    lagged_joint_error_rad: tuple[float, float]
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -99,12 +141,34 @@ def _gains(robot: Robot, chunks: list[np.ndarray], paths: list[np.ndarray]) -> t
     return num_t / max(den_t, 1e-12), num_r / max(den_r, 1e-12)
 
 
+def _motions(robot: Robot, paths: list[np.ndarray]) -> np.ndarray:
+    """The executed 6-D grip-site motion of every step of the consecutive paths, (steps, 6)."""
+    out = []
+    for path in paths:
+        for before, after in itertools.pairwise(path):
+            a, b = _site_pose(robot, before), _site_pose(robot, after)
+            out.append(np.concatenate([b[:3, 3] - a[:3, 3], pin.log3(b[:3, :3] @ a[:3, :3].T)]))
+    return np.array(out)
+
+
+def _lag_fit(robot: Robot, chunks: list[np.ndarray], paths: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares (α, β) of d_k = α d_{k-1} + β S a_k, for translation and rotation apart."""
+    motions = _motions(robot, paths)
+    commands = np.concatenate(chunks)[:, :6] * np.repeat([OSC_TRANSLATION_M, OSC_ROTATION_RAD], 3)
+    previous = np.vstack([np.zeros((1, 6)), motions[:-1]])
+    lag, gain = np.zeros(2), np.zeros(2)
+    for part, axes in enumerate((slice(0, 3), slice(3, 6))):
+        design = np.stack([previous[:, axes].ravel(), commands[:, axes].ravel()], axis=1)
+        (lag[part], gain[part]), *_ = np.linalg.lstsq(design, motions[:, axes].ravel(), rcond=None)
+    return lag, gain
+
+
 def _errors(
-    robot: Robot, space: EEDelta, chunks: list[np.ndarray], paths: list[np.ndarray]
+    robot: Robot, space: EEDelta, chunks: list[np.ndarray], paths: list[np.ndarray], velocities: list[np.ndarray]
 ) -> tuple[tuple[float, float], tuple[float, float]]:
     ee, joints = [], []
-    for chunk, path in zip(chunks, paths):
-        predicted = space.waypoints(space.validate(chunk, robot), path[0], robot, np.zeros_like(path[0]))
+    for chunk, path, dq0 in zip(chunks, paths, velocities):
+        predicted = space.waypoints(space.validate(chunk, robot), path[0], robot, dq0)
         ee.append(1e3 * np.linalg.norm(_site_pose(robot, predicted[-1])[:3, 3] - _site_pose(robot, path[-1])[:3, 3]))
         joints.append(float(np.max(np.abs(predicted[-1, :7] - path[-1, :7]))))
     return (float(np.mean(ee)), float(np.max(ee))), (float(np.mean(joints)), float(np.max(joints)))
@@ -122,14 +186,25 @@ def measure(env: Any, robot: Robot, chunks: int = 40, K: int = 5, seed: int = 0)
     paths = _rollout(env, robot, drawn)
     half = chunks // 2
     g_t, g_r = _gains(robot, drawn[:half], paths[:half])
-    nominal = _errors(robot, osc_action_space(), drawn[half:], paths[half:])
-    calibrated = _errors(robot, osc_action_space(g_t, g_r), drawn[half:], paths[half:])
+    lag, gain = _lag_fit(robot, drawn[:half], paths[:half])
+    lagged_space = LaggedOscDelta(dt=0.05, lag=(float(lag[0]), float(lag[1])), gain=(float(gain[0]), float(gain[1])))
+    # The velocity at each chunk's start: its last step, as State.dq = (q_t - q_{t-1}) / dt.
+    velocities = [(paths[i - 1][-1] - paths[i - 1][-2]) / 0.05 for i in range(half, chunks)]
+    rest = (drawn[half:], paths[half:], velocities)
+    at_rest = [np.zeros_like(v) for v in velocities]  # the constant-scale models ignore the arm's motion
+    nominal = _errors(robot, osc_action_space(), drawn[half:], paths[half:], at_rest)
+    calibrated = _errors(robot, osc_action_space(g_t, g_r), drawn[half:], paths[half:], at_rest)
+    lagged = _errors(robot, lagged_space, *rest)
     return OscCalibration(
         chunks=chunks - half,
         translation_gain=g_t,
         rotation_gain=g_r,
+        lag=(float(lag[0]), float(lag[1])),
+        lag_gain=(float(gain[0]), float(gain[1])),
         nominal_ee_error_mm=nominal[0],
         calibrated_ee_error_mm=calibrated[0],
+        lagged_ee_error_mm=lagged[0],
         nominal_joint_error_rad=nominal[1],
         calibrated_joint_error_rad=calibrated[1],
+        lagged_joint_error_rad=lagged[1],
     )
