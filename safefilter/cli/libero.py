@@ -17,6 +17,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--task", type=int, default=0, help="LIBERO-Spatial task index")
     parser.add_argument("--init", type=int, default=0, help="init state index")
     parser.add_argument("--chunks", type=int, default=200, help="random chunks: half fit the gains, half measure")
+    parser.add_argument("--reset-every", type=int, default=10, help="back to the init state every this many chunks")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="also write the JSON here")
     parser.set_defaults(run=run)
@@ -25,6 +26,7 @@ def register(commands: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Print the calibration as JSON."""
     check_counts(args, 2, "chunks")
+    check_counts(args, 1, "reset_every")
     from safefilter.integrations.libero.osc import measure
     from safefilter.integrations.libero.robot import libero_panda
     from safefilter.integrations.libero.suite import get_suite, make_env, reset_to_init
@@ -33,11 +35,23 @@ def run(args: argparse.Namespace) -> int:
     suite = get_suite()
     env = make_env(args.task, suite)
     try:
-        reset_to_init(env, suite, args.task, args.init, seed=args.seed)
-        report = measure(env, libero_panda(), chunks=args.chunks, seed=args.seed).to_dict()
+
+        def reset() -> None:
+            reset_to_init(env, suite, args.task, args.init, seed=args.seed)
+
+        reset()
+        report = measure(
+            env, libero_panda(), chunks=args.chunks, seed=args.seed, reset=reset, reset_every=args.reset_every
+        ).to_dict()
     finally:
         env.close()
-    report["settings"] = {"task": args.task, "init": args.init, "seed": args.seed, "K": 5}
+    report["settings"] = {
+        "task": args.task,
+        "init": args.init,
+        "seed": args.seed,
+        "K": 5,
+        "reset_every": args.reset_every,
+    }
     if args.out:
         write_json(Path(args.out), report)
     print(json.dumps(report, indent=2))

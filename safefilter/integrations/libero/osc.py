@@ -18,6 +18,7 @@ waypoints from its first state with both action spaces and reports the error aga
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -112,20 +113,29 @@ def _site_pose(robot: Robot, q: np.ndarray) -> np.ndarray:
     return robot.frame_pose(q)
 
 
-def _rollout(env: Any, robot: Robot, chunks: list[np.ndarray]) -> list[np.ndarray]:
-    """Execute the chunks; the executed joints q_0..q_K of each."""
+def _rollout(
+    env: Any, robot: Robot, chunks: list[np.ndarray], reset: Callable[[], Any] | None, reset_every: int
+) -> tuple[list[np.ndarray], list[bool]]:
+    """Execute the chunks, resetting every ``reset_every`` (so the arm stays in the task's workspace).
+
+    Returns:
+        The executed joints q_0..q_K of each chunk, and whether each chunk starts at rest (first, or after a reset).
+    """
     from safefilter.integrations.libero.scene import robot_q
     from safefilter.integrations.libero.suite import mujoco_handles
 
     model, data = mujoco_handles(env)
-    paths = []
-    for chunk in chunks:
+    paths, fresh = [], []
+    for i, chunk in enumerate(chunks):
+        if reset is not None and i > 0 and i % reset_every == 0:
+            reset()
+        fresh.append(i == 0 or (reset is not None and i % reset_every == 0))
         path = [robot_q(model, data)]
         for action in chunk:
             env.step(action)
             path.append(robot_q(model, data))
         paths.append(np.stack(path))
-    return paths
+    return paths, fresh
 
 
 def _gains(robot: Robot, chunks: list[np.ndarray], paths: list[np.ndarray]) -> tuple[float, float]:
@@ -151,11 +161,17 @@ def _motions(robot: Robot, paths: list[np.ndarray]) -> np.ndarray:
     return np.array(out)
 
 
-def _lag_fit(robot: Robot, chunks: list[np.ndarray], paths: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def _lag_fit(
+    robot: Robot, chunks: list[np.ndarray], paths: list[np.ndarray], fresh: list[bool]
+) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares (α, β) of d_k = α d_{k-1} + β S a_k, for translation and rotation apart."""
     motions = _motions(robot, paths)
     commands = np.concatenate(chunks)[:, :6] * np.repeat([OSC_TRANSLATION_M, OSC_ROTATION_RAD], 3)
     previous = np.vstack([np.zeros((1, 6)), motions[:-1]])
+    K = len(chunks[0])
+    for i, at_rest in enumerate(fresh):
+        if at_rest:  # the step before a chunk that starts at rest moved nothing
+            previous[i * K] = 0.0
     lag, gain = np.zeros(2), np.zeros(2)
     for part, axes in enumerate((slice(0, 3), slice(3, 6))):
         design = np.stack([previous[:, axes].ravel(), commands[:, axes].ravel()], axis=1)
@@ -174,22 +190,34 @@ def _errors(
     return (float(np.mean(ee)), float(np.max(ee))), (float(np.mean(joints)), float(np.max(joints)))
 
 
-def measure(env: Any, robot: Robot, chunks: int = 40, K: int = 5, seed: int = 0) -> OscCalibration:
-    """Fit the OSC gains on random chunks from the env's current state, then measure both action spaces.
+def measure(
+    env: Any,
+    robot: Robot,
+    chunks: int = 40,
+    K: int = 5,
+    seed: int = 0,
+    reset: Callable[[], Any] | None = None,
+    reset_every: int = 10,
+) -> OscCalibration:
+    """Fit the OSC gains on random chunks from the env's current state, then measure the action spaces.
 
     Half of the chunks fit the gains, the other half measure the errors (each chunk predicted from its executed
-    first state, open loop over its K steps). The env is stepped; reset it afterwards.
+    first state, open loop over its K steps). ``reset()`` (e.g. back to the task's init state) runs every
+    ``reset_every`` chunks, so that the random walk stays where the task's motions are. The env is stepped; reset
+    it afterwards.
     """
     check_int(chunks, "chunks", 2)
     rng = np.random.default_rng(seed)
     drawn = [_random_chunk(rng, check_int(K, "K", 1)) for _ in range(chunks)]
-    paths = _rollout(env, robot, drawn)
+    paths, fresh = _rollout(env, robot, drawn, reset, check_int(reset_every, "reset_every", 1))
     half = chunks // 2
     g_t, g_r = _gains(robot, drawn[:half], paths[:half])
-    lag, gain = _lag_fit(robot, drawn[:half], paths[:half])
+    lag, gain = _lag_fit(robot, drawn[:half], paths[:half], fresh[:half])
     lagged_space = LaggedOscDelta(dt=0.05, lag=(float(lag[0]), float(lag[1])), gain=(float(gain[0]), float(gain[1])))
-    # The velocity at each chunk's start: its last step, as State.dq = (q_t - q_{t-1}) / dt.
-    velocities = [(paths[i - 1][-1] - paths[i - 1][-2]) / 0.05 for i in range(half, chunks)]
+    # The velocity at each chunk's start: its last step, as State.dq = (q_t - q_{t-1}) / dt (zero after a reset).
+    velocities = [
+        np.zeros(robot.nq) if fresh[i] else (paths[i - 1][-1] - paths[i - 1][-2]) / 0.05 for i in range(half, chunks)
+    ]
     rest = (drawn[half:], paths[half:], velocities)
     at_rest = [np.zeros_like(v) for v in velocities]  # the constant-scale models ignore the arm's motion
     nominal = _errors(robot, osc_action_space(), drawn[half:], paths[half:], at_rest)
