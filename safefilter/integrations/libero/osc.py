@@ -109,10 +109,6 @@ def _random_chunk(rng: np.random.Generator, K: int) -> np.ndarray:
     return chunk
 
 
-def _site_pose(robot: Robot, q: np.ndarray) -> np.ndarray:
-    return robot.frame_pose(q)
-
-
 def _rollout(
     env: Any, robot: Robot, chunks: list[np.ndarray], reset: Callable[[], Any] | None, reset_every: int
 ) -> tuple[list[np.ndarray], list[bool]]:
@@ -138,37 +134,31 @@ def _rollout(
     return paths, fresh
 
 
-def _gains(robot: Robot, chunks: list[np.ndarray], paths: list[np.ndarray]) -> tuple[float, float]:
-    num_t = den_t = num_r = den_r = 0.0
-    for chunk, path in zip(chunks, paths):
-        for k, action in enumerate(chunk):
-            before, after = _site_pose(robot, path[k]), _site_pose(robot, path[k + 1])
-            moved = after[:3, 3] - before[:3, 3]
-            turned = pin.log3(after[:3, :3] @ before[:3, :3].T)
-            asked_t, asked_r = OSC_TRANSLATION_M * action[:3], OSC_ROTATION_RAD * action[3:6]
-            num_t, den_t = num_t + float(moved @ asked_t), den_t + float(asked_t @ asked_t)
-            num_r, den_r = num_r + float(turned @ asked_r), den_r + float(asked_r @ asked_r)
-    return num_t / max(den_t, 1e-12), num_r / max(den_r, 1e-12)
-
-
 def _motions(robot: Robot, paths: list[np.ndarray]) -> np.ndarray:
     """The executed 6-D grip-site motion of every step of the consecutive paths, (steps, 6)."""
     out = []
     for path in paths:
         for before, after in itertools.pairwise(path):
-            a, b = _site_pose(robot, before), _site_pose(robot, after)
+            a, b = robot.frame_pose(before), robot.frame_pose(after)
             out.append(np.concatenate([b[:3, 3] - a[:3, 3], pin.log3(b[:3, :3] @ a[:3, :3].T)]))
     return np.array(out)
 
 
-def _lag_fit(
-    robot: Robot, chunks: list[np.ndarray], paths: list[np.ndarray], fresh: list[bool]
-) -> tuple[np.ndarray, np.ndarray]:
+def _commands(chunks: list[np.ndarray]) -> np.ndarray:
+    """The nominal 6-D motion S a_k of every step, (steps, 6) [m], [rad]."""
+    return np.concatenate(chunks)[:, :6] * np.repeat([OSC_TRANSLATION_M, OSC_ROTATION_RAD], 3)
+
+
+def _gains(motions: np.ndarray, commands: np.ndarray) -> tuple[float, float]:
+    """Least-squares ratio of executed to commanded motion, for translation and rotation apart."""
+    t, r = slice(0, 3), slice(3, 6)
+    ratio = [float(np.sum(motions[:, a] * commands[:, a]) / max(np.sum(commands[:, a] ** 2), 1e-12)) for a in (t, r)]
+    return ratio[0], ratio[1]
+
+
+def _lag_fit(motions: np.ndarray, commands: np.ndarray, fresh: list[bool], K: int) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares (α, β) of d_k = α d_{k-1} + β S a_k, for translation and rotation apart."""
-    motions = _motions(robot, paths)
-    commands = np.concatenate(chunks)[:, :6] * np.repeat([OSC_TRANSLATION_M, OSC_ROTATION_RAD], 3)
     previous = np.vstack([np.zeros((1, 6)), motions[:-1]])
-    K = len(chunks[0])
     for i, at_rest in enumerate(fresh):
         if at_rest:  # the step before a chunk that starts at rest moved nothing
             previous[i * K] = 0.0
@@ -185,7 +175,7 @@ def _errors(
     ee, joints = [], []
     for chunk, path, dq0 in zip(chunks, paths, velocities):
         predicted = space.waypoints(space.validate(chunk, robot), path[0], robot, dq0)
-        ee.append(1e3 * np.linalg.norm(_site_pose(robot, predicted[-1])[:3, 3] - _site_pose(robot, path[-1])[:3, 3]))
+        ee.append(1e3 * np.linalg.norm(robot.frame_pose(predicted[-1])[:3, 3] - robot.frame_pose(path[-1])[:3, 3]))
         joints.append(float(np.max(np.abs(predicted[-1, :7] - path[-1, :7]))))
     return (float(np.mean(ee)), float(np.max(ee))), (float(np.mean(joints)), float(np.max(joints)))
 
@@ -211,8 +201,9 @@ def measure(
     drawn = [_random_chunk(rng, check_int(K, "K", 1)) for _ in range(chunks)]
     paths, fresh = _rollout(env, robot, drawn, reset, check_int(reset_every, "reset_every", 1))
     half = chunks // 2
-    g_t, g_r = _gains(robot, drawn[:half], paths[:half])
-    lag, gain = _lag_fit(robot, drawn[:half], paths[:half], fresh[:half])
+    motions, commands = _motions(robot, paths[:half]), _commands(drawn[:half])
+    g_t, g_r = _gains(motions, commands)
+    lag, gain = _lag_fit(motions, commands, fresh[:half], K)
     lagged_space = LaggedOscDelta(dt=0.05, lag=(float(lag[0]), float(lag[1])), gain=(float(gain[0]), float(gain[1])))
     # The velocity at each chunk's start: its last step, as State.dq = (q_t - q_{t-1}) / dt (zero after a reset).
     velocities = [
