@@ -25,7 +25,7 @@ import numpy as np
 
 from safefilter.core import InputError, State, check_int, check_real
 from safefilter.data.episode import OBS_KEYS, BranchOutcomes, CandidateGroup
-from safefilter.data.policy import NoiseConfig, ScriptedPolicy
+from safefilter.data.policy import ScriptedPolicy
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.features import features_of_many
 
@@ -89,17 +89,15 @@ class BranchScorer:
 
     Args:
         env: The :class:`~safefilter.data.sim.env.TaskEnv`, reset.
-        policy: The base policy (its family, K and pace); the expert continuation is its noise-free version.
+        policy: The base policy (its family, K and pace); the expert continuation is its ``noise_free()`` version.
         config: How to continue and score.
     """
 
     def __init__(self, env: Any, policy: ScriptedPolicy, config: OutcomeConfig):
         self.env, self.policy, self.config = env, policy, config
-        self.expert = ScriptedPolicy(
-            policy.family, K=policy.K, noise=NoiseConfig(0.0, 0.0, 0.0, 0.0), profile=policy.profile
-        )
+        self.expert = policy.noise_free()
         self.precheck = KinematicChecker(
-            env.robot, env.checker.scene, env.world.action_space, margin=config.precheck_margin_m, sweep=True
+            env.robot, env.checker.scene, env.chunk_space, margin=config.precheck_margin_m, sweep=True
         )
 
     def score(self, chunks: np.ndarray, t: int, episode_seed: int, state: State, shared_flag: float) -> CandidateGroup:

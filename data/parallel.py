@@ -15,6 +15,7 @@ import os
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -27,17 +28,27 @@ from safefilter.data.rollouts.write import write_episodes
 from safefilter.data.sim.tasks import FAMILIES
 from safefilter.io import write_json
 
+#: The PyBullet task suite (:mod:`safefilter.data.sim`), the suite a :class:`RunSpec` rolls out by default.
+PYBULLET_SUITE = "pybullet"
+#: Builds one family's environment and base policy in a worker: ``make_pair(family, rollout) -> (env, policy)``.
+#: It must pickle (a module-level function): spawned workers receive it. Other suites than PyBullet's bring their
+#: own (LIBERO's lives in ``safefilter.integrations.libero``, above this layer).
+MakePair = Callable[[str, RolloutConfig], tuple[Any, Any]]
+
 
 @dataclass(frozen=True)
 class RunSpec:
     """What to generate.
 
     Attributes:
-        families: Task families, in order.
+        families: Task families, in order (of :attr:`suite`).
         episodes_per_family: Episodes of each family.
-        seed: Base seed; episode j of family f uses seed ``seed * 1_000_003 + f * 100_003 + j``.
+        seed: Base seed. PyBullet: episode j of family f uses seed ``seed * 1_000_003 + f * 100_003 + j``. Other
+            suites reset to shipped init states: episode j uses seed ``seed + j``, the index of its init state.
         shard_size: Episodes per shard (the unit of work and of resumption).
         rollout: How each episode is rolled out.
+        suite: :data:`PYBULLET_SUITE`, or the name of a suite whose ``make_pair`` :func:`generate` is given (its
+            families are checked there).
     """
 
     families: tuple[str, ...] = tuple(sorted(FAMILIES))
@@ -45,16 +56,22 @@ class RunSpec:
     seed: int = 0
     shard_size: int = 10
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    suite: str = PYBULLET_SUITE
 
     def __post_init__(self) -> None:
         unknown = [f for f in self.families if f not in FAMILIES]
-        if unknown:
+        if self.suite == PYBULLET_SUITE and unknown:
             raise InputError(f"families: unknown {unknown}; expected some of {sorted(FAMILIES)}")
+        if not self.families:
+            raise InputError("families: expected at least one")
         check_int(self.episodes_per_family, "episodes_per_family", minimum=1)
         check_int(self.shard_size, "shard_size", minimum=1)
+        check_int(self.seed, "seed", minimum=0)
 
     def episodes(self) -> list[tuple[str, int]]:
         """Every (family, seed), family by family."""
+        if self.suite != PYBULLET_SUITE:
+            return [(family, self.seed + j) for family in self.families for j in range(self.episodes_per_family)]
         return [
             (family, self.seed * 1_000_003 + f * 100_003 + j)
             for f, family in enumerate(self.families)
@@ -69,6 +86,8 @@ class RunSpec:
         """The spec as JSON-able values (the content of ``run.json``)."""
         content = asdict(self)
         content["families"] = list(self.families)
+        if self.suite == PYBULLET_SUITE:
+            del content["suite"]  # as the run folders written before other suites recorded it
         return content
 
 
@@ -88,27 +107,37 @@ def shard_path(out_dir: Path, index: int) -> Path:
     return out_dir / "shards" / f"shard_{index:05d}.h5"
 
 
-def run_shard(index: int, episodes: list[tuple[str, int]], rollout: RolloutConfig, out_dir: str) -> ShardResult:
-    """Roll out one shard and write it atomically. Runs in a worker process (or a Ray task)."""
-    from safefilter.data.policy import ScriptedPolicy, env_and_policy
-    from safefilter.data.sim.env import TaskEnv
+def pybullet_pair(family: str, rollout: RolloutConfig) -> tuple[Any, Any]:
+    """The :data:`MakePair` of the PyBullet suite: a :class:`~safefilter.data.sim.env.TaskEnv` and its policy."""
+    from safefilter.data.policy import env_and_policy
 
-    pairs: dict[str, tuple[TaskEnv, ScriptedPolicy]] = {}
+    return env_and_policy(
+        family,
+        rollout.profile,
+        K=rollout.K,
+        image_size=rollout.image_size,
+        render_images=rollout.render_images,
+        image_every=rollout.K,
+        limits=rollout.limits,
+    )
+
+
+def run_shard(
+    index: int,
+    episodes: list[tuple[str, int]],
+    rollout: RolloutConfig,
+    out_dir: str,
+    make_pair: MakePair = pybullet_pair,
+) -> ShardResult:
+    """Roll out one shard and write it atomically. Runs in a worker process (or a Ray task)."""
+    pairs: dict[str, tuple[Any, Any]] = {}
     agreement = FlagAgreement()
     records = []
     successes: dict[str, int] = {}
     counts: dict[str, int] = {}
     for family, seed in episodes:
         if family not in pairs:
-            pairs[family] = env_and_policy(
-                family,
-                rollout.profile,
-                K=rollout.K,
-                image_size=rollout.image_size,
-                render_images=rollout.render_images,
-                image_every=rollout.K,
-                limits=rollout.limits,
-            )
+            pairs[family] = make_pair(family, rollout)
         env, policy = pairs[family]
         episode = rollout_episode(env, policy, seed, rollout, agreement)
         records.append(episode)
@@ -159,6 +188,7 @@ def generate(
     ray_address: str | None = None,
     progress: bool = True,
     on_shard: Callable[[ShardResult], None] | None = None,
+    make_pair: MakePair | None = None,
 ) -> Path:
     """Generate (or resume) the dataset of ``spec`` under ``out_dir``; returns the merged ``rollouts.h5``.
 
@@ -169,7 +199,13 @@ def generate(
         ray_address: ``auto`` or a Ray cluster address: run the shards as Ray tasks instead.
         progress: Show a progress bar over shards.
         on_shard: Called with each finished shard's result.
+        make_pair: Builds each family's environment and policy; None: :func:`pybullet_pair`, which only the PyBullet
+            suite may use.
     """
+    if make_pair is None:
+        if spec.suite != PYBULLET_SUITE:
+            raise InputError(f"make_pair: the suite {spec.suite!r} needs its own environment builder")
+        make_pair = pybullet_pair
     out_dir = Path(out_dir)
     (out_dir / "shards").mkdir(parents=True, exist_ok=True)
     manifest = out_dir / "run.json"
@@ -180,7 +216,7 @@ def generate(
     shards = spec.shards()
     todo = pending_shards(spec, out_dir)
     bar = tqdm(total=len(shards), initial=len(shards) - len(todo), desc="shards", disable=not progress)
-    for result in _execute(todo, shards, spec.rollout, out_dir, workers, ray_address):
+    for result in _execute(todo, shards, spec.rollout, out_dir, workers, ray_address, make_pair):
         bar.update(1)
         if on_shard is not None:
             on_shard(result)
@@ -197,6 +233,7 @@ def _execute(
     out_dir: Path,
     workers: int,
     ray_address: str | None,
+    make_pair: MakePair,
 ) -> Iterator[ShardResult]:
     if ray_address is not None:
         import ray
@@ -208,7 +245,7 @@ def _execute(
             )
         try:
             remote = ray.remote(run_shard)
-            pending = [remote.remote(i, shards[i], rollout, str(out_dir)) for i in todo]
+            pending = [remote.remote(i, shards[i], rollout, str(out_dir), make_pair) for i in todo]
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 yield ray.get(done[0])
@@ -218,12 +255,12 @@ def _execute(
         return
     if workers <= 1:
         for i in todo:
-            yield run_shard(i, shards[i], rollout, str(out_dir))
+            yield run_shard(i, shards[i], rollout, str(out_dir), make_pair)
         return
     # Spawned workers: PyBullet clients and Pinocchio models are per process, never forked mid-state.
     context = multiprocessing.get_context("spawn")
     with context.Pool(workers, maxtasksperchild=20) as pool:
-        jobs = [pool.apply_async(run_shard, (i, shards[i], rollout, str(out_dir))) for i in todo]
+        jobs = [pool.apply_async(run_shard, (i, shards[i], rollout, str(out_dir), make_pair)) for i in todo]
         for job in jobs:
             yield job.get()
 

@@ -133,6 +133,10 @@ class ScriptedPolicy:
         self.profile = get_profile(profile)
         self.noise = noise if noise is not None else self.profile.noise.get(self.family.name, NoiseConfig())
 
+    def noise_free(self) -> ScriptedPolicy:
+        """The same expert at the same pace, without noise: the expert continuation of causal labels."""
+        return ScriptedPolicy(self.family, K=self.K, noise=NoiseConfig(0.0, 0.0, 0.0, 0.0), profile=self.profile)
+
     def expert_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """The noise-free chunk: K steps toward the expert's successive targets."""
         predicted = {k: np.array(v, dtype=np.float64, copy=True) for k, v in obs.items() if k != "agentview_rgb"}

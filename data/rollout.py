@@ -106,7 +106,7 @@ def rollout_episode(
     groups: list[CandidateGroup] = []
     failure, t_fail, success, done = "", -1, False, False
     scorer = BranchScorer(env, policy, config.outcomes) if config.outcomes is not None else None
-    gripper_command, q_previous = -1.0, env.world.q.copy()
+    gripper_command, q_previous = -1.0, env.q
     while not done:
         t = len(actions)
         chunks = np.stack([policy.sample(obs, candidate_seed(seed, t, i)) for i in range(config.n_candidates)])
@@ -117,7 +117,7 @@ def rollout_episode(
             groups.append(_branches(env, chunks, t, collisions[-1], K))
         executed_rewards, executed_flags, executed_failed = [], [], False
         for action in chunks[0]:
-            gripper_command, q_previous = float(action[6]), env.world.q.copy()
+            gripper_command, q_previous = float(action[6]), env.q
             obs, reward, terminated, truncated, info = env.step(action)
             if agreement is not None:
                 agreement.add(info["collision"], info["pybullet_contact"])

@@ -295,16 +295,26 @@ def ee_deltas_tracking(
 
 
 def chunk_from_waypoints(
-    action_space: ActionSpace, robot: Robot, q0: np.ndarray, waypoints: np.ndarray, template: np.ndarray
+    action_space: ActionSpace,
+    robot: Robot,
+    q0: np.ndarray,
+    waypoints: np.ndarray,
+    template: np.ndarray,
+    dq0: np.ndarray | None = None,
 ) -> np.ndarray:
     """Joint waypoints :math:`q_1, \\dots, q_K` as a chunk in ``action_space`` (the inverse of ``waypoints``).
 
     EEDelta chunks take their gripper commands from ``template`` (K, 7), the chunk being replaced; the arm's
-    re-executed IK may differ from ``waypoints`` in the null space, so the result must be checked again.
+    re-executed IK may differ from ``waypoints`` in the null space, so the result must be checked again. An action
+    space with a state-dependent model (e.g. a controller's lag, which needs the start velocity ``dq0``) brings its
+    own inverse as a method ``chunk_from_waypoints(robot, q0, waypoints, template, dq0)``.
 
     Raises:
         InputError: for an action space this function does not know.
     """
+    own = getattr(action_space, "chunk_from_waypoints", None)
+    if callable(own):
+        return own(robot, q0, waypoints, template, dq0)
     if isinstance(action_space, JointPosition):
         return (waypoints - action_space.offset) / action_space.scale
     if isinstance(action_space, JointDelta):

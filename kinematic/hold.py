@@ -122,7 +122,7 @@ def _braking_chunk(
         return chunk
     velocity = state.dq.copy()
     waypoints = state.q + np.cumsum(factors[:, None] * velocity[None] * dt, axis=0)
-    return chunk_from_waypoints(action_space, robot, state.q, waypoints, standing)
+    return chunk_from_waypoints(action_space, robot, state.q, waypoints, standing, state.dq)
 
 
 def _rate_excess(

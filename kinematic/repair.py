@@ -539,7 +539,7 @@ class Repair:
 
     def _candidate_chunk(self, x: np.ndarray, state: State, original_chunk: np.ndarray) -> np.ndarray:
         """The repaired waypoints expressed in the checker's action space."""
-        return chunk_from_waypoints(self.checker.action_space, self.robot, state.q, x, original_chunk)
+        return chunk_from_waypoints(self.checker.action_space, self.robot, state.q, x, original_chunk, state.dq)
 
     def _labels(self, n_steps: int, has_dq0: bool, rows: list[DistanceRow]) -> list[str]:
         """A name for every QP row, in assembly order (for the report of active constraints)."""

@@ -265,9 +265,9 @@ class Retimer:
 
     def _chunk(self, state: State, waypoints: np.ndarray, template: np.ndarray) -> np.ndarray:
         space, robot = self.checker.action_space, self.checker.robot
-        if isinstance(space, EEDelta):
+        if isinstance(space, EEDelta) and not callable(getattr(space, "chunk_from_waypoints", None)):
             return ee_deltas_tracking(robot, space, state, waypoints, template[:, 6])
-        return chunk_from_waypoints(space, robot, state.q, waypoints, template)
+        return chunk_from_waypoints(space, robot, state.q, waypoints, template, state.dq)
 
     def _repaired(
         self, original: Verdict, verdict: Verdict, chunk: np.ndarray, waypoints: np.ndarray, timing: Timing

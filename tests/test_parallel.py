@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import safefilter as sf
 from safefilter.data.parallel import RunSpec, generate, shard_path
 from safefilter.data.rollout import RolloutConfig
 from safefilter.data.rollouts.read import episode_count, iter_episodes, rollout_profile
@@ -125,3 +126,18 @@ def test_run_json_and_a_resume_of_a_finished_run(tmp_path: Path, reference: Path
 def test_local_ray_instance(tmp_path: Path, reference: Path) -> None:
     pytest.importorskip("ray")
     _assert_same(generate(SPEC, tmp_path, ray_address="local", progress=False), reference)
+
+
+def test_another_suite_seeds_its_init_states_and_brings_its_environment(tmp_path: Path) -> None:
+    spec = RunSpec(families=("libero_spatial_0", "libero_spatial_3"), episodes_per_family=3, seed=5, suite="libero")
+    # An init state's index per episode, the same for every task (the task is the family).
+    assert spec.episodes() == [("libero_spatial_0", s) for s in (5, 6, 7)] + [
+        ("libero_spatial_3", s) for s in (5, 6, 7)
+    ]
+    assert spec.to_dict()["suite"] == "libero" and "suite" not in SPEC.to_dict()  # old run folders still resume
+    with pytest.raises(sf.InputError, match="make_pair"):
+        generate(spec, tmp_path / "run", progress=False)
+    with pytest.raises(sf.InputError, match="families"):
+        RunSpec(families=("libero_spatial_0",))  # not a PyBullet family
+    with pytest.raises(sf.InputError, match="seed"):
+        RunSpec(seed=-1)

@@ -21,7 +21,7 @@ import numpy as np
 from safefilter.core import InputError, State, ViolationKind, as_float_array, check_int
 from safefilter.data.sim.tasks import FAMILIES, Layout, TaskFamily
 from safefilter.data.sim.world import BLEND_S, TABLE_TOP_Z, World, parked_pose
-from safefilter.kinematic.action_space import JointPosition
+from safefilter.kinematic.action_space import EEDelta, JointPosition
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.scene import matrix_to_quat_xyzw
 
@@ -89,6 +89,16 @@ class TaskEnv(gymnasium.Env):
     @property
     def instruction(self) -> str:
         return self.family.instruction
+
+    @property
+    def chunk_space(self) -> EEDelta:
+        """The chunk → joint-waypoint model of the controller (what the checker predicts)."""
+        return self.world.action_space
+
+    @property
+    def q(self) -> np.ndarray:
+        """The commanded joints [rad], [m] (a copy)."""
+        return self.world.q.copy()
 
     # --------------------------------------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:

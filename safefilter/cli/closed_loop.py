@@ -8,12 +8,13 @@ from pathlib import Path
 
 from safefilter.cli.names import (
     BLEND_S,
-    FAMILY_NAMES,
     PROFILE_NAMES,
     add_limits_option,
+    add_suite_option,
     check_counts,
     int_list,
     options,
+    suite_families,
 )
 from safefilter.core import InputError
 from safefilter.paths import DEFAULT_FILTER
@@ -21,6 +22,8 @@ from safefilter.paths import DEFAULT_FILTER
 #: The default first layout seed, :data:`safefilter.eval.closed_loop.EVAL_SEED_OFFSET` (not imported here: that
 #: module loads torch, and the parser must not).
 SEED_OFFSET = 1_000_000
+#: LIBERO's defaults: the held-out init states 33-49 (:data:`safefilter.integrations.libero.pipeline.FIRST_EVAL_INIT`).
+LIBERO_SEED_OFFSET, LIBERO_EPISODES = 33, 17
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -28,8 +31,11 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("evaluate-closed-loop", help="closed-loop comparison of the filter and baselines")
     parser.add_argument("--checkpoint", default=str(DEFAULT_FILTER), help="pretrained filter folder")
     parser.add_argument("--out", default="closed_loop_out", help="output folder (Markdown, JSON, PNG)")
-    parser.add_argument("--episodes", type=int, default=200, help="episodes per family (same seeds for every method)")
-    parser.add_argument("--families", default=",".join(sorted(FAMILY_NAMES)))
+    add_suite_option(parser)
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="episodes per family, same seeds for every method (200; LIBERO 17)"
+    )
+    parser.add_argument("--families", default="", help="comma-separated (default: all of the suite's)")
     parser.add_argument("--methods", default="base,random,best_of_n,verifier,layered,kinematic")
     parser.add_argument("--n-max", type=int, default=5, help="N, candidates per planning step")
     parser.add_argument("--warmup", type=int, default=20, help="T_w [control steps]")
@@ -37,8 +43,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--seed-offset",
         type=int,
-        default=SEED_OFFSET,
-        help="first layout seed: episode e of every family uses offset + e (rerun on layouts nobody looked at)",
+        default=None,
+        help=f"first layout seed: episode e of every family uses offset + e (rerun on layouts nobody looked at); "
+        f"default {SEED_OFFSET}, LIBERO: the first held-out init state, {LIBERO_SEED_OFFSET}",
     )
     add_limits_option(parser)
     parser.add_argument(
@@ -85,6 +92,11 @@ def _earlier_episodes(path: str) -> list[dict]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the methods (and the decision-time sweep), merge earlier runs' episodes, write and print the report."""
+    libero = args.suite == "libero_spatial"
+    if args.episodes is None:
+        args.episodes = LIBERO_EPISODES if libero else 200
+    if args.seed_offset is None:
+        args.seed_offset = LIBERO_SEED_OFFSET if libero else SEED_OFFSET
     check_counts(args, 1, "episodes", "n_max", "workers", "budget_episodes")
     check_counts(args, 0, "warmup", "seed_offset")
     budgets = int_list(args.budgets, "--budgets")
@@ -93,11 +105,11 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.eval.report import budget_sweep, write_report
 
     config = ClosedLoopConfig(
-        families=tuple(f for f in args.families.split(",") if f),
+        families=suite_families(args),
         methods=tuple(m for m in args.methods.split(",") if m),
         retime=not args.no_retime,
         **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
-        **options(args, "seed_offset", "limits", "blend_s", "profile", "tau_p"),
+        **options(args, "seed_offset", "limits", "blend_s", "profile", "tau_p", "suite"),
     )
     records = run_closed_loop(config)
     for previous in earlier:

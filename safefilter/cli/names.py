@@ -19,6 +19,28 @@ DEFAULT_PROFILE = "slow"
 #: (``safefilter.data.sim.world.BLEND_S``).
 LIMIT_MODES = ("reflex", "clamp", "ideal")
 BLEND_S = 0.3
+#: The suites (``safefilter.eval.closed_loop.SUITES``) and LIBERO-Spatial's task names
+#: (``safefilter.integrations.libero.pipeline.TASKS``).
+SUITE_NAMES = ("pybullet", "libero_spatial")
+LIBERO_TASKS = tuple(f"libero_spatial_{i}" for i in range(10))
+
+
+def add_suite_option(parser: argparse.ArgumentParser) -> None:
+    """``--suite``: the PyBullet task suite, or LIBERO-Spatial (the libero extra)."""
+    parser.add_argument(
+        "--suite",
+        choices=SUITE_NAMES,
+        default=SUITE_NAMES[0],
+        help="pybullet: this project's task suite; libero_spatial: LIBERO's 10 spatial tasks in MuJoCo "
+        "(libero extra; families are libero_spatial_0..9, a seed is an init state 0-49)",
+    )
+
+
+def suite_families(args: argparse.Namespace) -> tuple[str, ...]:
+    """``--families`` as a tuple, the suite's own when none were given."""
+    if args.families:
+        return tuple(f for f in args.families.split(",") if f)
+    return LIBERO_TASKS if args.suite == "libero_spatial" else FAMILY_NAMES
 
 
 def add_limits_option(parser: argparse.ArgumentParser, note: str = "") -> None:

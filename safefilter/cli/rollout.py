@@ -5,17 +5,25 @@ from __future__ import annotations
 import argparse
 import json
 
-from safefilter.cli.names import DEFAULT_PROFILE, FAMILY_NAMES, PROFILE_NAMES, add_limits_option, check_counts
+from safefilter.cli.names import (
+    DEFAULT_PROFILE,
+    PROFILE_NAMES,
+    add_limits_option,
+    add_suite_option,
+    check_counts,
+    suite_families,
+)
 
 
 def register(commands: argparse._SubParsersAction) -> None:
     """Add the ``rollout`` parser to ``commands``."""
     parser = commands.add_parser("rollout", help="roll out the base policy in the PyBullet task suite (resumable)")
     parser.add_argument("out_dir", help="output folder: run.json, shards/, rollouts.h5")
-    parser.add_argument("--families", default=",".join(sorted(FAMILY_NAMES)), help="comma-separated task families")
+    add_suite_option(parser)
+    parser.add_argument("--families", default="", help="comma-separated task families (default: all of the suite's)")
     parser.add_argument("--episodes-per-family", type=int, default=10)
     parser.add_argument("--shard-size", type=int, default=10, help="episodes per shard (unit of resumption)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="base seed (libero_spatial: the first init state)")
     parser.add_argument("--candidates", type=int, default=5, help="N candidates per planning step")
     parser.add_argument("--no-counterfactual", action="store_true", help="label only the executed chunks")
     parser.add_argument("--no-images", action="store_true", help="skip camera rendering (zeros)")
@@ -49,12 +57,18 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.data.parallel import RunSpec, flag_agreement, generate, summarize_rollouts
     from safefilter.data.rollout import RolloutConfig
 
+    check_counts(args, 0, "seed")
+    make_pair = None
+    if args.suite == "libero_spatial":
+        from safefilter.integrations.libero.pipeline import make_pair  # LIBERO renders no camera
+
+        args.no_images = True
     outcomes = None
     if args.outcomes != "none":
         outcomes = OutcomeConfig(args.outcomes, continuations=args.continuations, horizon=args.horizon)
 
     spec = RunSpec(
-        families=tuple(f for f in args.families.split(",") if f),
+        families=suite_families(args),
         episodes_per_family=args.episodes_per_family,
         seed=args.seed,
         shard_size=args.shard_size,
@@ -67,8 +81,9 @@ def run(args: argparse.Namespace) -> int:
             limits=args.limits,
             outcomes=outcomes,
         ),
+        suite=args.suite,
     )
-    merged = generate(spec, args.out_dir, workers=args.workers, ray_address=args.ray)
+    merged = generate(spec, args.out_dir, workers=args.workers, ray_address=args.ray, make_pair=make_pair)
     agreement = flag_agreement(args.out_dir)
     summary = {
         "rollouts": str(merged),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from safefilter.cli.names import check_counts
+from safefilter.cli.names import add_suite_option, check_counts
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -14,6 +14,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         "train", help="train, calibrate and evaluate the learned verifier on labelled rollouts"
     )
     parser.add_argument("rollouts", nargs="+", help="labelled HDF5 rollout files")
+    add_suite_option(parser)
     parser.add_argument("--out", required=True, help="run folder (train_full/, train_raw_bce/, verifier/, eval/)")
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--batch-size", type=int, default=512)
@@ -66,7 +67,20 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.learned.train import TrainConfig
 
     torch.set_num_threads(args.threads)
-    robot = sf.Robot.from_preset("panda")
+    # The robot and the controller of the suite that made the rollouts: a verifier records the chunks it was
+    # trained on, and SafetyFilter refuses to pair it with a checker of another robot or action space.
+    if args.suite == "libero_spatial":
+        if args.images or args.ship:
+            raise sf.InputError(
+                "--suite libero_spatial: the LIBERO rollouts hold no camera images, and no filter "
+                "folder is shipped for them (--images and --ship do not apply)"
+            )
+        from safefilter.integrations.libero.osc import calibrated_osc_delta
+        from safefilter.integrations.libero.robot import libero_panda
+
+        robot, space = libero_panda(), calibrated_osc_delta()
+    else:
+        robot, space = sf.Robot.from_preset("panda"), sf.EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2)
     config = TrainConfig(
         epochs=args.epochs,
         batch_size=args.batch_size,
@@ -86,9 +100,7 @@ def run(args: argparse.Namespace) -> int:
         tau_criterion=args.tau_criterion,
         robot_hash=robot.model_hash(),
         robot_kinematic_hash=robot.kinematic_hash(),
-        # The task suite's controller (data/sim/world.py): a verifier records the chunks it was trained on, and
-        # SafetyFilter refuses to pair it with a checker of another action space.
-        action_space=sf.EEDelta(dt=1.0 / CONTROL_HZ, ik_iterations=2).to_config(),
+        action_space=space.to_config(),
         lambda_rank_compare=args.rank,
         train_ablation=not args.no_ablation,
         max_episodes=args.max_episodes,

@@ -33,6 +33,7 @@ import torch
 from tqdm import tqdm
 
 from safefilter.core import CheckpointError, InputError, State, check_probability
+from safefilter.data.parallel import PYBULLET_SUITE
 from safefilter.data.policy import LEGACY_PROFILE, env_and_policy, get_profile
 from safefilter.data.rollout import candidate_seed
 from safefilter.data.sim.world import BLEND_S, LIMIT_MODES
@@ -50,6 +51,8 @@ METHODS = ("base", "random", "best_of_n", "verifier", "layered", "kinematic")
 NEEDS_VERIFIER = ("best_of_n", "verifier", "layered")
 #: Layout seeds of evaluation episodes start here, far from the training rollouts' seeds.
 EVAL_SEED_OFFSET = 1_000_000
+#: The suites the closed loop runs on: PyBullet's, and LIBERO-Spatial (``safefilter.integrations.libero``).
+SUITES = (PYBULLET_SUITE, "libero_spatial")
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,9 @@ class ClosedLoopConfig:
             ablation).
         tau_p: τ_p of the learned methods instead of the checkpoint's deployed one (None: the checkpoint's), for a
             closed-loop sweep of the threshold on validation layouts.
+        suite: ``pybullet`` (the task suite) or ``libero_spatial`` (LIBERO's tasks in MuJoCo; ``families`` are its
+            task names, a seed is an init state's index, and ``profile``, ``limits``, ``blend_s`` and
+            ``render_images`` do not apply).
     """
 
     families: tuple[str, ...] = ("pick_place", "push", "reach", "two_stage")
@@ -99,8 +105,11 @@ class ClosedLoopConfig:
     blend_s: float = BLEND_S
     retime: bool = True
     tau_p: float | None = None
+    suite: str = PYBULLET_SUITE
 
     def __post_init__(self) -> None:
+        if self.suite not in SUITES:
+            raise InputError(f"suite: expected one of {list(SUITES)}, got {self.suite!r}")
         if self.tau_p is not None:
             check_probability(self.tau_p, "tau_p")
         unknown = [m for m in self.methods if m not in METHODS]
@@ -161,7 +170,7 @@ class _Method:
         checker = KinematicChecker(
             env.robot,
             env.checker.scene,
-            env.world.action_space,
+            env.chunk_space,
             margin=config.margin_m,
             attached_margin=config.attached_margin_m,
             sweep=True,
@@ -252,7 +261,7 @@ def run_episode(
     audit_checker = _audit_checker(env)
     result = EpisodeResult(env.family.name, method.name, seed, False, "", 0, 0)
     with_image = method.config.render_images
-    done, gripper_command, q_previous = False, -1.0, env.world.q.copy()
+    done, gripper_command, q_previous = False, -1.0, env.q
     while not done:
         t = int(env.steps)
         state = env.filter_state(obs, with_image, gripper_command, q_previous)
@@ -286,7 +295,7 @@ def run_episode(
         if observer is not None:
             result.marks.append(observer(state, chunk))
         for action in chunk:
-            gripper_command, q_previous = float(action[6]), env.world.q.copy()
+            gripper_command, q_previous = float(action[6]), env.q
             obs, _, terminated, truncated, step_info = env.step(action)
             if step_info["failure"] and not result.failure:
                 result.failure = step_info["failure"]
@@ -300,7 +309,7 @@ def run_episode(
 
 
 def _audit_checker(env: Any) -> Any:
-    return KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.0, sweep=True)
+    return KinematicChecker(env.robot, env.checker.scene, env.chunk_space, margin=0.0, sweep=True)
 
 
 # ------------------------------------------------------------------------------------------------ parallel runs
@@ -368,13 +377,18 @@ def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[
     if verifier is not None and verifier.uses_image and not config.render_images:
         # A verifier that reads the camera gets it: without the image it refuses every state (InputError).
         config = replace(config, render_images=True)
-    env, policy = env_and_policy(
-        family,
-        resolved_profile(config),
-        render_images=config.render_images,
-        limits=config.limits,
-        blend_s=config.blend_s,
-    )
+    if config.suite == PYBULLET_SUITE:
+        env, policy = env_and_policy(
+            family,
+            resolved_profile(config),
+            render_images=config.render_images,
+            limits=config.limits,
+            blend_s=config.blend_s,
+        )
+    else:
+        from safefilter.integrations.libero.pipeline import make_pair
+
+        env, policy = make_pair(family)
     results = []
     try:
         for seed in seeds:
@@ -391,7 +405,8 @@ def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[
 
 def run_closed_loop(config: ClosedLoopConfig, progress: bool = True, block_size: int = 10) -> list[dict[str, Any]]:
     """Every (family, method, episode) of ``config``, in parallel blocks; returns the episode records."""
-    config = replace(config, profile=resolved_profile(config))  # resolved once, not in every worker
+    if config.suite == PYBULLET_SUITE:
+        config = replace(config, profile=resolved_profile(config))  # resolved once, not in every worker
     blocks = []
     for family in config.families:
         seeds = [config.seed_offset + e for e in range(config.episodes)]

@@ -106,10 +106,10 @@ def imagine_episode(
     """
     obs, _ = env.reset(seed=seed)
     scheduler = make_scheduler(env) if make_scheduler is not None else None
-    real = env.filter_state(obs, False, -1.0, env.world.q.copy())
+    real = env.filter_state(obs, False, -1.0, env.q)
     imagined = State(q=real.q, instruction=real.instruction, t=0, obs={k: real.obs[k] for k in IMAGINED_KEYS})
     stats.rollouts += 1
-    gripper, q_previous = -1.0, env.world.q.copy()
+    gripper, q_previous = -1.0, env.q
     for h in range(horizon_chunks):
         # The filter checks against the simulator's scene and velocity; the policy sees the imagined state.
         real = env.filter_state(obs, False, gripper, q_previous)
@@ -143,7 +143,7 @@ def imagine_episode(
         stats.steps += 1
         done = False
         for action in chunk:
-            gripper, q_previous = float(action[6]), env.world.q.copy()
+            gripper, q_previous = float(action[6]), env.q
             obs, _, terminated, truncated, _ = env.step(action)
             done = terminated or truncated
             if done:
@@ -191,7 +191,7 @@ def world_model_gate_report(
     stats = {"ungated": ImagineStats(), "gated": ImagineStats()}
 
     def gated_scheduler(env: Any) -> Scheduler:
-        checker = KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.01)
+        checker = KinematicChecker(env.robot, env.checker.scene, env.chunk_space, margin=0.01)
         layered = SafetyFilter(checker, verifier=verifier, repair=Repair(checker))
         return Scheduler(layered, mode="imagine", warmup=0, tau_trunc=tau_trunc)
 

@@ -19,6 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from safefilter.data.parallel import PYBULLET_SUITE
 from safefilter.eval.closed_loop import (
     METHODS,
     ClosedLoopConfig,
@@ -74,6 +75,8 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str
                 "decision_ms_per_step": float((decision.sum()) / max(steps_total, 1) * 1e3),
                 "attempts": float(np.mean(attempts)),
                 "failure_events": float(np.mean([bool(r["failure"]) for r in rows])),
+                # The simulator's own collision events (LIBERO: MuJoCo contacts; PyBullet: the margin-0 check).
+                "collisions_per_episode": float(np.mean([r["failure"] == "collision" for r in rows])),
                 "violating_chunks": float(sum(r["violations"] for r in rows)),
                 # Records of runs before the limit modes carry no reflex count: none could happen.
                 "reflexes_per_episode": float(np.mean([r.get("reflexes", 0) for r in rows])),
@@ -88,7 +91,8 @@ def markdown_table(summary: dict[str, dict[str, dict[str, float]]], family: str 
     """The headline table for one family (or ``all``)."""
     header = (
         "| method | success [95 % CI] | steps | decision p50 [ms] | with sampling p50 [ms] | attempts / step |"
-        " failures / episode | reflexes / episode | violating chunks |\n|---|---|---|---|---|---|---|---|---|"
+        " failures / episode | collisions / episode | reflexes / episode | violating chunks |\n"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     lines = [header]
     for method, per_family in summary.items():
@@ -99,7 +103,8 @@ def markdown_table(summary: dict[str, dict[str, dict[str, float]]], family: str 
             f"| {method} | {100 * row['success']:.1f} % [{100 * row['success_low']:.1f}, "
             f"{100 * row['success_high']:.1f}] | {row['steps']:.1f} | {row['decision_ms_p50']:.2f} | "
             f"{row['decision_with_sampling_ms_p50']:.2f} | {row['attempts']:.2f} | {row['failure_events']:.3f} | "
-            f"{row['reflexes_per_episode']:.3f} | {int(row['violating_chunks'])} |"
+            f"{row['collisions_per_episode']:.3f} | {row['reflexes_per_episode']:.3f} | "
+            f"{int(row['violating_chunks'])} |"
         )
     return "\n".join(lines)
 
@@ -195,6 +200,16 @@ def plot_bars(summary: dict[str, dict[str, dict[str, float]]], key: str, label: 
     plt.close(figure)
 
 
+def _setting(config: ClosedLoopConfig) -> str:
+    """The suite's part of the report's settings line."""
+    if config.suite != PYBULLET_SUITE:
+        return f"suite: `{config.suite}` (MuJoCo, OSC_POSE controller); first init state: {config.seed_offset}"
+    return (
+        f"base-policy profile: {resolved_profile(config)}; simulated controller: `{config.limits}`, blend time"
+        f" T_b = {config.blend_s} s; first layout seed: {config.seed_offset}"
+    )
+
+
 def write_report(
     records: Sequence[dict[str, Any]],
     out_dir: Path,
@@ -210,9 +225,8 @@ def write_report(
         "",
         f"Command: `{command}`" if command else "",
         f"Episodes per family and method: {config.episodes}; N = {config.n_max}; T_w = {config.warmup} steps;"
-        f" families: {', '.join(config.families)}; base-policy profile: {resolved_profile(config)};"
-        f" simulated controller: `{config.limits}`, blend time T_b = {config.blend_s} s; first layout seed:"
-        f" {config.seed_offset}"
+        f" families: {', '.join(config.families)}; "
+        + _setting(config)
         + ("" if config.tau_p is None else f"; τ_p = {config.tau_p:g} (not the checkpoint's)")
         + ("." if config.retime else "; the layered repair without time-scaling."),
         "",
@@ -231,7 +245,7 @@ def write_report(
     write_json(
         out_dir / "closed_loop.json",
         {
-            "config": {**asdict(config), "profile": resolved_profile(config)},
+            "config": {**asdict(config), "profile": resolved_profile(config) if config.suite == PYBULLET_SUITE else ""},
             "summary": summary,
             "budgets": list(budgets or []),
             "episodes": list(records),

@@ -193,16 +193,16 @@ def collect(episodes: int, seed: int, n_candidates: int = 5) -> RetimeRun:
                 episode_seed = EVAL_SEED_OFFSET + seed + episode
                 obs, _ = env.reset(seed=episode_seed)
                 checker = sf.KinematicChecker(
-                    env.robot, env.checker.scene, env.world.action_space, margin=0.01, attached_margin=0.0
+                    env.robot, env.checker.scene, env.chunk_space, margin=0.01, attached_margin=0.0
                 )
-                done, gripper, q_previous = False, -1.0, env.world.q.copy()
+                done, gripper, q_previous = False, -1.0, env.q
                 while not done:
                     t = int(env.steps)
                     state = env.filter_state(obs, False, gripper, q_previous)
                     chunks = [policy.sample(obs, candidate_seed(episode_seed, t, i)) for i in range(n_candidates)]
                     _run_step(run, checker, chunks, state)
                     for action in chunks[0]:
-                        gripper, q_previous = float(action[6]), env.world.q.copy()
+                        gripper, q_previous = float(action[6]), env.q
                         obs, _, terminated, truncated, _ = env.step(action)
                         done = terminated or truncated
                         if done:

@@ -41,7 +41,7 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
         states = [(s, o) for s, o, e in recorded if e is env]
         obs_of = {id(s): o for s, o in states}
         policy = ScriptedPolicy(env.family.name, profile=profile)
-        checker = KinematicChecker(env.robot, env.checker.scene, env.world.action_space, margin=0.01)
+        checker = KinematicChecker(env.robot, env.checker.scene, env.chunk_space, margin=0.01)
 
         def sample(state: sf.State, i: int, obs_of: dict = obs_of, policy: ScriptedPolicy = policy) -> np.ndarray:
             return policy.sample(obs_of[id(state)], candidate_seed(0, state.t, i))

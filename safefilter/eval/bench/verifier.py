@@ -41,12 +41,12 @@ def recorded_states(
         family = families[episode % len(families)]
         env, policy = env_and_policy(family, profile, render_images=with_image)
         obs, _ = env.reset(seed=2_000_000 + seed + episode)
-        done, gripper, q_previous = False, -1.0, env.world.q.copy()
+        done, gripper, q_previous = False, -1.0, env.q
         while not done and len(out) < n_states:
             state = env.filter_state(obs, with_image, gripper, q_previous)
             out.append((state, obs, env))
             for action in policy.sample(obs, candidate_seed(seed + episode, env.steps, 0)):
-                gripper, q_previous = float(action[6]), env.world.q.copy()
+                gripper, q_previous = float(action[6]), env.q
                 obs, _, terminated, truncated, _ = env.step(action)
                 done = terminated or truncated
                 if done:

@@ -26,7 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 from safefilter.core import check_int
-from safefilter.kinematic.action_space import EEDelta
+from safefilter.kinematic.action_space import EEDelta, ee_deltas_from_waypoints
 from safefilter.kinematic.robot import Robot
 
 #: The OSC_POSE controller's output limits: an action of ±1 is ±0.05 m and ±0.5 rad per step.
@@ -63,21 +63,65 @@ class LaggedOscDelta(EEDelta):
     lag: tuple[float, float] = (0.0, 0.0)
     gain: tuple[float, float] = (1.0, 1.0)
 
-    def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
-        motion = np.zeros(6)
-        if dq0 is not None:
-            model, data = robot.model, self._robot_data(robot)
-            pin.framesForwardKinematics(model, data, q0)
-            jacobian = pin.computeFrameJacobian(model, data, q0, robot.ee_frame_id, pin.LOCAL_WORLD_ALIGNED)
-            motion = jacobian[:, robot.arm_indices] @ dq0[robot.arm_indices] * self.dt
+    def _carried(self, robot: Robot, q0: np.ndarray, dq0: np.ndarray | None) -> np.ndarray:
+        """:math:`d_{-1} = J(q_0)\\,\\dot q_0\\,\\Delta t`, the motion the arm carries into the chunk (zero at rest)."""
+        if dq0 is None:
+            return np.zeros(6)
+        model, data = robot.model, self._robot_data(robot)
+        pin.framesForwardKinematics(model, data, q0)
+        jacobian = pin.computeFrameJacobian(model, data, q0, robot.ee_frame_id, pin.LOCAL_WORLD_ALIGNED)
+        return jacobian[:, robot.arm_indices] @ dq0[robot.arm_indices] * self.dt
+
+    def _coefficients(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per 6-D component: :math:`\\alpha`, and :math:`\\beta S`."""
         alpha = np.repeat(np.asarray(self.lag, dtype=np.float64), 3)
-        beta = np.repeat(np.asarray(self.gain, dtype=np.float64), 3)
-        scale = np.repeat([OSC_TRANSLATION_M, OSC_ROTATION_RAD], 3)
-        effective = np.array(chunk, dtype=np.float64)
+        gain = np.repeat(np.asarray(self.gain, dtype=np.float64), 3) * np.repeat(
+            [OSC_TRANSLATION_M, OSC_ROTATION_RAD], 3
+        )
+        return alpha, gain
+
+    def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
+        # The controller clips its input to [-1, 1] (robosuite's OSC input range): so does the model.
+        effective = np.clip(np.array(chunk, dtype=np.float64), -1.0, 1.0)
+        alpha, gain = self._coefficients()
+        motion = self._carried(robot, q0, dq0)
         for k in range(len(effective)):
-            motion = alpha * motion + beta * scale * effective[k, :6]
+            motion = alpha * motion + gain * effective[k, :6]
             effective[k, :6] = motion
         return super().waypoints(effective, q0, robot, dq0)
+
+    def chunk_from_waypoints(
+        self, robot: Robot, q0: np.ndarray, waypoints: np.ndarray, template: np.ndarray, dq0: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The OSC actions whose lagged motion reaches ``waypoints``' end-effector poses (the lag inverted):
+
+        .. math::
+
+            a_k = \\frac{d_k - \\alpha\\, d_{k-1}}{\\beta S}
+
+        with :math:`d_k` the end-effector motion between consecutive waypoints. Gripper commands come from
+        ``template``. An action beyond ±1 is clipped by the controller, so the result must be checked again.
+        """
+        unit = EEDelta(dt=self.dt, damping=self.damping, ik_iterations=self.ik_iterations)
+        motions = ee_deltas_from_waypoints(robot, unit, q0, waypoints, template[:, 6])
+        alpha, gain = self._coefficients()
+        previous = self._carried(robot, q0, dq0)
+        chunk = motions.copy()
+        for k in range(len(chunk)):
+            chunk[k, :6] = (motions[k, :6] - alpha * previous) / gain
+            previous = motions[k, :6]
+        return chunk
+
+
+#: The lag model fitted by ``safefilter libero-calibrate --chunks 200`` on LIBERO-Spatial task 0 (docs/libero.md):
+#: :math:`(\alpha_t, \alpha_r)` and :math:`(\beta_t, \beta_r)`.
+CALIBRATED_LAG = (0.585, 0.552)
+CALIBRATED_LAG_GAIN = (0.111, 0.108)
+
+
+def calibrated_osc_delta() -> LaggedOscDelta:
+    """The OSC actions as the checker predicts them: :class:`LaggedOscDelta` with the calibrated lag and gains."""
+    return LaggedOscDelta(dt=0.05, lag=CALIBRATED_LAG, gain=CALIBRATED_LAG_GAIN)
 
 
 @dataclass

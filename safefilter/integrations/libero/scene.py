@@ -30,13 +30,17 @@ BASE_BODY = "robot0_base"
 _BOX, _PLANE = 6, 0  # mujoco.mjtGeom.mjGEOM_BOX, mjGEOM_PLANE
 
 
-def _qpos_addresses(model: Any) -> np.ndarray:
+def _joint_ids(model: Any) -> list[int]:
     import mujoco
 
     ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) for name in (*ARM_JOINTS, *FINGER_JOINTS)]
     if min(ids) < 0:
         raise InputError("model: not a LIBERO Panda (robot0_joint1..7 and gripper0_finger_joint1/2 expected)")
-    return np.asarray(model.jnt_qposadr[ids], dtype=np.int64)
+    return ids
+
+
+def _qpos_addresses(model: Any) -> np.ndarray:
+    return np.asarray(model.jnt_qposadr[_joint_ids(model)], dtype=np.int64)
 
 
 def robot_q(model: Any, data: Any) -> np.ndarray:
@@ -44,6 +48,13 @@ def robot_q(model: Any, data: Any) -> np.ndarray:
     q = np.array(data.qpos[_qpos_addresses(model)], dtype=np.float64)
     q[8] = -q[8]
     return q
+
+
+def robot_dq(model: Any, data: Any) -> np.ndarray:
+    """The 9 joint velocities in safefilter's Panda convention [rad/s], [m/s] (MuJoCo's ``qvel``)."""
+    dq = np.array(data.qvel[np.asarray(model.jnt_dofadr[_joint_ids(model)], dtype=np.int64)], dtype=np.float64)
+    dq[8] = -dq[8]
+    return dq
 
 
 def set_robot_q(model: Any, data: Any, q: np.ndarray) -> None:
@@ -75,12 +86,14 @@ class MujocoScene:
     Args:
         model: The ``mujoco.MjModel``.
         data: The ``mujoco.MjData``, with current kinematics.
+        exclude_bodies: Objects left out of the scene (by the name of their ``<name>_main`` body tree): the object
+            the task moves, which the gripper must touch.
 
     Raises:
         InputError: for a collision geom of a type other than box (or the floor plane).
     """
 
-    def __init__(self, model: Any, data: Any) -> None:
+    def __init__(self, model: Any, data: Any, exclude_bodies: tuple[str, ...] = ()) -> None:
         import mujoco
 
         self.model = model
@@ -91,6 +104,8 @@ class MujocoScene:
         for g in range(model.ngeom):
             body = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.geom_bodyid[g])) or ""
             if body.startswith(ROBOT_BODY_PREFIXES) or not (model.geom_contype[g] or model.geom_conaffinity[g]):
+                continue
+            if any(body.startswith(f"{obj}_") for obj in exclude_bodies):
                 continue
             kind = int(model.geom_type[g])
             if kind == _PLANE:
