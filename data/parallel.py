@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from safefilter.core import InputError, check_int
+from safefilter.core import DatasetError, InputError, check_int
 from safefilter.data.rollout import FlagAgreement, RolloutConfig, rollout_episode
 from safefilter.data.rollouts.merge import merge_shards
-from safefilter.data.rollouts.read import iter_episodes
+from safefilter.data.rollouts.read import file_contents, iter_episodes
 from safefilter.data.rollouts.write import write_episodes
 from safefilter.data.sim.tasks import FAMILIES
 from safefilter.io import write_json
@@ -178,7 +178,31 @@ def _clean(out_dir: Path) -> None:
 
 
 def pending_shards(spec: RunSpec, out_dir: Path) -> list[int]:
-    return [i for i in range(len(spec.shards())) if not shard_path(out_dir, i).exists()]
+    """The shards still to roll out. A shard file that holds other episodes or another rollout configuration
+    than this spec's (a worker of an earlier, different run wrote it) or cannot be read is removed and redone."""
+    pending = []
+    for i, episodes in enumerate(spec.shards()):
+        path = shard_path(out_dir, i)
+        if path.exists() and not _holds(path, episodes, spec.rollout):
+            path.unlink()
+            path.with_suffix(".json").unlink(missing_ok=True)
+        if not path.exists():
+            pending.append(i)
+    return pending
+
+
+def _holds(path: Path, episodes: list[tuple[str, int]], rollout: RolloutConfig) -> bool:
+    try:
+        held, env_args = file_contents(path)
+    except DatasetError:
+        return False
+    recorded = env_args.get("rollout") if isinstance(env_args, dict) else None
+    return held == [(family, int(seed)) for family, seed in episodes] and recorded == _json_roundtrip(asdict(rollout))
+
+
+def _json_roundtrip(value: object) -> object:
+    """``value`` as it reads back from JSON (tuples become lists)."""
+    return json.loads(json.dumps(value))
 
 
 def generate(

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import safefilter as sf
-from safefilter.data.parallel import RunSpec, generate, shard_path
+from safefilter.data.parallel import RunSpec, generate, pending_shards, shard_path
 from safefilter.data.rollout import RolloutConfig
 from safefilter.data.rollouts.read import episode_count, iter_episodes, rollout_profile
 
@@ -141,3 +141,21 @@ def test_another_suite_seeds_its_init_states_and_brings_its_environment(tmp_path
         RunSpec(families=("libero_spatial_0",))  # not a PyBullet family
     with pytest.raises(sf.InputError, match="seed"):
         RunSpec(seed=-1)
+
+
+def test_a_shard_that_another_run_wrote_is_redone(tmp_path: Path, reference: Path) -> None:
+    # A worker of an earlier run with other settings, still alive after its run folder was replaced, can leave its
+    # shard in the new folder: the resume must not take it for this run's.
+    assert pending_shards(SPEC, reference.parent) == []
+    other = dataclasses.replace(SPEC, rollout=RolloutConfig(n_candidates=3, render_images=False))
+    out = tmp_path / "run"
+    (out / "shards").mkdir(parents=True)
+    for suffix in (".h5", ".json"):
+        shutil.copy(shard_path(reference.parent, 1).with_suffix(suffix), shard_path(out, 1).with_suffix(suffix))
+    shard_path(out, 2).write_bytes(b"not an HDF5 file")
+    assert pending_shards(other, out) == [0, 1, 2, 3]
+    assert not shard_path(out, 1).exists() and not shard_path(out, 1).with_suffix(".json").exists()
+    assert not shard_path(out, 2).exists()
+    # The same shard under its own run's spec, but at another index, holds other episodes.
+    shutil.copy(shard_path(reference.parent, 1), shard_path(out, 0))
+    assert 0 in pending_shards(SPEC, out) and not shard_path(out, 0).exists()

@@ -587,6 +587,21 @@ def rollout_profile(path: PathLike | h5py.File) -> str | None:
     return profiles.pop() if len(profiles) == 1 else None
 
 
+def file_contents(path: PathLike | h5py.File) -> tuple[list[tuple[str, int]], Any]:
+    """What a file holds, without its arrays: (task, seed) of every episode in order, and its parsed ``env_args``.
+
+    Raises:
+        DatasetError: for a file that is not a readable rollouts file, or ``env_args`` that is not JSON.
+    """
+    with open_rollouts(path) as handle:
+        episodes = [(str(m["task"]), int(m["seed"])) for m in map(episode_meta, demo_groups(handle).values())]
+        text = env_args_text(handle)
+    try:
+        return episodes, json.loads(text or "{}")
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{_where(path)}: env_args is not JSON ({error})") from None
+
+
 def episode_count(path: PathLike | h5py.File) -> int:
     """Number of ``data/demo_<n>`` groups."""
     with open_rollouts(path) as handle:

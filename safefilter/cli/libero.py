@@ -19,6 +19,11 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--chunks", type=int, default=200, help="random chunks: half fit the gains, half measure")
     parser.add_argument("--reset-every", type=int, default=10, help="back to the init state every this many chunks")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--rollouts",
+        default=None,
+        help="instead: the models' prediction error on the chunks executed in this LIBERO rollouts file",
+    )
     parser.add_argument("--out", default=None, help="also write the JSON here")
     parser.set_defaults(run=run)
 
@@ -27,10 +32,21 @@ def run(args: argparse.Namespace) -> int:
     """Print the calibration as JSON."""
     check_counts(args, 2, "chunks")
     check_counts(args, 1, "reset_every")
+    from safefilter.io import write_json
+
+    if args.rollouts:
+        from safefilter.data.rollouts.read import iter_episodes
+        from safefilter.integrations.libero.osc import policy_chunk_errors
+        from safefilter.integrations.libero.robot import libero_panda
+
+        report = policy_chunk_errors(iter_episodes(args.rollouts), libero_panda())
+        if args.out:
+            write_json(Path(args.out), report)
+        print(json.dumps(report, indent=2))
+        return 0
     from safefilter.integrations.libero.osc import measure
     from safefilter.integrations.libero.robot import libero_panda
     from safefilter.integrations.libero.suite import get_suite, make_env, reset_to_init
-    from safefilter.io import write_json
 
     suite = get_suite()
     env = make_env(args.task, suite)

@@ -18,7 +18,7 @@ waypoints from its first state with both action spaces and reports the error aga
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -271,3 +271,39 @@ def measure(
         calibrated_joint_error_rad=calibrated[1],
         lagged_joint_error_rad=lagged[1],
     )
+
+
+def policy_chunk_errors(episodes: Iterable[Any], robot: Robot, K: int = 5) -> dict[str, dict[str, float]]:
+    """The prediction error of each action-space model on the chunks a policy executed in recorded episodes.
+
+    Each executed chunk :math:`a_t..a_{t+K-1}` (t = 0, K, 2K, ...) is predicted from the measured state at t, as the
+    filter does in the loop (``joint_pos`` and ``joint_vel`` of the rollout file), and compared at its last
+    waypoint with the recorded joints at t + K.
+
+    Returns:
+        Model name -> ``chunks`` and the grip-site error's ``mean_mm``, ``p50_mm``, ``p95_mm``, ``max_mm``, and the
+        largest joint error's ``mean_rad``: for the nominal scale, and for the calibrated lag model.
+    """
+    models: dict[str, EEDelta] = {"nominal": osc_action_space(), "lagged": calibrated_osc_delta()}
+    errors: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in models}
+    for episode in episodes:
+        q, dq = episode.obs["joint_pos"], episode.obs["joint_vel"]
+        for t in range(0, episode.length - K + 1, K):
+            chunk = episode.actions[t : t + K]
+            end = robot.frame_pose(q[t + K])[:3, 3]
+            for name, space in models.items():
+                predicted = space.waypoints(space.validate(chunk, robot), q[t], robot, dq[t])[-1]
+                errors[name][0].append(1e3 * float(np.linalg.norm(robot.frame_pose(predicted)[:3, 3] - end)))
+                errors[name][1].append(float(np.max(np.abs(predicted[:7] - q[t + K][:7]))))
+    report = {}
+    for name, (ee, joints) in errors.items():
+        ee_mm = np.asarray(ee)
+        report[name] = {
+            "chunks": len(ee),
+            "mean_mm": float(np.mean(ee_mm)) if len(ee) else float("nan"),
+            "p50_mm": float(np.percentile(ee_mm, 50)) if len(ee) else float("nan"),
+            "p95_mm": float(np.percentile(ee_mm, 95)) if len(ee) else float("nan"),
+            "max_mm": float(np.max(ee_mm)) if len(ee) else float("nan"),
+            "mean_rad": float(np.mean(joints)) if len(joints) else float("nan"),
+        }
+    return report
