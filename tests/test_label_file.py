@@ -167,3 +167,23 @@ def test_causal_mode_labels_each_candidate_by_its_own_outcome(tmp_path: Path) ->
     write_episodes(unscored, [episode_b()])
     with pytest.raises(DatasetError, match="--outcomes"):
         label_file(unscored, None, config)
+
+
+def test_label_cli_checks_task_ids_against_the_files_suite(tmp_path: Path) -> None:
+    import dataclasses
+
+    from safefilter.cli.label import _task_count
+
+    pybullet = [dataclasses.replace(episode_a(), task="push"), dataclasses.replace(episode_b(), task="reach")]
+    write_episodes(tmp_path / "pybullet.h5", pybullet)
+    assert _task_count(tmp_path / "pybullet.h5") == 4  # the PyBullet suite's 4 families
+    libero = [
+        dataclasses.replace(episode_a(), task="libero_spatial_9", task_id=9),
+        dataclasses.replace(episode_b(), task="libero_spatial_0", task_id=0),
+    ]
+    write_episodes(tmp_path / "libero.h5", libero)
+    assert _task_count(tmp_path / "libero.h5") == 10
+    # Tasks of neither suite (episode_b's "open") or of both: no range to check the ids against.
+    mixed = [dataclasses.replace(episode_a(), task="libero_spatial_9", task_id=9), episode_b()]
+    write_episodes(tmp_path / "mixed.h5", mixed)
+    assert _task_count(tmp_path / "mixed.h5") is None

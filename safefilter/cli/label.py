@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from safefilter.cli.names import FAMILY_NAMES
+from safefilter.cli.names import FAMILY_NAMES, LIBERO_TASKS
 from safefilter.core import InputError
 
 
@@ -59,6 +59,20 @@ def _widths(text: str, option: str) -> tuple[int, ...]:
     return widths
 
 
+def _task_count(path: Path) -> int | None:
+    """The size of the suite the file's tasks come from (the range task ids are checked against), None if mixed.
+
+    Task ids index the suite's task list: 4 PyBullet families, or LIBERO-Spatial's 10 tasks.
+    """
+    from safefilter.data.rollouts.read import file_contents
+
+    tasks = {task for task, _ in file_contents(path)[0]}
+    for suite in (FAMILY_NAMES, LIBERO_TASKS):
+        if tasks <= set(suite):
+            return len(suite)
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     """Label the file (training and saving a critic beside it unless ``--critic`` names one); print the summary."""
     from safefilter.data.critic.folds import FOLDS_FILE, FoldedCritic, train_folded_critic
@@ -75,8 +89,9 @@ def run(args: argparse.Namespace) -> int:
     config = LabelConfig(tau_A=args.tau_a, mode=mode, pass_label=pass_label)
     # Which mode "auto" chose goes into the summary: stderr carries nothing but a refusal's one line.
     chosen = {"mode": mode, "pass_label": pass_label}
+    task_count = _task_count(path)
     if mode == "causal":
-        summary = label_file(path, None, config=config, task_count=len(FAMILY_NAMES))
+        summary = label_file(path, None, config=config, task_count=task_count)
         print(json.dumps({"labels": chosen, **summary}, indent=2, default=float))
         return 0
     if args.critic_folds < 1:
@@ -86,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
         critic = FoldedCritic.load(args.critic) if folded else Critic.load(args.critic)
     else:
         episodes = list(iter_episodes(path))
+        n_tasks = task_count or 1 + max((e.task_id for e in episodes), default=0)
         critic_config = CriticConfig(
             seed=args.seed,
             rounds=args.critic_rounds,
@@ -95,12 +111,10 @@ def run(args: argparse.Namespace) -> int:
             activation=args.critic_activation,
         )
         if args.critic_folds == 1:
-            critic = train_critic(episodes, n_tasks=len(FAMILY_NAMES), config=critic_config)
+            critic = train_critic(episodes, n_tasks=n_tasks, config=critic_config)
         else:
-            critic = train_folded_critic(
-                episodes, n_tasks=len(FAMILY_NAMES), config=critic_config, folds=args.critic_folds
-            )
+            critic = train_folded_critic(episodes, n_tasks=n_tasks, config=critic_config, folds=args.critic_folds)
         critic.save(path.parent / "critic")
-    summary = label_file(path, critic, config=config, task_count=len(FAMILY_NAMES), stride=args.stride)
+    summary = label_file(path, critic, config=config, task_count=task_count, stride=args.stride)
     print(json.dumps({"labels": chosen, **summary}, indent=2, default=float))
     return 0
