@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -283,10 +285,25 @@ def _execute(
         return
     # Spawned workers: PyBullet clients and Pinocchio models are per process, never forked mid-state.
     context = multiprocessing.get_context("spawn")
-    with context.Pool(workers, maxtasksperchild=20) as pool:
+    with context.Pool(workers, maxtasksperchild=20, initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         jobs = [pool.apply_async(run_shard, (i, shards[i], rollout, str(out_dir), make_pair)) for i in todo]
         for job in jobs:
             yield job.get()
+
+
+def exit_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
+    """Worker initializer: end this process when ``parent_pid`` is gone.
+
+    A pool's workers outlive a parent that was killed (SIGTERM, SIGKILL): they would go on writing shards into a
+    run folder that a later run now owns, and hold the CPU. A daemon thread polls the parent's id every ``poll_s``.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def summarize_rollouts(path: str | Path) -> dict[str, object]:

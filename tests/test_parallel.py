@@ -159,3 +159,44 @@ def test_a_shard_that_another_run_wrote_is_redone(tmp_path: Path, reference: Pat
     # The same shard under its own run's spec, but at another index, holds other episodes.
     shutil.copy(shard_path(reference.parent, 1), shard_path(out, 0))
     assert 0 in pending_shards(SPEC, out) and not shard_path(out, 0).exists()
+
+
+def test_pool_workers_end_with_their_parent(tmp_path: Path) -> None:
+    """A killed run leaves no worker behind (they once wrote shards into the next run's folder)."""
+    # The worker is busy when its parent dies (an idle one ends anyway, on the closed task queue).
+    script = (
+        "import multiprocessing, os, sys, time\n"
+        "from safefilter.data.parallel import exit_with_parent\n"
+        "def busy(path):\n"
+        "    open(path, 'w').write(str(os.getpid()))\n"
+        "    time.sleep(60)\n"
+        "if __name__ == '__main__':\n"
+        "    pool = multiprocessing.get_context('spawn').Pool(1, initializer=exit_with_parent,"
+        " initargs=(os.getpid(), 0.05))\n"
+        "    pool.apply(busy, (sys.argv[1],))\n"
+    )
+    (tmp_path / "run.py").write_text(script)
+    pid_file = tmp_path / "worker.pid"
+    parent = subprocess.Popen([sys.executable, str(tmp_path / "run.py"), str(pid_file)])
+    deadline = time.monotonic() + 60.0
+    while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    worker = int(pid_file.read_text())
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        if not _running(worker):
+            return
+        time.sleep(0.05)
+    os.kill(worker, signal.SIGKILL)
+    raise AssertionError("the pool's worker outlived its killed parent")
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (a container's init may never reap an orphan)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "\nState:\tZ" not in status

@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from safefilter.core import CheckpointError, InputError, State, check_probability
-from safefilter.data.parallel import PYBULLET_SUITE
+from safefilter.data.parallel import PYBULLET_SUITE, exit_with_parent
 from safefilter.data.policy import LEGACY_PROFILE, env_and_policy, get_profile
 from safefilter.data.rollout import candidate_seed
 from safefilter.data.sim.world import BLEND_S, LIMIT_MODES
@@ -423,7 +423,7 @@ def run_closed_loop(config: ClosedLoopConfig, progress: bool = True, block_size:
             bar.update(len(block[3]))
     else:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
-        with ProcessPoolExecutor(config.workers) as pool:
+        with ProcessPoolExecutor(config.workers, initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
             for block, result in zip(blocks, pool.map(_run_block, blocks)):
                 records += result
                 bar.update(len(block[3]))
