@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import re
+import sys
 import sysconfig
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -23,10 +24,18 @@ ArrayOrMap = Sequence[float] | np.ndarray | Mapping[str, float] | float | None
 
 
 def example_robot_data_share() -> Path:
-    """The ``share`` folder that holds ``example-robot-data/robots/...`` (example-robot-data 6 has no loader)."""
-    candidates = [Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share"]
-    candidates += [Path(p) / "cmeel.prefix" / "share" for p in (sysconfig.get_paths()["platlib"],)]
-    for share in candidates:
+    """The ``share`` folder that holds ``example-robot-data/robots/...`` (example-robot-data 6 has no loader).
+
+    cmeel installs it under ``cmeel.prefix/share`` next to the site-packages that holds the wheel, which need not be
+    this interpreter's own (a venv that reaches its dependencies through another site folder), so every entry of
+    ``sys.path`` is tried: a site folder, or one inside ``cmeel.prefix`` (cmeel's ``.pth`` adds
+    ``cmeel.prefix/lib/pythonX.Y/site-packages``).
+    """
+    roots = [sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"], *sys.path]
+    for root in map(Path, roots):
+        parts = root.parts
+        prefix = Path(*parts[: parts.index("cmeel.prefix") + 1]) if "cmeel.prefix" in parts else root / "cmeel.prefix"
+        share = prefix / "share"
         if (share / "example-robot-data" / "robots").is_dir():
             return share
     raise InputError("example-robot-data: its share folder was not found; install the 'example-robot-data' package")

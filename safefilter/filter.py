@@ -43,6 +43,7 @@ from safefilter.kinematic.features import features_of_many
 from safefilter.kinematic.hold import hold_chunk
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
+from safefilter.paths import DEFAULT_FILTER
 from safefilter.pretrained import filter_parts
 from safefilter.scheduler.compatibility import (
     check_chunk_len,
@@ -424,8 +425,11 @@ class SafetyFilter:
 
     # ------------------------------------------------------------------------------------------- checkpoints
     @classmethod
-    def from_pretrained(cls, path: str | Path) -> SafetyFilter:
+    def from_pretrained(cls, path: str | Path | None = None) -> SafetyFilter:
         """Load a filter from a pretrained filter folder (see :mod:`safefilter.pretrained`).
+
+        Without ``path``, the bundled default (:data:`safefilter.paths.DEFAULT_FILTER`, shipped in the wheel): the
+        Panda filter of this project's tasks, whose verifier reads the camera image and the state.
 
         The folder holds ``filter.json`` (robot preset, action space, scene, margins, thresholds, repair) and,
         when ``"verifier": true``, the learned verifier's checkpoint, loaded by
@@ -436,7 +440,7 @@ class SafetyFilter:
                 robot model that differs from the one the checkpoint was written for.
             InputError: for field values the filter's parts refuse.
         """
-        return cls(**filter_parts(path))
+        return cls(**filter_parts(DEFAULT_FILTER if path is None else path))
 
     def __repr__(self) -> str:
         verifier = type(self.verifier).__name__ if self.verifier is not None else None

@@ -1,10 +1,25 @@
-"""Where the shipped defaults live (``data/defaults`` of the repository, installed in editable mode)."""
+"""Where the shipped defaults live: ``defaults/`` of the ``safefilter.data`` package.
+
+In the repository that is ``data/defaults`` (an editable install maps the folder ``data`` to ``safefilter.data``);
+a wheel ships the same files as package data, in ``site-packages/safefilter/data/defaults``. The folder is found
+through the import system's spec of ``safefilter.data``, without running that package's code, so that the face does
+not pull the data layer in just to name a file.
+"""
 
 from __future__ import annotations
 
+from importlib.util import find_spec
 from pathlib import Path
 
-DEFAULTS_DIR = Path(__file__).resolve().parents[1] / "data" / "defaults"
+
+def _data_package_dir() -> Path:
+    spec = find_spec("safefilter.data")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("safefilter.data is not installed: the shipped defaults cannot be found")
+    return Path(next(iter(spec.submodule_search_locations))).resolve()
+
+
+DEFAULTS_DIR = _data_package_dir() / "defaults"
 #: The pretrained filter: verifier checkpoint (``verifier.json`` + ``.safetensors``) and ``filter.json``. Its
 #: verifier reads the camera image as well as the state (``SafetyFilter.uses_image``).
 DEFAULT_FILTER = DEFAULTS_DIR / "filter"

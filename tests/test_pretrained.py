@@ -85,7 +85,7 @@ def test_the_shipped_filter_loads() -> None:
     from safefilter.learned.verifier import LearnedVerifier
     from safefilter.paths import DEFAULT_FILTER
 
-    flt = SafetyFilter.from_pretrained(DEFAULT_FILTER)
+    flt = SafetyFilter.from_pretrained()  # no path: the bundled default
     config = json.loads((DEFAULT_FILTER / "filter.json").read_text())
     assert isinstance(flt.verifier, LearnedVerifier) and flt.tau_p == config["tau_p"]
     assert isinstance(flt.action_space, sf.EEDelta) and flt.repair is not None
