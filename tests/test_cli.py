@@ -158,6 +158,7 @@ def test_every_subcommand_module_registers_and_runs() -> None:
         "bench",
         "rollout",
         "label",
+        "export-lerobot",
         "train",
         "ship",
         "evaluate",

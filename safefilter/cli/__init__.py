@@ -12,6 +12,7 @@ from safefilter.cli import (
     dynamics,
     evaluate,
     label,
+    lerobot,
     libero,
     rollout,
     ship,
@@ -24,7 +25,7 @@ from safefilter.core import InputError
 #: Each has ``register(commands)``, which adds its parser to the sub-parsers and sets its ``run`` as the default,
 #: and ``run(args) -> int``, which returns the exit code. Heavy imports (torch, Pinocchio, PyBullet) stay inside
 #: ``run``, so that ``safefilter --help`` and ``safefilter X --help`` load none of them.
-COMMANDS = (demo, bench, rollout, label, train, ship, evaluate, closed_loop, world_model, dynamics, libero)
+COMMANDS = (demo, bench, rollout, label, lerobot, train, ship, evaluate, closed_loop, world_model, dynamics, libero)
 
 
 #: The exit status of a run refused for bad input (argparse uses the same one for a bad command line).

@@ -13,7 +13,13 @@ from safefilter.core import InputError
 def register(commands: argparse._SubParsersAction) -> None:
     """Add the ``label`` parser to ``commands``."""
     parser = commands.add_parser("label", help="fit a critic (or load one) and label a rollouts file in place")
-    parser.add_argument("rollouts", help="an HDF5 rollouts file (safefilter or robomimic/LIBERO layout)")
+    parser.add_argument(
+        "rollouts", help="an HDF5 rollouts file (safefilter or robomimic/LIBERO layout), or a LeRobotDataset v3 folder"
+    )
+    parser.add_argument(
+        "--out",
+        help="for a LeRobotDataset folder: the HDF5 rollouts file it becomes, labelled (default: beside it, NAME.h5)",
+    )
     parser.add_argument("--critic", help="a saved critic folder; default: train one and save it beside the file")
     parser.add_argument("--stride", type=int, default=1, help="label a chunk every STRIDE steps (K: planning steps)")
     parser.add_argument("--seed", type=int, default=0)
@@ -73,6 +79,16 @@ def _task_count(path: Path) -> int | None:
     return None
 
 
+def _from_lerobot(root: Path, out: str | None) -> Path:
+    """A LeRobotDataset folder as an HDF5 rollouts file (its executed trajectories: the paper's labels apply)."""
+    from safefilter.data.rollouts.write import write_episodes
+    from safefilter.integrations.lerobot.dataset import read_lerobot
+
+    path = Path(out) if out else root.with_name(f"{root.name}.h5")
+    write_episodes(path, read_lerobot(root), env_args={"source": {"lerobot_dataset": root.name}})
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
     """Label the file (training and saving a critic beside it unless ``--critic`` names one); print the summary."""
     from safefilter.data.critic.folds import FOLDS_FILE, FoldedCritic, train_folded_critic
@@ -84,6 +100,10 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.data.rollouts.read import has_outcomes, iter_episodes
 
     path = Path(args.rollouts)
+    if path.is_dir():
+        path = _from_lerobot(path, args.out)
+    elif args.out:
+        raise InputError("--out: only for a LeRobotDataset folder (an HDF5 file is labelled in place)")
     mode = args.mode if args.mode != "auto" else ("causal" if has_outcomes(path) else "paper")
     pass_label = args.pass_label if args.pass_label != "auto" else {"causal": "failure", "paper": "advantage"}[mode]
     config = LabelConfig(tau_A=args.tau_a, mode=mode, pass_label=pass_label)
