@@ -68,6 +68,10 @@ def _take_episodes(
     return episodes[order[:n]], episodes[order[n:]]
 
 
+#: Labelled episodes a task family needs to be its own stratum of :func:`split_by_episode` (one per split).
+MIN_STRATUM_EPISODES = 3
+
+
 def split_by_episode(table: ChunkTable, test_frac: float = 0.08, val_frac: float = 0.08, seed: int = 0) -> EpisodeSplit:
     r"""Split the chunks by episode, stratified by task.
 
@@ -75,7 +79,9 @@ def split_by_episode(table: ChunkTable, test_frac: float = 0.08, val_frac: float
     order into the test split until it holds at least ``test_frac`` of the family's chunks, then likewise into the
     validation split until it holds at least ``val_frac`` of them (fractions of *all* the family's chunks); the
     rest is training data. Hence each split's share is :math:`\ge` its fraction (overshooting by less than one
-    episode per family), and no episode, and so no context, appears in two splits.
+    episode per family), and no episode, and so no context, appears in two splits. Families with fewer than
+    :data:`MIN_STRATUM_EPISODES` labelled episodes cannot feed all three splits (with two, one would go to test,
+    one to validation and none to training): they are pooled into one stratum and split together.
 
     Args:
         table: The chunks.
@@ -90,7 +96,9 @@ def split_by_episode(table: ChunkTable, test_frac: float = 0.08, val_frac: float
     rng = np.random.default_rng(seed)
     episode = table.episode
     labelled, counts = np.unique(episode, return_counts=True)
-    tasks = table.episode_task_id[labelled]
+    tasks = table.episode_task_id[labelled].copy()
+    families, per_family = np.unique(tasks, return_counts=True)
+    tasks[np.isin(tasks, families[per_family < MIN_STRATUM_EPISODES])] = -1  # the pooled stratum
     chosen: dict[str, list[np.ndarray]] = {"test": [], "val": [], "train": []}
     for task in np.unique(tasks):
         in_task = tasks == task
