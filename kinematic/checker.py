@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -80,6 +80,9 @@ class KinematicChecker:
         attached_margin: Clearance of an attached (grasped) object from scene objects [m]; default ``margin``. A
             grasped object touches its support when it is picked up and put down, so a gripper application may
             want 0 here while the arm keeps ``margin``.
+        object_margins: Clearance to keep from named static scene objects [m], in place of ``margin``: a support
+            surface that the fingers must come close to in a tabletop grasp, for example. Unknown names raise
+            :class:`~safefilter.InputError` when the collision model is compiled.
     """
 
     def __init__(
@@ -93,6 +96,7 @@ class KinematicChecker:
         sweep_resolution_m: float = 1e-4,
         attached_margin: float | None = None,
         sweep_max_evaluations: int = DEFAULT_SWEEP_MAX_EVALUATIONS,
+        object_margins: Mapping[str, float] | None = None,
     ) -> None:
         margin = check_real(margin, "margin", 0.0)
         self_margin = check_real(self_margin, "self_margin", 0.0)
@@ -113,6 +117,7 @@ class KinematicChecker:
         self.margin = float(margin)
         self.self_margin = float(self_margin)
         self.attached_margin = attached_margin
+        self.object_margins = dict(object_margins) if isinstance(object_margins, Mapping) else object_margins
         self.sweep = bool(sweep)
         self.sweep_resolution_m = float(sweep_resolution_m)
         self.sweep_max_evaluations = check_int(sweep_max_evaluations, "sweep_max_evaluations", 1)
@@ -137,7 +142,12 @@ class KinematicChecker:
         """The compiled collision model; rebuilt only when the scene's structure changed."""
         if self._collision is None or self._structure_version != self.scene.structure_version:
             self._collision = CollisionModel(
-                self.robot, self.scene, self.margin, self.self_margin, self.attached_margin
+                self.robot,
+                self.scene,
+                self.margin,
+                self.self_margin,
+                self.attached_margin,
+                object_margins=self.object_margins,
             )
             self._structure_version = self.scene.structure_version
             self._start = None

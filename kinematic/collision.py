@@ -6,6 +6,7 @@ runs forward kinematics, vectorised sphere bounds, and coal distances on the pai
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +48,9 @@ class CollisionModel:
         pair_b: Second geometry of each pair, shape (P,).
         pair_margin: Clearance each pair must keep [m], shape (P,): ``margin`` for robot against scene,
             ``attached_margin`` (default ``margin``) for an attached object against the scene, ``self_margin``
-            between robot parts and for an attached object against the robot.
+            between robot parts and for an attached object against the robot. A static object named in
+            ``object_margins`` keeps its own clearance from the robot instead of ``margin`` (and from an attached
+            object where that is smaller than ``attached_margin``).
         pair_kind: ``self_collision`` or ``scene_collision`` per pair.
         pair_names: ``(name_a, name_b)`` per pair, robot geometries named by their link.
         sphere_center: Bounding-sphere centres in each geometry's parent-joint frame [m], shape (G, 3).
@@ -56,7 +59,13 @@ class CollisionModel:
     """
 
     def __init__(
-        self, robot: Robot, scene: Scene, margin: float, self_margin: float, attached_margin: float | None = None
+        self,
+        robot: Robot,
+        scene: Scene,
+        margin: float,
+        self_margin: float,
+        attached_margin: float | None = None,
+        object_margins: Mapping[str, float] | None = None,
     ) -> None:
         self.robot = robot
         self.scene = scene
@@ -98,12 +107,16 @@ class CollisionModel:
         for a, b in robot.self_pairs:
             pairs.append((a, b, ViolationKind.SELF_COLLISION, self_margin))
         static = [gid for gid in self.scene_ids.values() if self.parent_joint[gid] == 0]
+        own = _object_margins(object_margins, {names[o] for o in static})
         for g in range(n_robot):
             if self.parent_joint[g] != 0:
-                pairs.extend((g, o, ViolationKind.SCENE_COLLISION, margin) for o in static)
+                pairs.extend((g, o, ViolationKind.SCENE_COLLISION, own.get(names[o], margin)) for o in static)
         held_margin = margin if attached_margin is None else attached_margin
         for gid, link, touch in attached:
-            pairs.extend((gid, o, ViolationKind.SCENE_COLLISION, held_margin) for o in static)
+            pairs.extend(
+                (gid, o, ViolationKind.SCENE_COLLISION, min(held_margin, own.get(names[o], held_margin)))
+                for o in static
+            )
             allowed = {link, *touch, *robot.touch_links}
             for g in range(n_robot):
                 if robot.geometry_links[g] not in allowed:
@@ -117,6 +130,9 @@ class CollisionModel:
         if len(pairs):
             self.pair_margin = self.pair_margin + margins[self.pair_a] + margins[self.pair_b]
         self.pair_names = [(names[a], names[b]) for a, b, _, _ in pairs]
+        self._margin_of: dict[tuple[str, str], float] = {}
+        for pair, value in zip(self.pair_names, self.pair_margin.tolist(), strict=True):
+            self._margin_of[pair] = max(value, self._margin_of.get(pair, 0.0))
         for a, b, _, _ in pairs:
             geometry_model.addCollisionPair(pin.CollisionPair(int(a), int(b)))
         self.geometry_data = geometry_model.createData()
@@ -239,6 +255,13 @@ class CollisionModel:
     @property
     def n_pairs(self) -> int:
         return len(self.pair_a)
+
+    def margin_of(self, pair: tuple[str, str]) -> float:
+        """The clearance [m] that the pair named ``(name_a, name_b)`` (as in a violation) must keep.
+
+        An unknown pair gets ``inf``: a caller that weighs a violation by its depth then treats it as too deep.
+        """
+        return self._margin_of.get(pair, float("inf"))
 
     def sync_poses(self) -> None:
         """Copy the scene's current object poses into the compiled model (no rebuild)."""
@@ -474,3 +497,21 @@ def _compiled_chain(model: pin.Model) -> tuple[np.ndarray, ...] | None:
             return None
         idx_q[j] = joint.idx_q
     return parents, static, kinds, axes, idx_q
+
+
+def _object_margins(margins: Mapping[str, float] | None, static_names: set[str]) -> dict[str, float]:
+    """Validated per-object clearances [m]; every name must be a static object of the scene."""
+    if margins is None:
+        return {}
+    if not isinstance(margins, Mapping):
+        raise InputError(f"object_margins: expected a mapping of object name to clearance [m], got {margins!r}")
+    own: dict[str, float] = {}
+    for name, value in margins.items():
+        if name not in static_names:
+            raise InputError(f"object_margins: {name!r} is not a static object of the scene")
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+            raise InputError(f"object_margins[{name!r}]: expected a clearance [m], got {value!r}")
+        if not np.isfinite(value) or value < 0:
+            raise InputError(f"object_margins[{name!r}]: expected a finite clearance >= 0 [m], got {value!r}")
+        own[name] = float(value)
+    return own

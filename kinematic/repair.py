@@ -200,8 +200,7 @@ class Repair:
                 index = robot.joint_names.index(violation.joint)  # type: ignore[arg-type]
                 ok = amount <= self.acceleration_fraction * robot.acceleration_limit[index]
             elif violation.kind in (ViolationKind.SELF_COLLISION, ViolationKind.SCENE_COLLISION):
-                is_self = violation.kind == ViolationKind.SELF_COLLISION
-                margin = checker.self_margin if is_self else checker.margin
+                margin = checker.collision.margin_of(violation.pair)  # type: ignore[arg-type]
                 ok = violation.step > 0 and margin - amount <= self.distance_radius
             else:
                 ok = False

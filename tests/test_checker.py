@@ -195,6 +195,26 @@ def test_attached_margin_applies_to_a_held_object_only(panda: sf.Robot) -> None:
         sf.KinematicChecker(panda, scene, attached_margin=-1.0)
 
 
+def test_object_margins_replace_the_margin_for_named_objects(panda: sf.Robot) -> None:
+    q = panda.home.copy()
+    tcp = panda.frame_pose(q)
+    # A table top 5 mm below the lowest robot part: inside a 10 mm margin.
+    scene = sf.Scene().add_box("table", (1.0, 1.0, 0.05), ((0.4, 0.0, tcp[2, 3] - 0.3), (0, 0, 0, 1)))
+    gap = sf.KinematicChecker(panda, scene, margin=0.0).check(np.tile(q, (2, 1)), sf.State(q)).min_distance
+    scene.set_pose("table", ((0.4, 0.0, tcp[2, 3] - 0.3 + gap - 0.005), (0, 0, 0, 1)))
+    plain = sf.KinematicChecker(panda, scene, margin=0.01)
+    close = {r.pair[1] for r in plain.check(np.tile(q, (2, 1)), sf.State(q)).reasons if r.pair}
+    distance = plain.check(np.tile(q, (2, 1)), sf.State(q)).min_distance
+    assert close == {"table"} and 0.0 < distance < 0.01
+    low = sf.KinematicChecker(panda, scene, margin=0.01, object_margins={"table": distance / 2})
+    assert low.check(np.tile(q, (2, 1)), sf.State(q)).passed
+    high = sf.KinematicChecker(panda, scene, margin=0.0, object_margins={"table": 0.01})
+    assert not high.check(np.tile(q, (2, 1)), sf.State(q)).passed
+    for margins, match in (({"shelf": 0.0}, "not a static object"), ({"table": -0.1}, "clearance"), ([1], "mapping")):
+        with pytest.raises(sf.InputError, match=f"object_margins.*{match}"):
+            sf.KinematicChecker(panda, scene, object_margins=margins)  # type: ignore[arg-type]
+
+
 HUGE = [1e6, 1e30, 1e300]
 
 

@@ -19,7 +19,14 @@ from safefilter.data.episode import OBS_KEYS
 from safefilter.data.outcomes import OutcomeConfig
 from safefilter.data.rollout import RolloutConfig, rollout_episode
 from safefilter.eval.closed_loop import ClosedLoopConfig, _Method, run_episode
-from safefilter.integrations.libero.env import MAX_OBJECTS, parse_task_name, task_name
+from safefilter.integrations.libero.env import (
+    FINGER_SLACK_M,
+    MAX_OBJECTS,
+    TABLE_GEOM,
+    TABLE_MARGIN_M,
+    parse_task_name,
+    task_name,
+)
 from safefilter.integrations.libero.osc import calibrated_osc_delta
 from safefilter.integrations.libero.pipeline import make_pair
 from safefilter.integrations.libero.policy import (
@@ -170,3 +177,33 @@ def test_one_closed_loop_episode_of_the_kinematic_filter(pair) -> None:  # type:
         env.max_steps = 300
     assert result.family == "libero_spatial_8" and result.steps == 15 and result.decisions == 3
     assert set(result.outcomes) <= {"accept", "hold", "repair", "retime"} and result.violations >= 0
+
+
+def test_the_filter_sees_fingers_within_the_slack_as_within_their_range(pair) -> None:  # type: ignore[no-untyped-def]
+    env, _ = pair
+    obs, _ = env.reset(seed=0)
+    fingers = list(env.robot.gripper_indices)
+    upper = env.robot.upper[fingers]
+    for past, clipped in ((FINGER_SLACK_M / 2, True), (2 * FINGER_SLACK_M, False)):
+        measured = dict(obs, joint_pos=obs["joint_pos"].copy())
+        measured["joint_pos"][fingers] = upper + past
+        q = env.filter_state(measured, False, -1.0, env.q).q
+        np.testing.assert_array_equal(q[fingers], upper if clipped else upper + past)
+        np.testing.assert_array_equal(q[:7], obs["joint_pos"][:7])
+
+
+def test_the_filters_keep_their_own_clearance_from_the_table(pair) -> None:  # type: ignore[no-untyped-def]
+    env, _ = pair
+    env.reset(seed=0)
+    assert env.object_margins_m == {TABLE_GEOM: TABLE_MARGIN_M}
+    config = ClosedLoopConfig(methods=("kinematic",), families=(task_name(TASK),), suite="libero_spatial")
+    method = _Method("kinematic", config, env, None, np.random.default_rng(0))
+    assert method.scheduler is not None
+    collision = method.scheduler.filter.checker.collision
+    assert collision.margin_of(("panda_leftfinger", TABLE_GEOM)) == TABLE_MARGIN_M
+    others = {
+        collision.margin_of(pair)
+        for pair in collision.pair_names
+        if pair[1] != TABLE_GEOM and not pair[1].startswith("panda")
+    }
+    assert others == {config.margin_m}

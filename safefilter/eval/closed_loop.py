@@ -174,6 +174,8 @@ class _Method:
             margin=config.margin_m,
             attached_margin=config.attached_margin_m,
             sweep=True,
+            # The suite's own clearances (LIBERO: the table, which the fingertips must approach to grasp).
+            object_margins=getattr(env, "object_margins_m", None),
         )
         if reads_features:
             # The learned-only baselines do not filter on the check, but this verifier reads its margins.

@@ -59,6 +59,11 @@ OVER_PLATE_M = 0.06
 GRIP_SITE = "gripper0_grip_site"
 #: How far MuJoCo's soft finger limits let a pressed finger pass its range [m].
 FINGER_SLACK_M = 0.002
+#: The table's collision box, and the clearance the filters keep from it [m] in place of their margin: the
+#: scripted grasp pinches the bowl's rim with the fingertips a few millimetres above the table top, so a 1 cm margin
+#: rejects every grasp (docs/libero.md, "False rejections of the grasp").
+TABLE_GEOM = "table_collision"
+TABLE_MARGIN_M = 0.002
 
 
 @dataclass(frozen=True)
@@ -110,6 +115,7 @@ class LiberoEnv:
         #: The chunk → joint-waypoint model of the OSC (what the checker predicts).
         self.chunk_space = calibrated_osc_delta()
         self.checker: KinematicChecker | None = None
+        self._scene: MujocoScene | None = None
         self.steps = 0
         self.hold_image = False  # the suite's protocol; nothing is rendered here
         self._gripper = self.env.robots[0].gripper
@@ -196,7 +202,7 @@ class LiberoEnv:
         extras = {key: obs[key] for key in ("ee_pose", "object_poses", "goal", "joint_vel")}
         extras["gripper_command"] = np.array([gripper_command])
         return State(
-            q=obs["joint_pos"].copy(),
+            q=self._fingers_into_limits(obs["joint_pos"]),
             dq=obs["joint_vel"].copy(),
             instruction=self.instruction,
             t=self.steps,
@@ -240,6 +246,24 @@ class LiberoEnv:
     # --------------------------------------------------------------------------------------------- helpers
     def _dq(self) -> np.ndarray:
         return robot_dq(self.model, self.data)
+
+    @property
+    def object_margins_m(self) -> dict[str, float]:
+        """The clearances [m] that a filter's checker keeps from named scene objects instead of its margin."""
+        return {TABLE_GEOM: TABLE_MARGIN_M} if self._scene is not None and TABLE_GEOM in self._scene.names else {}
+
+    def _fingers_into_limits(self, q: np.ndarray) -> np.ndarray:
+        """The measured joints with the fingers clipped into their range when within :data:`FINGER_SLACK_M` of it.
+
+        MuJoCo's soft limits let a finger pressed against the bowl pass its range by up to a millimetre; the
+        checker would then reject every chunk for a joint limit that the simulator itself tolerates.
+        """
+        q = np.array(q, dtype=np.float64, copy=True)
+        fingers = np.asarray(self.robot.gripper_indices)
+        lower, upper = self.robot.lower[fingers], self.robot.upper[fingers]
+        inside = (q[fingers] >= lower - FINGER_SLACK_M) & (q[fingers] <= upper + FINGER_SLACK_M)
+        q[fingers] = np.where(inside, np.clip(q[fingers], lower, upper), q[fingers])
+        return q
 
     def _beyond_limits(self, q: np.ndarray) -> bool:
         """An arm joint beyond its limits; the fingers only by :data:`FINGER_SLACK_M` (the bowl pushes them)."""
