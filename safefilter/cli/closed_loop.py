@@ -66,6 +66,18 @@ def register(commands: argparse._SubParsersAction) -> None:
         default=None,
         help="τ_p of the learned methods instead of the checkpoint's deployed one (a threshold sweep)",
     )
+    parser.add_argument(
+        "--base-policy",
+        default="",
+        help="a LeRobot pretrained_model folder (lerobot-train on export-lerobot demos) as the base policy instead "
+        "of the scripted one; needs the lerobot extra (docs/lerobot.md)",
+    )
+    parser.add_argument(
+        "--perturbation-std",
+        type=float,
+        default=0.1,
+        help="noise of a LeRobot base policy's candidates 1..N-1, in its normalised action units",
+    )
     parser.add_argument("--batched", action="store_true", help="score the N candidates in one verifier pass")
     parser.add_argument("--budgets", default="1,3,5,10", help="N values of the decision-time sweep ('' to skip)")
     parser.add_argument("--budget-episodes", type=int, default=25, help="episodes per family in the sweep")
@@ -110,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         retime=not args.no_retime,
         **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
         **options(args, "seed_offset", "limits", "blend_s", "profile", "tau_p", "suite"),
+        **options(args, "base_policy", "perturbation_std"),
     )
     records = run_closed_loop(config)
     for previous in earlier:

@@ -17,6 +17,11 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--fps", type=int, default=20, help="control rate [Hz] (both suites: 20)")
     parser.add_argument("--robot-type", default="panda", help="info.json's robot_type")
     parser.add_argument("--no-images", action="store_true", help="leave the camera image out")
+    parser.add_argument(
+        "--successful-only",
+        action="store_true",
+        help="only the episodes that succeeded without a failure event (demonstrations to train a policy on)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing folder once the new one is done")
     parser.set_defaults(run=run)
 
@@ -26,8 +31,11 @@ def run(args: argparse.Namespace) -> int:
     from safefilter.data.rollouts.read import iter_episodes
     from safefilter.integrations.lerobot.dataset import export_lerobot
 
+    episodes = iter_episodes(Path(args.rollouts))
+    if args.successful_only:
+        episodes = (e for e in episodes if e.success and not e.failed)
     root = export_lerobot(
-        iter_episodes(Path(args.rollouts)),
+        episodes,
         args.out,
         fps=args.fps,
         robot_type=args.robot_type,

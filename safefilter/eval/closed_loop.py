@@ -86,6 +86,10 @@ class ClosedLoopConfig:
         suite: ``pybullet`` (the task suite) or ``libero_spatial`` (LIBERO's tasks in MuJoCo; ``families`` are its
             task names, a seed is an init state's index, and ``profile``, ``limits``, ``blend_s`` and
             ``render_images`` do not apply).
+        base_policy: A LeRobot ``pretrained_model`` folder (``lerobot-train`` on ``safefilter export-lerobot``
+            demonstrations) that replaces the suite's scripted base policy
+            (:class:`~safefilter.integrations.lerobot.base_policy.LeRobotBasePolicy`; ``""``: the scripted one).
+        perturbation_std: Noise of a LeRobot base policy's candidates 1..N-1, in its normalised action units.
     """
 
     families: tuple[str, ...] = ("pick_place", "push", "reach", "two_stage")
@@ -106,12 +110,18 @@ class ClosedLoopConfig:
     retime: bool = True
     tau_p: float | None = None
     suite: str = PYBULLET_SUITE
+    base_policy: str = ""
+    perturbation_std: float = 0.1
 
     def __post_init__(self) -> None:
         if self.suite not in SUITES:
             raise InputError(f"suite: expected one of {list(SUITES)}, got {self.suite!r}")
         if self.tau_p is not None:
             check_probability(self.tau_p, "tau_p")
+        if self.base_policy and not (Path(self.base_policy) / "config.json").is_file():
+            raise InputError(f"base_policy: {self.base_policy} has no config.json (a lerobot pretrained_model folder)")
+        if not self.perturbation_std >= 0:
+            raise InputError(f"perturbation_std: expected >= 0, got {self.perturbation_std!r}")
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown:
             raise InputError(f"methods: unknown {unknown}; expected some of {list(METHODS)}")
@@ -259,6 +269,10 @@ def run_episode(
     unfiltered run) labels each executed chunk, in :attr:`EpisodeResult.marks`.
     """
     obs, _ = env.reset(seed=seed)
+    if callable(getattr(policy, "reset", None)):
+        policy.reset()
+    # A learned policy's candidate 0 is its own chunk (seed None); the scripted policy's noise is part of it.
+    own_first = bool(getattr(policy, "own_chunk_first", False))
     method = make_method(env)
     audit_checker = _audit_checker(env)
     result = EpisodeResult(env.family.name, method.name, seed, False, "", 0, 0)
@@ -273,7 +287,7 @@ def run_episode(
             _: State, i: int, obs: dict[str, np.ndarray] = obs, t: int = t, sampling: list[float] = sampling
         ) -> np.ndarray:
             start = time.perf_counter()
-            chunk = policy.sample(obs, candidate_seed(seed, t, i))
+            chunk = policy.sample(obs, None if own_first and i == 0 else candidate_seed(seed, t, i))
             sampling[0] += time.perf_counter() - start
             return chunk
 
@@ -391,6 +405,12 @@ def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[
         from safefilter.integrations.libero.pipeline import make_pair
 
         env, policy = make_pair(family)
+    if config.base_policy:
+        from safefilter.integrations.lerobot.base_policy import LeRobotBasePolicy
+
+        policy = LeRobotBasePolicy.from_pretrained(
+            config.base_policy, K=policy.K, perturbation_std=config.perturbation_std
+        )
     results = []
     try:
         for seed in seeds:
