@@ -33,13 +33,16 @@ def saved_act(tmp_path_factory: pytest.TempPathFactory) -> Path:
     finally:
         env.close()
     widths = {name: value.shape[0] for name, value in observation_features(obs).items()}
+    inputs = {
+        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(widths["observation.state"],)),
+        "observation.joint_vel": PolicyFeature(type=FeatureType.STATE, shape=(widths["observation.joint_vel"],)),
+        "observation.environment_state": PolicyFeature(
+            type=FeatureType.ENV, shape=(widths["observation.environment_state"],)
+        ),
+    }
     config = ACTConfig(
-        input_features={
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(widths["observation.state"],)),
-            "observation.environment_state": PolicyFeature(
-                type=FeatureType.ENV, shape=(widths["observation.environment_state"],)
-            ),
-        },
+        # as lerobot-train makes them from an export: every observation column is an input feature
+        input_features={**inputs, "observation.collision": PolicyFeature(type=FeatureType.STATE, shape=(1,))},
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(7,))},
         normalization_mapping={k: NormalizationMode.MEAN_STD for k in ("STATE", "ENV", "ACTION")},
         chunk_size=10,

@@ -25,6 +25,9 @@ import numpy as np
 from safefilter.core import InputError, check_int, check_real
 from safefilter.integrations.lerobot.dataset import ENVIRONMENT_KEYS, OWN_FEATURES
 
+#: The observation features a LeRobot policy's model reads (besides images, which a suite here does not give).
+READ_FEATURES = ("observation.state", "observation.environment_state")
+
 
 def observation_features(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """One observation of a suite as the exported dataset's features (float32, unbatched).
@@ -68,13 +71,15 @@ class LeRobotBasePolicy:
         if self.K > predicted:
             raise InputError(f"K: {self.K} steps asked of a policy that predicts {predicted}")
         features = getattr(getattr(policy, "config", None), "input_features", None) or {}
-        unknown = [name for name in features if name not in (*OWN_FEATURES.values(), "observation.environment_state")]
-        if unknown:
-            raise InputError(f"policy: reads {unknown}, which a suite's observation does not give (images: none)")
+        images = [name for name in features if name.startswith("observation.images")]
+        if images:
+            raise InputError(f"policy: reads the camera ({images}); train it on an export-lerobot --no-images dataset")
         self.policy = policy.eval()
         self.preprocessor, self.postprocessor = preprocessor, postprocessor
         self.perturbation_std = check_real(perturbation_std, "perturbation_std", 0.0)
-        self._inputs = tuple(features) or ("observation.state", "observation.environment_state")
+        # LeRobot's policies read the robot state, the environment state and the cameras; the dataset's other
+        # observation columns (joint_vel, collision) become input features of the config that no model reads.
+        self._inputs = tuple(name for name in READ_FEATURES if name in features) or READ_FEATURES
         self._cache: tuple[np.ndarray, Any] | None = None
 
     @classmethod
