@@ -41,8 +41,8 @@ def saved_act(tmp_path_factory: pytest.TempPathFactory) -> Path:
         ),
     }
     config = ACTConfig(
-        # as lerobot-train makes them from an export: every observation column is an input feature
-        input_features={**inputs, "observation.collision": PolicyFeature(type=FeatureType.STATE, shape=(1,))},
+        # as lerobot-train makes them from an export: every observation.* column is an input feature
+        input_features=inputs,
         output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(7,))},
         normalization_mapping={k: NormalizationMode.MEAN_STD for k in ("STATE", "ENV", "ACTION")},
         chunk_size=10,
@@ -58,11 +58,7 @@ def saved_act(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     torch.manual_seed(0)
     policy = ACTPolicy(config)
-    stats = {
-        name: {"mean": torch.zeros(width), "std": torch.ones(width)}
-        for name, width in widths.items()
-        if name in ("observation.state", "observation.environment_state")
-    }
+    stats = {name: {"mean": torch.zeros(width), "std": torch.ones(width)} for name, width in widths.items()}
     stats["action"] = {"mean": torch.zeros(7), "std": torch.full((7,), 0.3)}
     pre, post = make_pre_post_processors(config, dataset_stats=stats)
     folder = tmp_path_factory.mktemp("act") / "pretrained_model"

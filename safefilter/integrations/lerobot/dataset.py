@@ -4,7 +4,8 @@ A frame is one control step t of an episode: the observation at x_t and the acti
 
 - ``observation.state``: ``joint_pos`` [rad, m]; ``observation.environment_state``: ``ee_pose``, ``object_poses``
   and ``goal`` side by side (ACT needs an environment state or an image; the feature's ``names`` say which column
-  is which); ``observation.joint_vel`` [rad/s]; ``observation.collision``: the d flag of x_t;
+  is which); ``observation.joint_vel`` [rad/s]; ``safefilter.collision``: the d flag of x_t (outside
+  ``observation.``: lerobot-train makes every ``observation.*`` column a normalised input, and a bool one fails);
   ``observation.images.agentview``: the camera image (PNG), unless ``images=False``;
 - ``action``: the 7-D EEDelta action (unit-free, ±1 is the action space's scale);
 - ``next.reward``, ``next.done``, and the five index columns LeRobot requires.
@@ -70,7 +71,7 @@ def _frames(episode: Episode, where: str, images: bool) -> dict[str, np.ndarray]
     flat = {key: np.asarray(episode.obs[key])[:T].reshape(T, -1) for key in (*OWN_FEATURES, *ENVIRONMENT_KEYS)}
     columns = {feature: flat[key] for key, feature in OWN_FEATURES.items()}
     columns["observation.environment_state"] = np.concatenate([flat[key] for key in ENVIRONMENT_KEYS], axis=1)
-    columns["observation.collision"] = np.asarray(episode.collisions[:T], dtype=bool)
+    columns["safefilter.collision"] = np.asarray(episode.collisions[:T], dtype=bool)
     columns["action"] = np.asarray(episode.actions)
     columns["next.reward"] = np.asarray(episode.rewards, dtype=np.float32)
     columns["next.done"] = np.asarray(episode.dones, dtype=bool)
@@ -87,7 +88,7 @@ def _features(episode: Episode, images: bool) -> dict[str, Any]:
         "observation.state": _vector([f"joint_pos.{i}" for i in range(widths["joint_pos"])], widths["joint_pos"]),
         "observation.environment_state": _vector(env_names, len(env_names)),
         "observation.joint_vel": _vector(None, widths["joint_vel"]),
-        "observation.collision": _vector(None, 1, "bool"),
+        "safefilter.collision": _vector(None, 1, "bool"),
         "action": _vector(list(ACTION_NAMES), 7),
         "next.reward": _vector(None, 1),
         "next.done": _vector(None, 1, "bool"),
@@ -408,7 +409,7 @@ def read_lerobot(root: str | Path) -> list[Episode]:
         frames[IMAGE_KEY] = _decode(data.column(IMAGE_FEATURE).to_pylist())
     optional = {
         name: _column(pa, data, name, root)
-        for name in ("observation.collision", "next.reward", "next.done", "task_index")
+        for name in ("safefilter.collision", "next.reward", "next.done", "task_index")
         if name in names
     }
     tasks = _task_names(pa, pq, root)
@@ -436,7 +437,7 @@ def _episode(
         final = meta.get(f"safefilter/final/{key}") if meta is not None and key != IMAGE_KEY else None
         last = values[end - 1] if final is None else np.asarray(final, dtype=np.float64).reshape(values.shape[1:])
         obs[key] = np.concatenate([values[start:end], last[None]])
-    collisions = optional.get("observation.collision", np.zeros(len(actions)))[start:end].astype(np.float64)
+    collisions = optional.get("safefilter.collision", np.zeros(len(actions)))[start:end].astype(np.float64)
     final_collision = float(meta["safefilter/final/collision"]) if meta is not None else 0.0
     dones = optional.get("next.done", None)
     task_index = int(optional["task_index"][start]) if "task_index" in optional else 0
