@@ -162,3 +162,22 @@ def test_label_a_lerobot_dataset(episodes: list[Episode], tmp_path: Path, capsys
     K = 5
     assert summary["rows"] == summary["main_rows"] == sum(e.length - K + 1 for e in episodes)  # stride 1
     assert main(["label", str(tmp_path / "ds.h5"), "--out", str(tmp_path / "x.h5")]) == 2
+
+
+def test_export_only_the_successful_episodes(
+    episodes: list[Episode], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from dataclasses import replace
+
+    from safefilter.data.rollouts.write import write_episodes
+
+    # one demonstration and one failed episode: only the first is a demonstration to train a policy on
+    mixed = [
+        replace(episodes[0], success=True, failed=False),
+        replace(episodes[1], success=False, failed=True, t_fail=3, failure="drop"),
+    ]
+    write_episodes(tmp_path / "r.h5", mixed)
+    assert main(["export-lerobot", str(tmp_path / "r.h5"), str(tmp_path / "demos"), "--successful-only"]) == 0
+    assert json.loads(capsys.readouterr().out)["total_episodes"] == 1
+    (back,) = read_lerobot(tmp_path / "demos")
+    assert back.seed == episodes[0].seed and back.success

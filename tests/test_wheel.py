@@ -18,6 +18,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+import tomllib
 
 REPO = Path(__file__).resolve().parents[1]
 UV = Path(sys.executable).with_name("uv")
@@ -60,6 +61,21 @@ def _copy_tracked(dst: Path) -> None:
             shutil.copy2(source, dst / name)
 
 
+def _tracked_modules() -> set[str]:
+    """The wheel paths of every module in a folder that pyproject.toml maps into the namespace, and of every package
+    folder below one (which must be mapped too)."""
+    mapped = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    folders = {(REPO / folder).resolve(): package for package, folder in mapped.items()}
+    modules = set()
+    for folder, package in folders.items():
+        for path in folder.glob("*.py"):
+            modules.add(f"{package.replace('.', '/')}/{path.name}")
+        for init in folder.glob("*/__init__.py"):
+            if init.parent.resolve() not in folders:
+                modules.add(f"{package.replace('.', '/')}/{init.parent.name}/__init__.py")
+    return modules
+
+
 @pytest.mark.skipif(not (REPO / ".git").exists() or not UV.exists(), reason="needs the git checkout and .venv's uv")
 def test_the_wheel_ships_the_defaults_and_checks_outside_the_repo(tmp_path: Path) -> None:
     source, wheels, venv, elsewhere = (tmp_path / name for name in ("src", "wheels", "venv", "elsewhere"))
@@ -81,6 +97,8 @@ def test_the_wheel_ships_the_defaults_and_checks_outside_the_repo(tmp_path: Path
         if path.is_file()
     }
     assert expected and shipped == expected
+    modules = {name for name in archive.namelist() if name.endswith(".py")}
+    assert _tracked_modules() <= modules, sorted(_tracked_modules() - modules)  # every package of the tree ships
     assert top_level == {"safefilter", wheel.name.split("-py")[0] + ".dist-info"}  # no generic top-level names
 
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
