@@ -14,6 +14,7 @@ from safefilter.cli import main
 from safefilter.core import CheckpointError, InputError
 from safefilter.eval.closed_loop import (
     ClosedLoopConfig,
+    base_policy_folder,
     checkpoint_profile,
     load_verifier,
     resolved_profile,
@@ -28,6 +29,20 @@ def test_config_refuses_unknown_methods_and_a_missing_checkpoint() -> None:
         ClosedLoopConfig(methods=("oracle",))
     with pytest.raises(InputError, match="checkpoint"):
         ClosedLoopConfig(methods=("layered",))
+
+
+def test_a_lerobot_base_policy_folder_per_family_or_one_for_all(tmp_path: Path) -> None:
+    (tmp_path / "push").mkdir()
+    (tmp_path / "push" / "config.json").write_text("{}")
+    assert base_policy_folder(tmp_path, "push") == tmp_path / "push"
+    # reach has no policy of its own and the folder holds none for all families: refused, naming the field
+    with pytest.raises(InputError, match=r"base_policy: .*\['reach'\]"):
+        ClosedLoopConfig(families=("push", "reach"), methods=("base",), base_policy=str(tmp_path))
+    (tmp_path / "config.json").write_text("{}")  # one policy for every family without its own
+    assert base_policy_folder(tmp_path, "reach") == tmp_path
+    ClosedLoopConfig(families=("push", "reach"), methods=("base",), base_policy=str(tmp_path))
+    with pytest.raises(InputError, match="perturbation_std"):
+        ClosedLoopConfig(methods=("base",), perturbation_std=-0.1)
 
 
 def test_tiny_real_run_is_reproducible_and_the_kinematic_filter_executes_no_violation(tmp_path: Path) -> None:

@@ -69,7 +69,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--base-policy",
         default="",
-        help="a LeRobot pretrained_model folder (lerobot-train on export-lerobot demos) as the base policy instead "
+        help="a LeRobot pretrained_model folder (lerobot-train on export-lerobot demos), or a folder of one per task "
+        "family named by it, as the base policy instead "
         "of the scripted one; needs the lerobot extra (docs/lerobot.md)",
     )
     parser.add_argument(

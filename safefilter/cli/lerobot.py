@@ -22,6 +22,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         action="store_true",
         help="only the episodes that succeeded without a failure event (demonstrations to train a policy on)",
     )
+    parser.add_argument("--families", default="", help="comma-separated task names to export (default: all)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing folder once the new one is done")
     parser.set_defaults(run=run)
 
@@ -34,6 +35,9 @@ def run(args: argparse.Namespace) -> int:
     episodes = iter_episodes(Path(args.rollouts))
     if args.successful_only:
         episodes = (e for e in episodes if e.success and not e.failed)
+    if args.families:
+        wanted = set(args.families.split(","))
+        episodes = (e for e in episodes if e.task in wanted)
     root = export_lerobot(
         episodes,
         args.out,

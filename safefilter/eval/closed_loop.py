@@ -88,7 +88,8 @@ class ClosedLoopConfig:
             ``render_images`` do not apply).
         base_policy: A LeRobot ``pretrained_model`` folder (``lerobot-train`` on ``safefilter export-lerobot``
             demonstrations) that replaces the suite's scripted base policy
-            (:class:`~safefilter.integrations.lerobot.base_policy.LeRobotBasePolicy`; ``""``: the scripted one).
+            (:class:`~safefilter.integrations.lerobot.base_policy.LeRobotBasePolicy`; ``""``: the scripted one), or
+            a folder of one such folder per task family, named by the family (:func:`base_policy_folder`).
         perturbation_std: Noise of a LeRobot base policy's candidates 1..N-1, in its normalised action units.
     """
 
@@ -118,8 +119,15 @@ class ClosedLoopConfig:
             raise InputError(f"suite: expected one of {list(SUITES)}, got {self.suite!r}")
         if self.tau_p is not None:
             check_probability(self.tau_p, "tau_p")
-        if self.base_policy and not (Path(self.base_policy) / "config.json").is_file():
-            raise InputError(f"base_policy: {self.base_policy} has no config.json (a lerobot pretrained_model folder)")
+        if self.base_policy:
+            missing = [
+                f for f in self.families if not (base_policy_folder(self.base_policy, f) / "config.json").is_file()
+            ]
+            if missing:
+                raise InputError(
+                    f"base_policy: {self.base_policy} has no config.json, for itself or for {missing} in "
+                    "subfolders of their names (lerobot pretrained_model folders)"
+                )
         if not self.perturbation_std >= 0:
             raise InputError(f"perturbation_std: expected >= 0, got {self.perturbation_std!r}")
         unknown = [m for m in self.methods if m not in METHODS]
@@ -133,6 +141,13 @@ class ClosedLoopConfig:
             raise InputError("episodes, n_max, workers: expected >= 1; warmup >= 0")
         if any(m in NEEDS_VERIFIER for m in self.methods) and not self.checkpoint:
             raise InputError(f"checkpoint: the methods {list(NEEDS_VERIFIER)} need a verifier checkpoint folder")
+
+
+def base_policy_folder(base_policy: str | Path, family: str) -> Path:
+    """The LeRobot policy folder of ``family``: ``base_policy/family`` when it holds a policy (one per task, as ACT
+    is trained), else ``base_policy`` itself (one policy for every family)."""
+    own = Path(base_policy) / family
+    return own if (own / "config.json").is_file() else Path(base_policy)
 
 
 @dataclass
@@ -409,7 +424,7 @@ def _run_block(args: tuple[ClosedLoopConfig, str, str, list[int]]) -> list[dict[
         from safefilter.integrations.lerobot.base_policy import LeRobotBasePolicy
 
         policy = LeRobotBasePolicy.from_pretrained(
-            config.base_policy, K=policy.K, perturbation_std=config.perturbation_std
+            base_policy_folder(config.base_policy, family), K=policy.K, perturbation_std=config.perturbation_std
         )
     results = []
     try:
