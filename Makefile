@@ -1,5 +1,8 @@
 # `make demo` and `make test` each build .venv on a fresh clone, then run.
 VENV := .venv
+# Python 3.12 where it is installed (pyenv's shim needs PYENV_VERSION to find it): lerobot 0.7.1, which the LeRobot
+# tests need, requires it. Else python3: everything but lerobot works from 3.10, and its tests skip.
+PYTHON ?= $(shell PYENV_VERSION=3.12 python3.12 -c 'import sys; print(sys.executable)' 2>/dev/null || echo python3)
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
@@ -11,7 +14,7 @@ STAMP := $(VENV)/.installed
 # the same file system (a copy, not a link, otherwise) and goes with `make clean`. --system-certs: uv's built-in CA
 # roots reject a TLS-inspecting proxy (as here) that pip, through the system bundle, accepts.
 $(STAMP): pyproject.toml install-overrides.txt
-	python3 -m venv $(VENV)
+	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q uv==0.13.8
 	UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --system-certs --python $(PY) --override install-overrides.txt -e ".[dev,libero]"
 	touch $(STAMP)
