@@ -20,7 +20,7 @@ from safefilter.eval.closed_loop import (
     resolved_profile,
     run_closed_loop,
 )
-from safefilter.eval.report import write_report
+from safefilter.eval.report import _setting, write_report
 from safefilter.paths import DEFAULT_FILTER
 
 
@@ -40,7 +40,8 @@ def test_a_lerobot_base_policy_folder_per_family_or_one_for_all(tmp_path: Path) 
         ClosedLoopConfig(families=("push", "reach"), methods=("base",), base_policy=str(tmp_path))
     (tmp_path / "config.json").write_text("{}")  # one policy for every family without its own
     assert base_policy_folder(tmp_path, "reach") == tmp_path
-    ClosedLoopConfig(families=("push", "reach"), methods=("base",), base_policy=str(tmp_path))
+    config = ClosedLoopConfig(families=("push", "reach"), methods=("base",), base_policy=str(tmp_path))
+    assert f"base policy: the LeRobot policy `{tmp_path}`" in _setting(config)  # the report says which policy ran
     with pytest.raises(InputError, match="perturbation_std"):
         ClosedLoopConfig(methods=("base",), perturbation_std=-0.1)
 

@@ -202,11 +202,17 @@ def plot_bars(summary: dict[str, dict[str, dict[str, float]]], key: str, label: 
 
 def _setting(config: ClosedLoopConfig) -> str:
     """The suite's part of the report's settings line."""
+    policy = (
+        f"base policy: the LeRobot policy `{config.base_policy}` (its own chunk, then perturbations of std "
+        f"{config.perturbation_std}); "
+        if config.base_policy
+        else ""
+    )
     if config.suite != PYBULLET_SUITE:
-        return f"suite: `{config.suite}` (MuJoCo, OSC_POSE controller); first init state: {config.seed_offset}"
+        return f"{policy}suite: `{config.suite}` (MuJoCo, OSC_POSE controller); first init state: {config.seed_offset}"
     return (
-        f"base-policy profile: {resolved_profile(config)}; simulated controller: `{config.limits}`, blend time"
-        f" T_b = {config.blend_s} s; first layout seed: {config.seed_offset}"
+        f"{policy}base-policy profile: {resolved_profile(config)}; simulated controller: `{config.limits}`, blend"
+        f" time T_b = {config.blend_s} s; first layout seed: {config.seed_offset}"
     )
 
 
