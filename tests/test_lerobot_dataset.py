@@ -87,6 +87,23 @@ def test_the_layout_is_what_lerobots_loader_reads(episodes: list[Episode], tmp_p
     assert stats["action"]["count"] == [T] and len(stats["action"]["q99"]) == 7
 
 
+def test_lerobots_own_loader_reads_the_export(
+    episodes: list[Episode], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("lerobot", reason="lerobot (Python >= 3.12; docs/lerobot.md)")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets import LeRobotDataset
+
+    root = export_lerobot(episodes, tmp_path / "ds")
+    dataset = LeRobotDataset("local/ds", root=root)
+    assert len(dataset) == sum(e.length for e in episodes) and dataset.num_episodes == 2 and dataset.fps == 20
+    first = dataset[0]
+    np.testing.assert_allclose(first["observation.state"].numpy(), episodes[0].obs["joint_pos"][0], atol=1e-6)
+    np.testing.assert_allclose(first["action"].numpy(), episodes[0].actions[0], atol=1e-7)
+    assert first["observation.images.agentview"].shape == (3, 64, 64)  # channels first, as LeRobot serves images
+    assert first["task"] == episodes[0].instruction
+
+
 def test_an_existing_folder_is_kept_until_the_new_one_is_complete(episodes: list[Episode], tmp_path: Path) -> None:
     root = export_lerobot(episodes[:1], tmp_path / "ds", images=False)
     with pytest.raises(InputError, match="exists"):
