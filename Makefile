@@ -6,7 +6,7 @@ PYTHON ?= $(shell PYENV_VERSION=3.12 python3.12 -c 'import sys; print(sys.execut
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast lint bench mutants clean
+.PHONY: demo test test-slow lint bench mutants clean
 
 # PyPI has no CPU-only torch: torch pulls ~3 GB of CUDA wheels. pip unpacks from downloaded copies (peak 11.4 GB on
 # disk, 140 s); uv hard-links the unpacked wheels from a cache on the same disk and leaves out triton (peak 6.6 GB,
@@ -22,13 +22,15 @@ $(STAMP): pyproject.toml install-overrides.txt
 demo: $(STAMP)
 	$(PY) -m safefilter demo
 
+# Two pytest workers (pytest-xdist) on CI's 2 cores; the slow cross-checks (2 000 chunks against PyBullet, ~2 min)
+# run in their own step, `make test-slow` (one per worker), which .ci/run calls after `make test`.
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(PY) tools/import_contract.py
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 -m "not slow"
 
-test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -n 2 -m slow
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
