@@ -95,6 +95,15 @@ def test_a_refused_or_missing_policy_names_the_field(saved_act: Path, tmp_path: 
         LeRobotBasePolicy.from_pretrained(tmp_path)
     with pytest.raises(sf.InputError, match="K: 11 steps .* predicts 10"):
         LeRobotBasePolicy.from_pretrained(saved_act, K=11)
+    broken = LeRobotBasePolicy.from_pretrained(saved_act, K=K)
+    broken.postprocessor = lambda chunk: chunk * float("inf")  # e.g. a zero std in the stats
+    env, _ = env_and_policy("reach")
+    try:
+        obs, _ = env.reset(seed=0)
+    finally:
+        env.close()
+    with pytest.raises(sf.InputError, match="postprocessor: expected a finite"):
+        broken.sample(obs, None)
     with pytest.raises(sf.InputError, match="obs: missing object_poses, goal"):
         observation_features({"joint_pos": np.zeros(9), "joint_vel": np.zeros(9), "ee_pose": np.zeros(7)})
 

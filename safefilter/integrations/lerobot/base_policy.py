@@ -124,6 +124,9 @@ class LeRobotBasePolicy:
             chunk = chunk + torch.as_tensor(noise, dtype=chunk.dtype)
         out = self.postprocessor(chunk)
         physical = np.asarray(out.detach().cpu().numpy() if hasattr(out, "detach") else out, dtype=np.float64)
+        if physical.ndim != 3 or not np.all(np.isfinite(physical)):
+            # Clipping would turn an inf into a full-scale action: a broken post-processor is refused instead.
+            raise InputError(f"postprocessor: expected a finite (1, S, A) chunk, got shape {physical.shape}")
         return np.clip(physical[0, : self.K], -1.0, 1.0)
 
     def _normalised(self, obs: dict[str, np.ndarray]) -> Any:
