@@ -11,9 +11,7 @@ import pytest
 pytest.importorskip("lerobot", reason="lerobot (Python >= 3.12; docs/lerobot.md)")
 torch = pytest.importorskip("torch")
 
-from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature  # noqa: E402
-from lerobot.policies.act.configuration_act import ACTConfig  # noqa: E402
-from lerobot.policies.act.modeling_act import ACTPolicy  # noqa: E402
+from _act import tiny_act  # noqa: E402
 from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
 
 import safefilter as sf  # noqa: E402
@@ -33,31 +31,9 @@ def saved_act(tmp_path_factory: pytest.TempPathFactory) -> Path:
     finally:
         env.close()
     widths = {name: value.shape[0] for name, value in observation_features(obs).items()}
-    inputs = {
-        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(widths["observation.state"],)),
-        "observation.joint_vel": PolicyFeature(type=FeatureType.STATE, shape=(widths["observation.joint_vel"],)),
-        "observation.environment_state": PolicyFeature(
-            type=FeatureType.ENV, shape=(widths["observation.environment_state"],)
-        ),
-    }
-    config = ACTConfig(
-        # as lerobot-train makes them from an export: every observation.* column is an input feature
-        input_features=inputs,
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(7,))},
-        normalization_mapping={k: NormalizationMode.MEAN_STD for k in ("STATE", "ENV", "ACTION")},
-        chunk_size=10,
-        n_action_steps=K,
-        dim_model=32,
-        dim_feedforward=64,
-        n_heads=2,
-        n_encoder_layers=1,
-        n_decoder_layers=1,
-        use_vae=False,
-        pretrained_backbone_weights=None,
-        device="cpu",
-    )
-    torch.manual_seed(0)
-    policy = ACTPolicy(config)
+    # as lerobot-train makes them from an export: every observation.* column is an input feature
+    policy = tiny_act(widths, 7, chunk_size=10, n_action_steps=K)
+    config = policy.config
     stats = {name: {"mean": torch.zeros(width), "std": torch.ones(width)} for name, width in widths.items()}
     stats["action"] = {"mean": torch.zeros(7), "std": torch.full((7,), 0.3)}
     pre, post = make_pre_post_processors(config, dataset_stats=stats)

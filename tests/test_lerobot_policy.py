@@ -9,8 +9,7 @@ import pytest
 pytest.importorskip("lerobot", reason="lerobot (Python >= 3.12; docs/lerobot.md)")
 torch = pytest.importorskip("torch")
 
-from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature  # noqa: E402
-from lerobot.policies.act.configuration_act import ACTConfig  # noqa: E402
+from _act import tiny_act  # noqa: E402
 from lerobot.policies.act.modeling_act import ACTPolicy  # noqa: E402
 from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
 
@@ -26,29 +25,8 @@ def _act(action_std: float, **overrides: object) -> tuple[ACTPolicy, object, obj
     normalisation centres its output on the Panda's home pose (fingers half open) with ``action_std`` [rad] per unit."""
     home = sf.Robot.from_preset("panda").home.copy()
     home[7:] = 0.02  # the home pose has the fingers at their upper limit
-    config = ACTConfig(
-        input_features={
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(9,)),
-            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(ENV_DIM,)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(9,))},
-        normalization_mapping={
-            "STATE": NormalizationMode.MEAN_STD,
-            "ENV": NormalizationMode.MEAN_STD,
-            "ACTION": NormalizationMode.MEAN_STD,
-        },
-        **{"chunk_size": 10, "n_action_steps": K, **overrides},
-        dim_model=32,
-        dim_feedforward=64,
-        n_heads=2,
-        n_encoder_layers=1,
-        n_decoder_layers=1,
-        use_vae=False,
-        pretrained_backbone_weights=None,
-        device="cpu",
-    )
-    torch.manual_seed(0)
-    policy = ACTPolicy(config).eval()
+    policy = tiny_act({"observation.state": 9, "observation.environment_state": ENV_DIM}, 9, **overrides)
+    config = policy.config
     stats = {
         "observation.state": {"mean": torch.tensor(home, dtype=torch.float32), "std": torch.ones(9)},
         "observation.environment_state": {"mean": torch.zeros(ENV_DIM), "std": torch.ones(ENV_DIM)},
