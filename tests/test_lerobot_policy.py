@@ -101,3 +101,14 @@ def test_policies_a_chunk_call_cannot_serve_are_refused() -> None:
         chunk_steps(History())
     with pytest.raises(sf.InputError, match="no predict_action_chunk"):
         chunk_steps(object())
+
+
+def test_a_non_finite_post_processed_chunk_is_never_served() -> None:
+    wrapped, _, home = _filtered(action_std=0.01)
+    wrapped.postprocessor = lambda chunk: chunk * float("inf")  # e.g. a zero std in the dataset's stats
+    served = wrapped.select_action(_observation(home))
+    decision = wrapped.last_decision
+    # every candidate raised InputError ("postprocessor: expected a finite ..."): the scheduler holds
+    assert decision.used_hold and not any(c.kinematic_passed for c in decision.candidates)
+    assert bool(torch.isfinite(served).all())
+    np.testing.assert_allclose(served.numpy()[0], home, atol=1e-6)  # the hold keeps the arm where it is

@@ -24,6 +24,7 @@ import numpy as np
 
 from safefilter.core import InputError, check_int, check_real
 from safefilter.integrations.lerobot.dataset import ENVIRONMENT_KEYS, OWN_FEATURES
+from safefilter.integrations.lerobot.policy import checked_chunk, chunk_steps, perturbed, physical_steps
 
 #: The observation features a LeRobot policy's model reads (besides images, which a suite here does not give).
 READ_FEATURES = ("observation.state", "observation.environment_state")
@@ -64,8 +65,6 @@ class LeRobotBasePolicy:
     def __init__(
         self, policy: Any, preprocessor: Any, postprocessor: Any, K: int = 5, perturbation_std: float = 0.1
     ) -> None:
-        from safefilter.integrations.lerobot.policy import chunk_steps
-
         predicted, _ = chunk_steps(policy)
         self.K = check_int(K, "K", 1)
         if self.K > predicted:
@@ -116,18 +115,11 @@ class LeRobotBasePolicy:
 
     def sample(self, obs: dict[str, np.ndarray], seed: int | None) -> np.ndarray:
         """A (K, 7) EEDelta chunk for ``obs``: the policy's own (``seed=None``) or a seeded perturbation of it."""
-        import torch
 
         chunk = self._normalised(obs)
-        if seed is not None and self.perturbation_std > 0:
-            noise = np.random.default_rng(seed).normal(0.0, self.perturbation_std, tuple(chunk.shape))
-            chunk = chunk + torch.as_tensor(noise, dtype=chunk.dtype)
-        out = self.postprocessor(chunk)
-        physical = np.asarray(out.detach().cpu().numpy() if hasattr(out, "detach") else out, dtype=np.float64)
-        if physical.ndim != 3 or not np.all(np.isfinite(physical)):
-            # Clipping would turn an inf into a full-scale action: a broken post-processor is refused instead.
-            raise InputError(f"postprocessor: expected a finite (1, S, A) chunk, got shape {physical.shape}")
-        return np.clip(physical[0, : self.K], -1.0, 1.0)
+        if seed is not None:
+            chunk = perturbed(chunk, self.perturbation_std, seed)
+        return np.clip(physical_steps(self.postprocessor, chunk, self.K), -1.0, 1.0)
 
     def _normalised(self, obs: dict[str, np.ndarray]) -> Any:
         """The policy's (1, S, A) chunk in normalised units; one call per distinct observation."""
@@ -140,9 +132,5 @@ class LeRobotBasePolicy:
         batch = {name: torch.as_tensor(features[name])[None] for name in self._inputs}
         with torch.inference_mode():
             chunk = self.policy.predict_action_chunk(self.preprocessor(batch))
-        if not isinstance(chunk, torch.Tensor) or chunk.ndim != 3 or chunk.shape[0] != 1:
-            raise InputError(f"policy.predict_action_chunk: expected a (1, S, A) tensor, got {type(chunk).__name__}")
-        if not bool(torch.isfinite(chunk).all()):
-            raise InputError("policy.predict_action_chunk: NaN or inf in the chunk")
-        self._cache = (key, chunk.detach())
+        self._cache = (key, checked_chunk(chunk, self.K))
         return self._cache[1]

@@ -61,6 +61,48 @@ def chunk_steps(policy: Any) -> tuple[int, int]:
     return predicted, int(getattr(config, "n_action_steps", predicted))
 
 
+def checked_chunk(chunk: Any, steps: int) -> Any:
+    """``predict_action_chunk``'s output for one observation, refused unless a finite (1, S >= steps, A) tensor.
+
+    Raises:
+        InputError: naming ``policy.predict_action_chunk``.
+    """
+    import torch
+
+    if not isinstance(chunk, torch.Tensor) or chunk.ndim != 3 or chunk.shape[0] != 1:
+        shape = tuple(chunk.shape) if hasattr(chunk, "shape") else type(chunk).__name__
+        raise InputError(f"policy.predict_action_chunk: expected a (1, S, A) tensor (one observation), got {shape}")
+    if chunk.shape[1] < steps:
+        raise InputError(f"policy.predict_action_chunk: {chunk.shape[1]} steps, fewer than its {steps} executed")
+    if not bool(torch.isfinite(chunk).all()):
+        raise InputError("policy.predict_action_chunk: NaN or inf in the chunk")
+    return chunk.detach()
+
+
+def perturbed(chunk: Any, std: float, seed: Any) -> Any:
+    """``chunk`` plus Gaussian noise of ``std`` (normalised units) drawn from ``seed``; the chunk itself at std 0."""
+    if std <= 0:
+        return chunk
+    import torch
+
+    noise = np.random.default_rng(seed).normal(0.0, std, tuple(chunk.shape))
+    return chunk + torch.as_tensor(noise, dtype=chunk.dtype)
+
+
+def physical_steps(postprocessor: Callable[[Any], Any] | None, chunk: Any, steps: int) -> np.ndarray:
+    """A normalised (1, S, A) chunk -> its first ``steps`` actions (steps, A) in physical units.
+
+    Raises:
+        InputError: naming ``postprocessor`` when its output is not a finite (1, S, A) array.
+    """
+    out = postprocessor(chunk) if postprocessor is not None else chunk
+    physical = np.asarray(out.detach().cpu().numpy() if hasattr(out, "detach") else out, dtype=np.float64)
+    if physical.ndim != 3 or not np.all(np.isfinite(physical)):
+        # A non-finite action must not reach a clip or a filter that could make it look like a valid one.
+        raise InputError(f"postprocessor: expected a finite (1, S, A) chunk, got shape {physical.shape}")
+    return physical[0, :steps]
+
+
 class FilteredPolicy:
     """A LeRobot chunking policy whose chunks pass the safety filter before they run.
 
@@ -128,14 +170,8 @@ class FilteredPolicy:
         call, self.calls = self.calls, self.calls + 1
 
         def sample(state: State, i: int) -> np.ndarray:
-            chunk = normalised
-            if i > 0 and self.perturbation_std > 0:
-                import torch
-
-                rng = np.random.default_rng((self.seed, call, i))
-                noise = rng.normal(0.0, self.perturbation_std, tuple(normalised.shape))
-                chunk = normalised + torch.as_tensor(noise, dtype=normalised.dtype)
-            physical = self._physical(chunk)
+            chunk = normalised if i == 0 else perturbed(normalised, self.perturbation_std, (self.seed, call, i))
+            physical = physical_steps(self.postprocessor, chunk, self.execution_steps)
             return physical if self.to_filter is None else np.asarray(self.to_filter(physical, state))
 
         decision = self.scheduler.step(sample, state)
@@ -149,21 +185,4 @@ class FilteredPolicy:
 
         batch = self.preprocessor(observation) if self.preprocessor is not None else observation
         with torch.inference_mode():
-            chunk = self.policy.predict_action_chunk(batch)
-        if not isinstance(chunk, torch.Tensor) or chunk.ndim != 3 or chunk.shape[0] != 1:
-            shape = tuple(chunk.shape) if hasattr(chunk, "shape") else type(chunk).__name__
-            raise InputError(f"policy.predict_action_chunk: expected a (1, S, A) tensor (one observation), got {shape}")
-        if chunk.shape[1] < self.execution_steps:
-            raise InputError(
-                f"policy.predict_action_chunk: {chunk.shape[1]} steps, fewer than its {self.execution_steps} executed"
-            )
-        if not bool(torch.isfinite(chunk).all()):
-            raise InputError("policy.predict_action_chunk: NaN or inf in the chunk")
-        return chunk.detach()
-
-    def _physical(self, chunk: Any) -> np.ndarray:
-        """A normalised (1, S, A) chunk -> its executed steps (K, A) in physical units."""
-        out = self.postprocessor(chunk) if self.postprocessor is not None else chunk
-        return np.asarray(out.detach().cpu().numpy() if hasattr(out, "detach") else out, dtype=np.float64)[
-            0, : self.execution_steps
-        ]
+            return checked_chunk(self.policy.predict_action_chunk(batch), self.execution_steps)
