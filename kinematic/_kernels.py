@@ -116,8 +116,14 @@ def segment_motion_bounds(
     pair_b: np.ndarray,
     mask_a: np.ndarray,
     mask_b: np.ndarray,
+    placements: np.ndarray,
+    local_axes: np.ndarray,
 ) -> np.ndarray:
     """Per-pair motion bounds (K, P) [m] of each segment, tightened by the configuration at its start.
+
+    A revolute joint's reach is measured from its axis, not from its origin, where the joint's axis is known
+    (``local_axes`` non-zero): a point turns about the axis on a circle whose radius is its distance from the axis,
+    and only the joints below can change that distance.
 
     Args:
         dq_abs: |q_k - q_{k-1}| of each segment (K, nq).
@@ -132,6 +138,8 @@ def segment_motion_bounds(
         pair_b: Second geometry of each pair (P,).
         mask_a: Joints on a's chain and not on b's (P, nq).
         mask_b: Joints on b's chain and not on a's (P, nq).
+        placements: Joint placements at q_0..q_{K-1} (>= K, J, 4, 4) in the world frame.
+        local_axes: Unit axis of each joint in its own frame (J, 3); zero where it is not known.
     """
     n_steps, nq = dq_abs.shape
     n_geometries, n_pairs = coefficients.shape[0], pair_a.shape[0]
@@ -148,7 +156,17 @@ def segment_motion_bounds(
                     dx = centers[0, k, g] - origins[k, o, 0]
                     dy = centers[1, k, g] - origins[k, o, 1]
                     dz = centers[2, k, g] - origins[k, o, 2]
-                    reach = math.sqrt(dx * dx + dy * dy + dz * dz) + sphere_radius[g]
+                    r = placements[k, o]
+                    ax, ay, az = local_axes[o, 0], local_axes[o, 1], local_axes[o, 2]
+                    wx = r[0, 0] * ax + r[0, 1] * ay + r[0, 2] * az
+                    wy = r[1, 0] * ax + r[1, 1] * ay + r[1, 2] * az
+                    wz = r[2, 0] * ax + r[2, 1] * ay + r[2, 2] * az
+                    # |(c - o) x w|: the distance from the axis (|c - o| when the axis is unknown, w = 0).
+                    cx, cy, cz = dy * wz - dz * wy, dz * wx - dx * wz, dx * wy - dy * wx
+                    if wx * wx + wy * wy + wz * wz > 0.5:
+                        reach = math.sqrt(cx * cx + cy * cy + cz * cz) + sphere_radius[g]
+                    else:
+                        reach = math.sqrt(dx * dx + dy * dy + dz * dz) + sphere_radius[g]
                     for i in range(nq):
                         if below[g, j, i] != 0.0:
                             reach += coefficients[g, i] * dq_abs[k, i]
@@ -243,3 +261,117 @@ def joint_placements(
                         + parent[r, 2] * local[2, col]
                         + parent[r, 3] * local[3, col]
                     )
+
+
+@numba.njit(cache=True, fastmath=False)
+def sweep_select(
+    segment: np.ndarray,
+    pair: np.ndarray,
+    s_lo: np.ndarray,
+    width: np.ndarray,
+    d_lo: np.ndarray,
+    d_hi: np.ndarray,
+    motion: np.ndarray,
+    pair_margin: np.ndarray,
+    found: np.ndarray,
+    resolution_m: float,
+) -> tuple[np.ndarray, ...]:
+    """One level of the sweep's bisection: which intervals stay open, and their midpoints.
+
+    An interval of width w on segment s, pair p, with end distances d_lo, d_hi is certified when
+    d_lo + d_hi - M[s, p] w > 2 m_p (written so that NaN stays open); an open one below ``resolution_m`` is
+    unresolved; the others are bisected. Intervals of a (segment, pair) already ``found`` drop out.
+
+    Returns:
+        ``(unresolved, bound_unresolved, segment, pair, s_lo, width, d_lo, d_hi, bound, midpoint_segment,
+        midpoint_s, inverse)``: the indices of the unresolved intervals and their bounds M w; the open intervals
+        to bisect, sorted by midpoint, with their bounds; the distinct midpoints (segment, fraction) and, per
+        interval, the index of its midpoint.
+    """
+    n = segment.shape[0]
+    keep = np.empty(n, np.int64)
+    unresolved = np.empty(n, np.int64)
+    bounds = np.empty(n)
+    n_keep = n_unresolved = 0
+    for i in range(n):
+        s, p = segment[i], pair[i]
+        if found[s, p]:
+            continue
+        b = motion[s, p] * width[i]
+        if d_lo[i] + d_hi[i] - b > 2.0 * pair_margin[p]:
+            continue
+        bounds[i] = b
+        if b < resolution_m:
+            unresolved[n_unresolved] = i
+            n_unresolved += 1
+        else:
+            keep[n_keep] = i
+            n_keep += 1
+    keep = keep[:n_keep]
+    # Sorted by (segment, midpoint fraction); equal midpoints are then adjacent. Equality is tested on the values
+    # themselves, never on the sort key, so that two midpoints can never be merged into one.
+    mids = np.empty(n_keep)
+    codes = np.empty(n_keep)
+    for j in range(n_keep):
+        i = keep[j]
+        mids[j] = s_lo[i] + 0.5 * width[i]
+        codes[j] = segment[i] + mids[j]
+    order = np.argsort(codes, kind="mergesort")
+    keep = keep[order]
+    mids = mids[order]
+    inverse = np.empty(n_keep, np.int64)
+    midpoint_segment = np.empty(n_keep, np.int64)
+    midpoint_s = np.empty(n_keep)
+    n_mid = 0
+    for j in range(n_keep):
+        i = keep[j]
+        if n_mid == 0 or segment[i] != midpoint_segment[n_mid - 1] or mids[j] != midpoint_s[n_mid - 1]:
+            midpoint_segment[n_mid] = segment[i]
+            midpoint_s[n_mid] = mids[j]
+            n_mid += 1
+        inverse[j] = n_mid - 1
+    return (
+        unresolved[:n_unresolved],
+        bounds[unresolved[:n_unresolved]],
+        segment[keep],
+        pair[keep],
+        s_lo[keep],
+        width[keep],
+        d_lo[keep],
+        d_hi[keep],
+        bounds[keep],
+        midpoint_segment[:n_mid],
+        midpoint_s[:n_mid],
+        inverse,
+    )
+
+
+@numba.njit(cache=True, fastmath=False)
+def sweep_children(
+    segment: np.ndarray,
+    pair: np.ndarray,
+    s_lo: np.ndarray,
+    width: np.ndarray,
+    d_lo: np.ndarray,
+    d_hi: np.ndarray,
+    d_mid: np.ndarray,
+) -> tuple[np.ndarray, ...]:
+    """Both halves of every bisected interval: (segment, pair, s_lo, width, d_lo, d_hi) of the next level."""
+    n = segment.shape[0]
+    out_segment = np.empty(2 * n, np.int64)
+    out_pair = np.empty(2 * n, np.int64)
+    out_s = np.empty(2 * n)
+    out_width = np.empty(2 * n)
+    out_lo = np.empty(2 * n)
+    out_hi = np.empty(2 * n)
+    for i in range(n):
+        half = 0.5 * width[i]
+        for side in range(2):
+            j = 2 * i + side
+            out_segment[j] = segment[i]
+            out_pair[j] = pair[i]
+            out_width[j] = half
+            out_s[j] = s_lo[i] + side * half
+            out_lo[j] = d_lo[i] if side == 0 else d_mid[i]
+            out_hi[j] = d_mid[i] if side == 0 else d_hi[i]
+    return out_segment, out_pair, out_s, out_width, out_lo, out_hi

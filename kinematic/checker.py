@@ -24,7 +24,7 @@ from safefilter.kinematic.collision import CollisionModel
 from safefilter.kinematic.limits import AccelerationLimit, BrakingLimit, PositionLimit, VelocityLimit
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
-from safefilter.kinematic.sweep import SweepBudget, SweepStats, sweep_segment
+from safefilter.kinematic.sweep import SweepBudget, SweepStats, sweep_segments
 
 # Exact pair-distance evaluations the sweep may spend per check: far more than a policy's chunk needs, and the bound
 # that stops a huge step from bisecting for minutes (it is rejected instead).
@@ -346,38 +346,27 @@ class KinematicChecker:
             stats = SweepStats()
             budget = SweepBudget(self.sweep_max_evaluations)
             open_ = ~(distance[:-1] + distance[1:] - motion > 2.0 * margin) & ~in_collision[:-1] & ~in_collision[1:]
-            for s in np.nonzero(open_.any(axis=1))[0]:
-                pairs = np.nonzero(open_[s])[0]
-                hits = sweep_segment(
-                    collision,
-                    path[s],
-                    path[s + 1],
-                    pairs,
-                    distance[s, pairs],
-                    distance[s + 1, pairs],
-                    motion[s, pairs],
-                    self.sweep_resolution_m,
-                    stats,
-                    budget,
-                )
-                for hit in hits:
-                    kind = ViolationKind.SWEEP_BUDGET if hit.budget_exhausted else collision.pair_kind[hit.pair]
-                    if hit.budget_exhausted:
-                        detail = f"not certified: the sweep's {self.sweep_max_evaluations} evaluations were spent"
-                    else:
-                        detail = "" if hit.certified_collision else "not certified: lower bound"
-                    reasons.append(
-                        Violation(
-                            kind,
-                            step=int(s) + 1,
-                            pair=collision.pair_names[hit.pair],
-                            amount=hit.distance,
-                            segment=True,
-                            s=hit.s,
-                            detail=detail,
-                        )
+            hits = sweep_segments(
+                collision, path, open_, distance, motion, self.sweep_resolution_m, stats=stats, budget=budget
+            )
+            for hit in hits:
+                kind = ViolationKind.SWEEP_BUDGET if hit.budget_exhausted else collision.pair_kind[hit.pair]
+                if hit.budget_exhausted:
+                    detail = f"not certified: the sweep's {self.sweep_max_evaluations} evaluations were spent"
+                else:
+                    detail = "" if hit.certified_collision else "not certified: lower bound"
+                reasons.append(
+                    Violation(
+                        kind,
+                        step=hit.segment + 1,
+                        pair=collision.pair_names[hit.pair],
+                        amount=hit.distance,
+                        segment=True,
+                        s=hit.s,
+                        detail=detail,
                     )
-                    flags[s] = True
+                )
+                flags[hit.segment] = True
             min_distance = min(min_distance, stats.min_distance)
         return _closest_per_link_pair(reasons), min_distance, time.perf_counter() - t_sweep
 

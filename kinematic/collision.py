@@ -161,6 +161,8 @@ class CollisionModel:
             self._box_half[gid] = 0.5 * (np.array(box.max_) - np.array(box.min_))
         self._placements = np.tile(np.eye(4), (1, model.njoints, 1, 1))
         self._chain = _compiled_chain(model)
+        # Without the compiled chain the axes are unknown (zero): the motion bounds then measure from joint origins.
+        self._local_axes = self._chain[3] if self._chain is not None else np.zeros((model.njoints, 3))
         self._build_motion_bounds()
         self._pose_version = -1
         self._object_versions: dict[int, int] = {}
@@ -442,6 +444,9 @@ class CollisionModel:
             centers: Bounding-sphere centres at q_0..q_K, shape (3, K+1, G) (from :meth:`broadphase`).
             origins: Joint origins at q_0..q_K, shape (K+1, J, 3).
         """
+        # The joint axes at each segment's start: one compiled forward kinematics over q_0..q_{K-1} (the buffer
+        # it writes is the broadphase's, whose results are copies).
+        placements = self.joint_placements(path[:-1])
         return _kernels.segment_motion_bounds(
             np.abs(np.diff(path, axis=0)),
             centers,
@@ -455,6 +460,8 @@ class CollisionModel:
             self.pair_b,
             self._pair_mask_a,
             self._pair_mask_b,
+            placements,
+            self._local_axes,
         )
 
     @staticmethod

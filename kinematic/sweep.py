@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from safefilter.kinematic import _kernels
 from safefilter.kinematic.collision import CollisionModel
 
 
@@ -40,6 +41,7 @@ class SegmentHit:
         certified_collision: True when a configuration closer than the margin was found; False when the bound
             could not be resolved above the margin within ``resolution_m`` or the budget.
         budget_exhausted: True when the pair was left open because the :class:`SweepBudget` was spent.
+        segment: Index s of the segment q_s -> q_{s+1}.
     """
 
     pair: int
@@ -47,6 +49,7 @@ class SegmentHit:
     distance: float
     certified_collision: bool
     budget_exhausted: bool = False
+    segment: int = 0
 
 
 @dataclass
@@ -74,76 +77,109 @@ class SweepBudget:
         return self.used >= self.max_evaluations
 
 
-def sweep_segment(
+def sweep_segments(
     collision: CollisionModel,
-    q_start: np.ndarray,
-    q_end: np.ndarray,
-    pairs: np.ndarray,
-    d_start: np.ndarray,
-    d_end: np.ndarray,
+    path: np.ndarray,
+    open_: np.ndarray,
+    distance: np.ndarray,
     motion: np.ndarray,
     resolution_m: float = 1e-4,
     stats: SweepStats | None = None,
     budget: SweepBudget | None = None,
 ) -> list[SegmentHit]:
-    """Certify ``pairs`` on the segment q_start -> q_end, or report where they may collide.
+    """Certify the open (segment, pair) entries of a path, or report where they may collide.
+
+    All segments are bisected together, level by level, as flat arrays: one level's intervals of every segment
+    and pair are tested in one vectorised pass, and their midpoints are placed once each. Before coal runs at a
+    midpoint, the broadphase's sphere and box bounds there are tried: a pair whose bound alone already certifies
+    both halves of its interval (:math:`\\underline{d}_{mid} > 2m + M w / 2 - \\min(d_{lo}, d_{hi})` for an
+    interval of width w) takes the bound, which is a valid lower bound, and costs no exact evaluation.
 
     Args:
         collision: The compiled collision model.
-        q_start: Configuration at s = 0.
-        q_end: Configuration at s = 1.
-        pairs: Pair indices to certify (those the end distances alone did not clear).
-        d_start: Their signed distances (or lower bounds) at s = 0 [m].
-        d_end: Their signed distances (or lower bounds) at s = 1 [m].
-        motion: Their motion bounds M over the whole segment [m].
+        path: q_0..q_K, shape (K+1, nq).
+        open_: The (segment, pair) entries the end distances did not clear, shape (K, P) bool.
+        distance: Signed distances (or lower bounds) at q_0..q_K [m], shape (K+1, P).
+        motion: Motion bounds M of each segment and pair [m], shape (K, P).
         resolution_m: Smallest bound M worth bisecting [m].
-        stats: Collects the smallest midpoint distance across calls.
-        budget: The work bound shared by the check's segments; unbounded when None.
+        stats: Collects the smallest exact midpoint distance.
+        budget: The work bound of the check, in exact pair-distance evaluations; unbounded when None.
 
     Returns:
-        One :class:`SegmentHit` per pair that is not certified free; empty when the segment is certified.
+        One :class:`SegmentHit` per (segment, pair) that is not certified free; empty when all are certified.
     """
     stats = stats if stats is not None else SweepStats()
-    margin = collision.pair_margin[pairs]
-    found = np.zeros(len(pairs), dtype=bool)  # pairs already reported on this segment
+    pair_margin = collision.pair_margin
+    found = np.zeros(open_.shape, dtype=bool)  # (segment, pair) already reported
     hits: list[SegmentHit] = []
-    # Each interval: (s_lo, s_hi, positions into `pairs`, d_lo, d_hi).
-    level = [(0.0, 1.0, np.arange(len(pairs)), d_start, d_end)]
-    while level:
-        next_level = []
-        for s_lo, s_hi, index, d_lo, d_hi in level:
-            keep = ~found[index]
-            index, d_lo, d_hi = index[keep], d_lo[keep], d_hi[keep]
-            bound = motion[index] * (s_hi - s_lo)
-            open_ = ~(d_lo + d_hi - bound > 2.0 * margin[index])
-            if not open_.any():
-                continue
-            unresolved = open_ & (bound < resolution_m)
-            s_mid = 0.5 * (s_lo + s_hi)
-            for i in np.nonzero(unresolved)[0]:
-                lower = 0.5 * (d_lo[i] + d_hi[i] - bound[i])
-                hits.append(SegmentHit(int(pairs[index[i]]), s_mid, float(lower), False))
-                found[index[i]] = True
-            todo = open_ & ~unresolved
-            if not todo.any():
-                continue
-            index, d_lo, d_hi = index[todo], d_lo[todo], d_hi[todo]
-            if budget is not None:
-                if budget.used + len(index) > budget.max_evaluations:
-                    for i in range(len(index)):
-                        lower = 0.5 * (d_lo[i] + d_hi[i] - motion[index[i]] * (s_hi - s_lo))
-                        hits.append(SegmentHit(int(pairs[index[i]]), s_mid, float(lower), False, True))
-                    found[index] = True
-                    budget.used = budget.max_evaluations
-                    continue
-                budget.used += len(index)
-            d_mid = collision.distances(q_start + s_mid * (q_end - q_start), pairs[index])
-            stats.min_distance = min(stats.min_distance, float(d_mid.min()))
-            colliding = ~(d_mid >= margin[index])
-            for i in np.nonzero(colliding)[0]:
-                hits.append(SegmentHit(int(pairs[index[i]]), s_mid, float(d_mid[i]), True))
-                found[index[i]] = True
-            next_level.append((s_lo, s_mid, index, d_lo, d_mid))
-            next_level.append((s_mid, s_hi, index, d_mid, d_hi))
-        level = next_level
+    segment, pair = np.nonzero(open_)
+    # One row per interval: its segment, pair, start fraction, width and end distances.
+    s_lo, width = np.zeros(len(segment)), np.ones(len(segment))
+    d_lo, d_hi = distance[segment, pair], distance[segment + 1, pair]
+    while len(segment):
+        level = (segment, pair, s_lo, width, d_lo, d_hi)
+        (unresolved, unresolved_bound, segment, pair, s_lo, width, d_lo, d_hi, bound, mid_segment, mid_s, inverse) = (
+            _kernels.sweep_select(*level, motion, pair_margin, found, resolution_m)
+        )
+        if len(unresolved):
+            # Rare: a pair that no bisection resolves above its margin (a graze, or a NaN bound).
+            l_segment, l_pair, l_s, l_width, l_lo, l_hi = (a[unresolved] for a in level)
+            lower = 0.5 * (l_lo + l_hi - unresolved_bound)
+            every = np.ones(len(unresolved), dtype=bool)
+            _report(hits, found, l_segment, l_pair, l_s + 0.5 * l_width, lower, every, certified=False)
+            keep = ~found[segment, pair]
+            segment, pair, s_lo, width, d_lo, d_hi, bound, inverse = (
+                a[keep] for a in (segment, pair, s_lo, width, d_lo, d_hi, bound, inverse)
+            )
+        if not len(segment):
+            break
+        s_mid = s_lo + 0.5 * width
+        q_mid = path[mid_segment] + mid_s[:, None] * (path[mid_segment + 1] - path[mid_segment])
+        margin = pair_margin[pair]
+        d_mid = collision.broadphase(q_mid)[0][inverse, pair]
+        exact = ~(d_mid > 2.0 * margin + 0.5 * bound - np.minimum(d_lo, d_hi))
+        exact_index = np.nonzero(exact)[0]
+        if budget is not None and budget.used + len(exact_index) > budget.max_evaluations:
+            lower = 0.5 * (d_lo + d_hi - bound)
+            _report(hits, found, segment, pair, s_mid, lower, exact, certified=False, budget_exhausted=True)
+            budget.used = budget.max_evaluations
+            exact_index = exact_index[:0]
+        elif budget is not None:
+            budget.used += len(exact_index)
+        if len(exact_index):
+            # The intervals come sorted by midpoint: each midpoint's exact rows are one contiguous run.
+            groups = inverse[exact_index]
+            cuts = np.nonzero(np.diff(groups))[0] + 1
+            for rows in np.split(exact_index, cuts):
+                d_mid[rows] = collision.distances(q_mid[inverse[rows[0]]], pair[rows])
+            stats.min_distance = min(stats.min_distance, float(d_mid[exact_index].min()))
+            colliding = np.zeros(len(segment), dtype=bool)
+            colliding[exact_index] = ~(d_mid[exact_index] >= margin[exact_index])
+            if colliding.any():
+                _report(hits, found, segment, pair, s_mid, d_mid, colliding, certified=True)
+        # Both halves of every bisected interval; a reported pair drops out at the next level.
+        segment, pair, s_lo, width, d_lo, d_hi = _kernels.sweep_children(segment, pair, s_lo, width, d_lo, d_hi, d_mid)
     return hits
+
+
+def _report(
+    hits: list[SegmentHit],
+    found: np.ndarray,
+    segment: np.ndarray,
+    pair: np.ndarray,
+    s: np.ndarray,
+    value: np.ndarray,
+    mask: np.ndarray,
+    certified: bool,
+    budget_exhausted: bool = False,
+) -> None:
+    """One hit per (segment, pair) among the masked intervals, at the smallest fraction s; marks them found."""
+    rows = np.nonzero(mask & ~found[segment, pair])[0]
+    rows = rows[np.lexsort((s[rows], pair[rows], segment[rows]))]
+    for i in rows.tolist():
+        key = (segment[i], pair[i])
+        if found[key]:
+            continue
+        found[key] = True
+        hit = SegmentHit(int(pair[i]), float(s[i]), float(value[i]), certified, budget_exhausted, int(segment[i]))
+        hits.append(hit)

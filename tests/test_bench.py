@@ -9,6 +9,7 @@ import numpy as np
 import safefilter as sf
 from safefilter.eval.bench.kinematic import latency, policy_like_cases
 from safefilter.eval.bench.report import machine_description, percentiles_ms, report_title
+from safefilter.eval.bench.wide import run_wide, wide_cases, wide_robot, wide_scene
 
 
 def test_report_title_and_percentiles() -> None:
@@ -37,3 +38,28 @@ def test_policy_like_cases_start_free_and_stay_within_the_speed_fraction() -> No
         np.testing.assert_array_equal(case.chunk[:, robot.gripper_indices], path[:-1, robot.gripper_indices])
     times, verdicts = latency(checker, cases)
     assert times.shape == (12,) and np.all(times > 0) and len(verdicts) == 12
+
+
+def test_wide_cases_are_wide_seeded_and_start_free() -> None:
+    robot = wide_robot("ur10")
+    scene = wide_scene(np.random.default_rng(0), 2)
+    checker = sf.KinematicChecker(robot, scene, sf.JointPosition(dt=0.05), margin=0.01)
+    cases = wide_cases(checker, 6, seed=3)
+    again = wide_cases(checker, 6, seed=3)
+    fastest = 0.0
+    for case, same in zip(cases, again):
+        np.testing.assert_array_equal(case.chunk, same.chunk)
+        speed = np.abs(np.diff(np.vstack([case.state.q, case.chunk]), axis=0)) / 0.05
+        assert np.all(speed <= 0.9 * robot.velocity_limit + 1e-9)
+        fastest = max(fastest, float(np.max(speed / robot.velocity_limit)))
+        for name, pose in case.poses.items():
+            scene.set_pose(name, pose)
+        assert checker.check(case.state.q[None], sf.State(case.state.q)).passed  # free among its obstacles
+    assert fastest > 0.6  # wide: some joint moves near 0.9 of its limit
+
+
+def test_wide_run_has_no_false_pass_against_dense_pybullet() -> None:
+    run = run_wide("panda", 24, seed=1)
+    assert len(run.ours) == len(run.theirs) == 24
+    assert run.false_passes == 0
+    assert 0 < run.passed < 24  # both verdicts occur: the obstacles are in the way of some chunks

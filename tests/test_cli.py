@@ -30,7 +30,7 @@ def test_unknown_command_exits_with_usage() -> None:
     assert error.value.code == 2
 
 
-@pytest.mark.parametrize("target", ["kinematic", "repair"])
+@pytest.mark.parametrize("target", ["kinematic", "wide", "repair"])
 def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     assert main(["bench", target, "--quick", "--out", str(tmp_path / "report.md")]) == 0
     out = capsys.readouterr().out
@@ -38,6 +38,8 @@ def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixt
     assert "p50" in out and "p99" in out
     if target == "kinematic":
         assert "ratio (PyBullet p50 / safefilter p50)" in out
+    elif target == "wide":
+        assert "| panda |" in out and "| ur10 |" in out and "PyBullet getClosestPoints at 16 samples" in out
     else:
         assert "repaired (passed the full check" in out and "objective gap" in out
 

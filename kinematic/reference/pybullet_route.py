@@ -286,16 +286,24 @@ class PyBulletReference:
             self._frames.append(self.robot.ee_frame_id)
         return self._frames
 
-    def check_path(self, path: np.ndarray, resolution_m: float = 0.01, max_distance: float = 0.05) -> ReferenceResult:
+    def check_path(
+        self,
+        path: np.ndarray,
+        resolution_m: float = 0.01,
+        max_distance: float = 0.05,
+        samples_per_segment: int | None = None,
+    ) -> ReferenceResult:
         """Check a joint path q_0..q_K by dense sampling of each straight joint-space segment.
 
         Each segment q_{k-1} -> q_k is cut into n = max(1, ceil(travel / resolution_m)) equal joint steps, where
-        travel is the largest path length of any link origin (see :meth:`travel`); the samples at fractions
-        1/n, ..., 1 are checked, so q_0 itself is not. Joint limits are not checked.
+        travel is the largest path length of any link origin (see :meth:`travel`), or into n =
+        ``samples_per_segment`` when given; the samples at fractions 1/n, ..., 1 are checked, so q_0 itself is not.
+        Joint limits are not checked.
 
         Args:
             path: Joint path, shape (K+1, nq).
             resolution_m: Largest Cartesian motion of any link origin between consecutive samples [m].
+            samples_per_segment: A fixed number of samples per segment instead (``resolution_m`` is then unused).
             max_distance: Query radius [m]; larger values make ``min_distance`` meaningful farther out, and the
                 check slower.
 
@@ -308,12 +316,14 @@ class PyBulletReference:
             raise ValueError(f"path: expected shape (K+1, {self.robot.nq}) with K >= 1, got {path.shape}")
         if resolution_m <= 0:
             raise ValueError(f"resolution_m: expected a value > 0 [m], got {resolution_m}")
+        if samples_per_segment is not None and samples_per_segment < 1:
+            raise ValueError(f"samples_per_segment: expected >= 1, got {samples_per_segment}")
         n_steps = path.shape[0] - 1
         flags = np.zeros(n_steps, dtype=bool)
         best, best_pair, samples = math.inf, None, 0
         for k in range(n_steps):
             q_a, q_b = path[k], path[k + 1]
-            n = max(1, math.ceil(self.travel(q_a, q_b) / resolution_m))
+            n = samples_per_segment or max(1, math.ceil(self.travel(q_a, q_b) / resolution_m))
             for i in range(1, n + 1):
                 distances = self.pair_distances(q_a + (i / n) * (q_b - q_a), max_distance)
                 samples += 1

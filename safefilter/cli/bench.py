@@ -7,7 +7,7 @@ import argparse
 from safefilter.cli.names import DEFAULT_PROFILE, PROFILE_NAMES, check_counts
 from safefilter.paths import DEFAULT_FILTER
 
-TARGETS = ("kinematic", "repair", "retime", "data", "verifier", "scheduler")
+TARGETS = ("kinematic", "wide", "repair", "retime", "data", "verifier", "scheduler")
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -33,6 +33,10 @@ def _report(args: argparse.Namespace) -> str:
         from safefilter.eval.bench.kinematic import bench_kinematic
 
         return bench_kinematic(args.chunks, args.reference_chunks, args.seed, quick=args.quick)
+    if args.target == "wide":
+        from safefilter.eval.bench.wide import bench_wide
+
+        return bench_wide(args.chunks, args.seed, quick=args.quick)
     if args.target == "repair":
         from safefilter.eval.bench.repair import bench_repair
 

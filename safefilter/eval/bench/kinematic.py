@@ -22,13 +22,13 @@ class Case:
 
 
 def policy_like_cases(
-    checker: sf.KinematicChecker, n: int, K: int, seed: int, speed_fraction: float = 0.5
+    checker: sf.KinematicChecker, n: int, K: int, seed: int, speed_fraction: float = 0.5, spread: float = 0.35
 ) -> list[Case]:
     """Smooth chunks like a policy's: constant acceleration from a start velocity, from collision-free starts.
 
-    Start configurations scatter around the robot's home (so that the arm works above the table, among the boxes);
-    velocities stay within ``speed_fraction`` of the limits and accelerations are drawn at a third of theirs, so most
-    chunks respect the limits and the verdicts are decided by the collision checks.
+    Start configurations scatter around the robot's home (normal, ``spread`` [rad] per joint, so that the arm works
+    above the table, among the boxes); velocities stay within ``speed_fraction`` of the limits and accelerations are
+    drawn at a third of theirs, so most chunks respect the limits and the verdicts are decided by the collision checks.
     """
     robot = checker.robot
     rng = np.random.default_rng(seed)
@@ -37,7 +37,7 @@ def policy_like_cases(
     a_max = np.where(np.isfinite(robot.acceleration_limit), robot.acceleration_limit, 10.0)
     cases: list[Case] = []
     while len(cases) < n:
-        q0 = np.clip(robot.home + rng.normal(0.0, 0.35, robot.nq), robot.lower, robot.upper)
+        q0 = np.clip(robot.home + rng.normal(0.0, spread, robot.nq), robot.lower, robot.upper)
         q0[robot.gripper_indices] = robot.home[robot.gripper_indices]
         if not checker.check(q0[None], sf.State(q0)).passed:
             continue
