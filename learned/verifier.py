@@ -10,8 +10,10 @@ import numpy as np
 import torch
 
 from safefilter.core import CheckpointError, InputError, State, check_probability, check_real
+from safefilter.learned.backbones.embedded import EmbeddedBackbone
 from safefilter.learned.batch import ContextBatch, StateSpec, batch_from_state
 from safefilter.learned.checkpoint import VERIFIER_FORMAT, load_checkpoint
+from safefilter.learned.fused import FusedForward
 from safefilter.learned.model import VerifierModel
 
 
@@ -67,6 +69,11 @@ class LearnedVerifier:
         calibration: Maps logits to calibrated pass probabilities (``.apply(logits) -> p``); None uses σ(logit).
         tau_p: Pass threshold on the calibrated p (a chunk passes when p >= tau_p).
         device: Torch device of the forward pass.
+        fast: Score through :class:`~safefilter.learned.fused.FusedForward`, the inference-only forward (same
+            outputs up to float32 rounding, 2x faster at the shipped size), whenever the model has an embedded
+            backbone and is in eval mode; False always runs the ``nn.Module``. The fused path copies the weights
+            when the verifier is built and copies them again when they have been changed in place since (see
+            :attr:`fast_path`). Settable at any time.
     """
 
     def __init__(
@@ -76,6 +83,7 @@ class LearnedVerifier:
         calibration: CalibrationLike | None = None,
         tau_p: float = 0.5,
         device: str | torch.device = "cpu",
+        fast: bool = True,
     ) -> None:
         if calibration is not None and not callable(getattr(calibration, "apply", None)):
             raise InputError(
@@ -91,6 +99,9 @@ class LearnedVerifier:
         self._robot_hash: str | None = None
         self._robot_kinematic_hash: str | None = None
         self._action_space: dict[str, Any] | None = None
+        self.fast = bool(fast)
+        self._fused: FusedForward | None = None
+        self._current_fast_path()  # built now, so that the first score does not pay for it
 
     @classmethod
     def from_checkpoint(
@@ -98,6 +109,7 @@ class LearnedVerifier:
         directory: str | Path,
         robot_hash: str | None = None,
         device: str | torch.device = "cpu",
+        fast: bool = True,
         **backbone_runtime: Any,
     ) -> LearnedVerifier:
         """Load a checkpoint: its model, state spec, calibration (``meta["calibration"]``) and ``tau_p``.
@@ -113,6 +125,7 @@ class LearnedVerifier:
             robot_hash: When given, the checkpoint must record this ``Robot.model_hash()``. Without it any robot's
                 verifier loads: compare :attr:`robot_hash` with your robot's before use.
             device: Torch device of the forward pass.
+            fast: Score through the fused inference path (see :class:`LearnedVerifier`).
             **backbone_runtime: Objects the backbone config cannot carry (e.g. ``tokenizer=``).
 
         Raises:
@@ -126,7 +139,7 @@ class LearnedVerifier:
             tau_p, calibration, action_space = _deployed_meta(meta)
         except InputError as error:
             raise CheckpointError(f"checkpoint: {where}: {error}") from None
-        verifier = cls(model, model.config.state_spec, calibration=calibration, tau_p=tau_p, device=device)
+        verifier = cls(model, model.config.state_spec, calibration=calibration, tau_p=tau_p, device=device, fast=fast)
         verifier.meta = meta
         verifier._robot_hash = meta.get("robot_hash")
         kinematic_hash = meta.get("robot_kinematic_hash")
@@ -223,9 +236,36 @@ class LearnedVerifier:
             batch.masks = {name: torch.as_tensor(mask, dtype=torch.float32) for name, mask in masks.items()}
         return batch
 
+    @property
+    def fast_path(self) -> FusedForward | None:
+        """The fused forward that scores the batches it supports, or None when :attr:`fast` is off, the model is
+        in training mode or its backbone is not the embedded one. Rebuilt here when :attr:`model` was replaced or
+        its weights were changed in place (their version counters moved) since it was built."""
+        return self._current_fast_path()
+
+    def _current_fast_path(self) -> FusedForward | None:
+        if not self.fast or self.model.training or not isinstance(self.model.backbone, EmbeddedBackbone):
+            return None
+        if self._fused is None or self._fused.model is not self.model or not self._fused.is_current():
+            self._fused = FusedForward(self.model)
+        return self._fused
+
     def score_logits(self, batch: ContextBatch) -> tuple[np.ndarray, np.ndarray]:
-        """Raw (logit (N,), a_hat (N,)) float64 of a ready batch, in one forward pass."""
+        """Raw (logit (N,), a_hat (N,)) float64 of a ready batch, in one forward pass.
+
+        Raises:
+            InputError: on a batch that does not match the model (naming the field).
+        """
+        fused = self.fast_path
+        if fused is not None:
+            # The eager model checks the batch against its configuration; the fused path does not.
+            config = self.model.config
+            batch.validate(chunk_len=config.chunk_len, action_dim=config.action_dim, state_dim=config.state_dim)
         with torch.inference_mode():
+            if fused is not None and fused.supports(batch):
+                # One conversion of the (N, 2) output; columns are copied so callers get contiguous arrays.
+                out = fused(batch).double().cpu().numpy()
+                return out[:, 0].copy(), out[:, 1].copy()
             logit, a_hat = self.model(batch.to(self.device) if self.device.type != "cpu" else batch)
         return logit.double().cpu().numpy(), a_hat.double().cpu().numpy()
 

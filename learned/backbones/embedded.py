@@ -352,12 +352,21 @@ class EmbeddedBackbone(Backbone):
 
     def _image_tokens(self, images: torch.Tensor | None, batch_size: int) -> torch.Tensor:
         """Patch tokens (B, P, D) of uint8 images (B, H, W, 3)."""
+        images = self.check_images(images, batch_size)
+        device = self.position.device
+        # uint8 -> [0, 1], then centred: keeps the stem's input near zero mean at initialization.
+        pixels = images.to(device=device, dtype=torch.float32) * (1.0 / 255.0) - 0.5
+        return self.image_stem(pixels)
+
+    def check_images(self, images: torch.Tensor | None, batch_size: int) -> torch.Tensor:
+        """The batch's images, when they are the (B, image_size, image_size, 3) uint8 tensor this backbone reads.
+
+        Raises:
+            InputError: naming ``batch.images`` when they are missing or of another shape or dtype.
+        """
         expected = (batch_size, self.image_size, self.image_size, 3)
         if images is None:
             raise InputError(f"batch.images: this backbone reads the camera image, expected {expected} uint8, got None")
         if tuple(images.shape) != expected or images.dtype != torch.uint8:
             raise InputError(f"batch.images: expected {expected} uint8, got {tuple(images.shape)} {images.dtype}")
-        device = self.position.device
-        # uint8 -> [0, 1], then centred: keeps the stem's input near zero mean at initialization.
-        pixels = images.to(device=device, dtype=torch.float32) * (1.0 / 255.0) - 0.5
-        return self.image_stem(pixels)
+        return images
