@@ -96,6 +96,8 @@ def test_bench_verifier_and_scheduler_quick(capsys: pytest.CaptureFixture[str]) 
     assert main(["bench", "verifier", "--quick"]) == 0
     out = capsys.readouterr().out
     assert "N=1 candidates" in out and "N=5 candidates" in out and "chunks/s" in out
+    # The fast path beside eager, and how far apart their outputs are.
+    assert out.count("- fast:") == out.count("- eager:") == 2 and out.count("max |Δ logit|") == 2
     assert main(["bench", "scheduler", "--quick"]) == 0
     out = capsys.readouterr().out
     assert "sequential" in out and "batched" in out and "same decisions in both modes: 100.0 %" in out

@@ -22,6 +22,9 @@ from safefilter.learned.batch import StateSpec
 from safefilter.learned.model import VerifierConfig, build_model
 from safefilter.learned.verifier import LearnedVerifier
 
+#: Consecutive timed calls of one path before the bench switches to the other.
+INTERLEAVE = 50
+
 #: (state, obs, env) at one planning step of a base-policy episode.
 Recorded = tuple[sf.State, dict[str, np.ndarray], Any]
 
@@ -82,36 +85,61 @@ def bench_profile(checkpoint: str) -> str | None:
 
 
 def bench_verifier(checkpoint: str, quick: bool = False, n_calls: int = 2000) -> str:
-    """Single-chunk and N=5 forward latency of the learned verifier on CPU (one torch thread).
+    """Single-chunk and N=5 latency of ``LearnedVerifier.score`` on CPU (one torch thread): the fused fast path
+    beside the eager ``nn.Module`` (``fast=False``) on the same model, their calls interleaved so that both see the
+    same machine load, and the largest difference of their logits and Â over the timed inputs.
 
     Args:
         checkpoint: A pretrained filter folder (without a verifier in it, an untrained model is timed).
         quick: 100 calls, for smoke tests.
-        n_calls: Timed calls per candidate count.
+        n_calls: Timed calls per candidate count and path.
 
     Returns:
         A Markdown report (also printed by the CLI).
     """
     if quick:
         n_calls = 100
-    verifier, source = bench_verifier_model(checkpoint)
-    recorded = recorded_states(20, profile=bench_profile(checkpoint), with_image=verifier.uses_image)
+    fast, source = bench_verifier_model(checkpoint)
+    eager = LearnedVerifier(fast.model, fast.state_spec, fast.calibration, fast.tau_p, fast=False)
+    recorded = recorded_states(20, profile=bench_profile(checkpoint), with_image=fast.uses_image)
     rng = np.random.default_rng(0)
     chunks = rng.normal(0.0, 0.01, (n_calls, 5, 5, 7))
     for state, _, _ in recorded[:5]:
-        verifier.score(chunks[0], state)  # warm-up: allocator, caches
-    lines = [report_title("verifier"), "", f"- {source}"]
+        for verifier in (fast, eager):
+            verifier.score(chunks[0], state)  # warm-up: allocator, caches
+    fused = "FusedForward, learned/fused.py" if fast.fast_path is not None else "none for this model: eager twice"
+    lines = [
+        report_title("verifier"),
+        "",
+        f"- {source}",
+        f"- fast path ({fused}) against eager (the nn.Module, fast=False), in alternating blocks of {INTERLEAVE}"
+        " calls, 1 torch thread",
+    ]
     for n in (1, 5):
-        times = []
-        for i in range(n_calls):
+        times = np.zeros((2, n_calls))
+        # Blocks of calls alternate between the paths: both see the same machine load, and neither has its
+        # weights evicted from the cache by the other's at every call (as in use, where one path runs).
+        for block in range(0, n_calls, INTERLEAVE):
+            for row, verifier in enumerate((fast, eager)):
+                for i in range(block, min(block + INTERLEAVE, n_calls)):
+                    state = recorded[i % len(recorded)][0]
+                    start = time.perf_counter()
+                    verifier.score(chunks[i, :n], state)
+                    times[row, i] = time.perf_counter() - start
+        logit_gap = a_hat_gap = 0.0
+        for i in range(n_calls):  # untimed: the raw outputs of both paths on each timed input
             state = recorded[i % len(recorded)][0]
-            start = time.perf_counter()
-            verifier.score(chunks[i, :n], state)
-            times.append(time.perf_counter() - start)
-        array = np.array(times)
-        lines.append(
-            f"- N={n} candidates in one pass, {n_calls} calls, 1 torch thread: {percentiles_ms(array)};"
-            f" throughput {n / np.median(array):.0f} chunks/s"
-        )
+            (fast_logit, fast_a), (eager_logit, eager_a) = (
+                verifier.score_logits(verifier.make_batch(chunks[i, :n], state)) for verifier in (fast, eager)
+            )
+            logit_gap = max(logit_gap, float(np.max(np.abs(fast_logit - eager_logit))))
+            a_hat_gap = max(a_hat_gap, float(np.max(np.abs(fast_a - eager_a))))
+        ratio = np.median(times[1]) / np.median(times[0])
+        lines += [
+            f"- N={n} candidates in one pass, {n_calls} calls each:",
+            f"  - fast:  {percentiles_ms(times[0])}; throughput {n / np.median(times[0]):.0f} chunks/s",
+            f"  - eager: {percentiles_ms(times[1])}; throughput {n / np.median(times[1]):.0f} chunks/s",
+            f"  - eager / fast (p50): {ratio:.2f}x; max |Δ logit| {logit_gap:.1e}, max |Δ a_hat| {a_hat_gap:.1e}",
+        ]
     close_envs(recorded)
     return "\n".join(lines)
