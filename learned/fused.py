@@ -169,8 +169,17 @@ class FusedForward:
             (_snapshot(second.weight).t().contiguous(), _snapshot(second.bias)),
             (_snapshot(third.weight).t().contiguous(), _snapshot(third.bias + patch_offsets)),
         ]
-        self.stem_factors = stem.factors
         self.stem_input = self.stem[0][0].shape[0]
+        # Rows h = ((p·f3 + c)·f2 + b)·f1 + a (p the patch, c / b / a the block of stage 3 / 2 / 1; likewise for
+        # columns): ordering the pixels (p_h, p_w, c_h, c_w, b_h, b_w, a_h, a_w, rgb) makes every stage's input
+        # block a run of consecutive values, so the three merges of the eager stem become one gather of the
+        # image's values in this order (a 1-d float index_select: 8 µs, against 18 µs for the 10-d permuted copy
+        # and 35 µs for an index_select along dim 1).
+        side, grid = self.backbone.image_size, self.backbone.image_size // self.backbone.patch
+        f1, f2, f3 = stem.factors
+        order = torch.arange(side * side * 3).view(grid, f3, f2, f1, grid, f3, f2, f1, 3)
+        self.pixel_order = order.permute(0, 4, 1, 5, 2, 6, 3, 7, 8).reshape(-1).to(self.device)
+        self._pixel_orders = {1: self.pixel_order}
 
     def is_current(self) -> bool:
         """Whether the model's weights are still those of the snapshot (none changed in place since)."""
@@ -230,16 +239,14 @@ class FusedForward:
 
     def _image_tokens(self, images: torch.Tensor | None, size: int) -> torch.Tensor:
         """(1 or B, P, D) patch tokens with their positions, from (B, H, W, 3) uint8 images."""
-        images = _shared(self.backbone.check_images(images, size))
+        images = _shared(self.backbone.check_images(images, size)).to(self.device)
         count = images.shape[0]
-        grid = self.backbone.image_size // self.backbone.patch
-        f1, f2, f3 = self.stem_factors
-        # Rows h = ((p·f3 + c)·f2 + b)·f1 + a (p patch, c / b / a the block of stage 3 / 2 / 1, likewise for
-        # columns): ordering the pixels (p_h, p_w, c_h, c_w, b_h, b_w, a_h, a_w, rgb) makes every stage's input
-        # block a run of consecutive values, so the three merges of the eager stem become this one copy.
-        blocks = images.view(count, grid, f3, f2, f1, grid, f3, f2, f1, 3).permute(0, 1, 5, 2, 6, 3, 7, 4, 8, 9)
-        x = blocks.to(device=self.device, dtype=torch.float32, memory_format=torch.contiguous_format)
-        x = x.view(-1, self.stem_input)
+        order = self._pixel_orders.get(count)
+        if order is None:  # B distinct images: image i's values follow image i − 1's
+            order = torch.cat([self.pixel_order + index * self.pixel_order.numel() for index in range(count)])
+            self._pixel_orders[count] = order
+        pixels = images.reshape(-1).to(torch.float32)
+        x = torch.index_select(pixels, 0, order).view(-1, self.stem_input)
         (w1, b1), (w2, b2), (w3, b3) = self.stem
         x = torch.addmm(b1, x, w1).relu_().view(-1, w2.shape[0])
         x = torch.addmm(b2, x, w2).relu_().view(count, self.n_patches, w3.shape[0])
