@@ -1,16 +1,16 @@
 """The verifier's inference-only forward: an eval-mode :class:`VerifierModel` over an :class:`EmbeddedBackbone`,
 its weights folded once into fewer, larger tensor operations.
 
-At the shipped size (D = 64, two layers, ~30 tokens, N <= 5 candidates) the eager forward spends most of its time
-in per-operator Python and dispatcher overhead (about 90 tensor operations a call), and for N candidates of one
+At the shipped size (D = 64, two layers, ~30 tokens, N <= 5 candidates) the eager forward makes 114 tensor
+operations a call (96 without the camera), each paying Python and dispatcher overhead, and for N candidates of one
 state it encodes the one camera image, the one instruction and the one state N times. This path computes the same
-function with about 40 operations:
+function with 68 operations (54), doing the shared work once:
 
 - the context (instruction, image, state) is encoded once and broadcast over the N rows;
 - the token embeddings of an instruction are cached per instruction string;
 - the position and modality-type embeddings are folded into the biases of the token embeddings;
 - the image's [0, 1] scaling and centring are folded into the first stem stage, and the stem's three patch
-  merges become one permutation of the image;
+  merges become one gather of its pixels;
 - the G state-token linears are one block matrix, the attention scale is folded into the query weights, the two
   head branches' output layers are one (2 h, 2) matrix, and the modality pooling is one cached (4, T) matrix;
 - no per-layer validation, no dropout branches, no autograd bookkeeping.
