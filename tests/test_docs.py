@@ -126,3 +126,20 @@ def test_compare_runs_prints_one_row_per_run(
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 4 and lines[2].startswith("| first | ") and lines[3].startswith(f"| {tmp_path / 'b'} | ")
     assert lines[2].split("|")[2:] == lines[3].split("|")[2:]  # the same table scores the same
+
+
+def test_the_verifier_profile_and_backend_scripts_print_their_tables(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The state-only checkpoint: no camera to render; torch.compile is left out (seconds of compilation).
+    checkpoint = str(ROOT / "data" / "defaults" / "filter_state")
+    argv = ["verifier_backends.py", "--checkpoint", checkpoint, "--calls", "4", "--block", "2", "--skip", "compile"]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(ROOT / "docs" / "examples" / "verifier_backends.py"), run_name="__main__")
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    names = ["eager (nn.Module)", "TorchScript (eager model)", "fused (learned/fused.py)", "fused + TorchScript"]
+    assert [row.split(" | ")[0] for row in rows[1:]] == [f"| {name}" for name in names]
+    monkeypatch.setattr(sys, "argv", ["profile_verifier.py", "--checkpoint", checkpoint, "--calls", "3"])
+    runpy.run_path(str(ROOT / "docs" / "examples" / "profile_verifier.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    assert "| fused forward (`FusedForward(batch)`) |" in out and "| tensor operations per call, fused forward |" in out
