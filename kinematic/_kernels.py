@@ -375,3 +375,52 @@ def sweep_children(
             out_lo[j] = d_lo[i] if side == 0 else d_mid[i]
             out_hi[j] = d_mid[i] if side == 0 else d_hi[i]
     return out_segment, out_pair, out_s, out_width, out_lo, out_hi
+
+
+@numba.njit(cache=True, fastmath=False)
+def limits_pass(
+    path: np.ndarray,
+    dq0: np.ndarray,
+    has_dq0: bool,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    velocity_limit: np.ndarray,
+    acceleration_limit: np.ndarray,
+    dt: float,
+    blend: float,
+    tolerance: float,
+) -> bool:
+    """Whether the path meets every position, velocity, acceleration and braking limit.
+
+    The same arithmetic as :mod:`safefilter.kinematic.limits` (its classes build the reasons when this says no),
+    each comparison written as "within tolerance" so that a NaN (inf - inf of an overflowing path) fails.
+    """
+    n, nq = path.shape
+    for k in range(n):
+        for j in range(nq):
+            if not (max(lower[j] - path[k, j], path[k, j] - upper[j]) <= tolerance):
+                return False
+    for j in range(nq):
+        previous = dq0[j] if has_dq0 else 0.0
+        for k in range(1, n):
+            velocity = (path[k, j] - path[k - 1, j]) / dt
+            if not (abs(velocity) - velocity_limit[j] <= tolerance):
+                return False
+            if has_dq0 or k >= 2:
+                if not (abs((velocity - previous) / blend) - acceleration_limit[j] <= tolerance):
+                    return False
+            previous = velocity
+        # Braking to rest from the last step (BrakingLimit.stop_positions).
+        step = path[n - 1, j] - path[n - 2, j]
+        if math.isnan(step):
+            speed = math.inf
+        else:
+            speed = abs(step) / dt
+            if not speed < velocity_limit[j]:
+                speed = velocity_limit[j]
+        ratio = abs(speed) / (acceleration_limit[j] * blend)
+        periods = ratio if math.isnan(ratio) else max(np.ceil(ratio), 1.0)
+        stop = path[n - 1, j] + (periods - 1.0) / 2.0 * step
+        if not (max(lower[j] - stop, stop - upper[j]) <= tolerance):
+            return False
+    return True

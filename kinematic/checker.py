@@ -19,9 +19,16 @@ from safefilter.core import (
     check_int,
     check_real,
 )
+from safefilter.kinematic import _kernels
 from safefilter.kinematic.action_space import ActionSpace, JointPosition
 from safefilter.kinematic.collision import CollisionModel
-from safefilter.kinematic.limits import AccelerationLimit, BrakingLimit, PositionLimit, VelocityLimit
+from safefilter.kinematic.limits import (
+    LIMIT_TOLERANCE,
+    AccelerationLimit,
+    BrakingLimit,
+    PositionLimit,
+    VelocityLimit,
+)
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 from safefilter.kinematic.sweep import SweepBudget, SweepStats, sweep_segments
@@ -131,10 +138,12 @@ class KinematicChecker:
         self.braking_limit = BrakingLimit(
             robot.lower, robot.upper, robot.velocity_limit, robot.acceleration_limit, dt, names, blend_s=blend
         )
+        self._zero_velocity = np.zeros(robot.nq)
         self._collision: CollisionModel | None = None
         self._structure_version = -1
         self._start: _StartState | None = None
         _ = self.collision  # compile the pairs and load the kernels here, not in the first check of a loop
+        self._limits_pass(np.vstack([robot.home, robot.home]), None)
 
     # ------------------------------------------------------------------------------------------- plumbing
     @property
@@ -230,11 +239,7 @@ class KinematicChecker:
     ) -> Verdict:
         n_steps = path.shape[0] - 1
         t = time.perf_counter()
-        with np.errstate(over="ignore", invalid="ignore"):  # a huge path overflows to inf / NaN: both violate
-            reasons = self.position_limit.violations(path)
-            reasons += self.velocity_limit.violations(path)
-            reasons += self.acceleration_limit.violations(path, dq0)
-            reasons += self.braking_limit.violations(path)
+        reasons = [] if self._limits_pass(path, dq0) else self._limit_violations(path, dq0)
         timings["limits"] = time.perf_counter() - t
 
         if reasons and not complete:
@@ -275,6 +280,35 @@ class KinematicChecker:
             chunk=chunk,
             waypoints=path[1:],
         )
+
+    def _limits_pass(self, path: np.ndarray, dq0: np.ndarray | None) -> bool:
+        """One compiled pass over every limit; the limit classes then only run to name what failed."""
+        known = dq0 is not None
+        return bool(
+            _kernels.limits_pass(
+                path,
+                dq0 if known else self._zero_velocity,
+                known,
+                self.position_limit.lower,
+                self.position_limit.upper,
+                self.velocity_limit.velocity_limit,
+                self.acceleration_limit.acceleration_limit,
+                self.velocity_limit.dt,
+                self.acceleration_limit.blend,
+                LIMIT_TOLERANCE,
+            )
+        )
+
+    def _limit_violations(self, path: np.ndarray, dq0: np.ndarray | None) -> list[Violation]:
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge path overflows to inf / NaN: both violate
+            reasons = self.position_limit.violations(path)
+            reasons += self.velocity_limit.violations(path)
+            reasons += self.acceleration_limit.violations(path, dq0)
+            reasons += self.braking_limit.violations(path)
+        if not reasons:
+            # The compiled pass and the classes disagree: fail closed rather than trust either.
+            reasons.append(Violation(ViolationKind.INVALID_INPUT, step=0, detail="limit check inconsistent"))
+        return reasons
 
     def _check_collisions(
         self, collision: CollisionModel, path: np.ndarray, flags: np.ndarray

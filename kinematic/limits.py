@@ -22,13 +22,13 @@ import numpy as np
 
 from safefilter.core import Violation, ViolationKind
 
-# Floating-point slack: a waypoint exactly on a limit is admissible.
-_TOLERANCE = 1e-9
+#: Floating-point slack: a waypoint exactly on a limit is admissible.
+LIMIT_TOLERANCE = 1e-9
 
 
 def _collect(excess: np.ndarray, kind: ViolationKind, joint_names: list[str], first_step: int) -> list[Violation]:
     # "Not within tolerance" rather than "over it": a NaN excess (inf - inf from an overflowing path) is a violation.
-    over = ~(excess <= _TOLERANCE)
+    over = ~(excess <= LIMIT_TOLERANCE)
     if not over.any():
         return []
     steps, joints = np.nonzero(over)

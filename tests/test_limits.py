@@ -119,3 +119,49 @@ def test_braking_of_an_overflowing_or_unlimited_step() -> None:
     with np.errstate(over="ignore", invalid="ignore"):
         found = _braking().violations(np.array([[-1e308], [1e308]]))
     assert [v.kind for v in found] == [ViolationKind.BRAKING]
+
+
+@pytest.mark.parametrize("blend_s", [None, 0.3])
+def test_compiled_limit_pass_agrees_with_the_limit_classes(blend_s: float | None) -> None:
+    """The checker's one compiled pass (kinematic/_kernels.limits_pass) says "pass" exactly when no class reports."""
+    import safefilter as sf
+    from safefilter.kinematic import _kernels
+    from safefilter.kinematic.limits import LIMIT_TOLERANCE
+
+    robot = sf.Robot.from_preset("panda", acceleration_blend_s=blend_s) if blend_s else sf.Robot.from_preset("panda")
+    checker = sf.KinematicChecker(robot, sf.Scene(), sf.JointPosition(dt=0.05))
+    rng = np.random.default_rng(11)
+    # Paths around the limits of every class, plus the overflowing and unlimited cases.
+    specials = [np.inf, -np.inf, np.nan, 1e308, -1e308]
+    outcomes = {True: 0, False: 0}
+    for trial in range(3000):
+        scale = rng.choice([0.001, 0.02, 0.1, 0.2])
+        q0 = rng.uniform(robot.lower, robot.upper)
+        path = np.vstack([q0, q0 + np.cumsum(rng.normal(0.0, scale, (int(rng.integers(1, 6)), robot.nq)), axis=0)])
+        if trial % 50 == 0:
+            path[rng.integers(len(path)), rng.integers(robot.nq)] = rng.choice(specials)
+        if trial % 7 == 0:  # a waypoint exactly on a bound
+            path[-1, 0] = robot.upper[0]
+        dq0 = rng.normal(0.0, 1.0, robot.nq) if trial % 2 else None
+        with np.errstate(over="ignore", invalid="ignore"):
+            reasons = (
+                checker.position_limit.violations(path)
+                + checker.velocity_limit.violations(path)
+                + checker.acceleration_limit.violations(path, dq0)
+                + checker.braking_limit.violations(path)
+            )
+        compiled = _kernels.limits_pass(
+            path,
+            dq0 if dq0 is not None else np.zeros(robot.nq),
+            dq0 is not None,
+            checker.position_limit.lower,
+            checker.position_limit.upper,
+            checker.velocity_limit.velocity_limit,
+            checker.acceleration_limit.acceleration_limit,
+            checker.velocity_limit.dt,
+            checker.acceleration_limit.blend,
+            LIMIT_TOLERANCE,
+        )
+        assert compiled == (not reasons), (trial, path, dq0, reasons)
+        outcomes[compiled] += 1
+    assert min(outcomes.values()) > 200  # both verdicts are exercised

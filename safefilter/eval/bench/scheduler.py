@@ -55,12 +55,12 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
 
         results.append(bench_scheduler_batching(factory, sample, sample_batch, [s for s, _ in states]))
     for mode in ("sequential", "batched"):
-        p50 = np.median([r[mode]["decision_ms_p50"] for r in results])
+        decisions = np.concatenate([r[mode]["decision_ms"] for r in results])  # every state of every family
         calls = np.mean([r[mode]["verifier_calls_mean"] for r in results])
         attempts = np.mean([r[mode]["attempts_mean"] for r in results])
         lines.append(
-            f"- {mode:10s}: decision p50 {p50:.2f} ms (sampling excluded), verifier calls / step {calls:.2f},"
-            f" attempts / step {attempts:.2f}"
+            f"- {mode:10s}: decision p50 {np.median(decisions):.2f} ms, p99 {np.percentile(decisions, 99):.2f} ms"
+            f" (sampling excluded), verifier calls / step {calls:.2f}, attempts / step {attempts:.2f}"
         )
     close_envs(recorded)
     same = np.mean([r["same_decisions"] for r in results])
@@ -85,9 +85,10 @@ def bench_scheduler_batching(
         repeats: Passes over ``states``.
 
     Returns:
-        Per mode (``sequential``, ``batched``): p50 and mean decision time [ms] (sampling excluded), mean total time
-        [ms], mean verifier calls and attempts per step; plus ``speedup_p50`` (sequential / batched) and
-        ``same_decisions``, the fraction of steps whose chosen chunks agree.
+        Per mode (``sequential``, ``batched``): every decision time (``decision_ms``), their p50 and mean [ms]
+        (sampling excluded), mean total time [ms], mean verifier calls and attempts per step; plus
+        ``speedup_p50`` (sequential / batched) and ``same_decisions``, the fraction of steps whose chosen chunks
+        agree.
     """
     results: dict[str, Any] = {}
     chosen: dict[str, list[np.ndarray]] = {}
@@ -103,6 +104,7 @@ def bench_scheduler_batching(
                 attempts.append(decision.attempts)
                 chunks.append(decision.chunk)
         results[name] = {
+            "decision_ms": np.array(decision_ms),
             "decision_ms_p50": float(np.median(decision_ms)),
             "decision_ms_mean": float(np.mean(decision_ms)),
             "total_ms_mean": float(np.mean(total_ms)),
