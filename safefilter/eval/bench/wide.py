@@ -125,9 +125,9 @@ def _place(scene: sf.Scene, poses: dict[str, np.ndarray]) -> None:
         scene.set_pose(name, pose)
 
 
-#: PyBullet pads every convex hull by its 1 mm collision margin, so its distances read up to 1 mm short: a
-#: PyBullet sample this far inside the margin is a graze, deeper is a false pass.
-PYBULLET_PADDING_M = 0.001
+#: PyBullet pads every convex hull by its 1 mm collision margin, both bodies of a pair, so its distances read up to
+#: 2 mm short: a PyBullet sample this far inside a pair's margin is a graze, deeper is a false pass.
+PYBULLET_PADDING_M = 0.002
 
 
 @dataclass
@@ -141,7 +141,7 @@ class WideRun:
         theirs: PyBullet dense latency per chunk (limits + samples) [s].
         passed: Chunks that ``check()`` passes.
         false_passes: Chunks that ``check()`` passes and a PyBullet sample finds deeper than
-            :data:`PYBULLET_PADDING_M` inside the margin.
+            :data:`PYBULLET_PADDING_M` inside the margin of its pair.
         grazes: Chunks that ``check()`` passes and a PyBullet sample finds inside the margin by less than that.
         extra_rejects: Chunks that ``check()`` rejects for a collision that no PyBullet sample shows (between the
             samples, or within the padding).
@@ -197,22 +197,32 @@ def run_wide(robot_name: str, n_chunks: int, seed: int) -> WideRun:
                 limits_ok = _limits_pass(checker, path, case.state.dq)
                 dense = reference.check_path(path, samples_per_segment=DENSE_SAMPLES) if limits_ok else None
                 run.theirs.append(time.perf_counter() - start)
-                _tally(run, verdict, dense, float(reference.pair_threshold.max()))
+                _tally(run, verdict, dense, reference, path)
     return run
 
 
-def _tally(run: WideRun, verdict: sf.Verdict, dense: object, threshold_m: float) -> None:
+def _tally(run: WideRun, verdict: sf.Verdict, dense: object, reference: object, path: np.ndarray) -> None:
     run.passed += verdict.passed
     if dense is None:  # a limit fails: both routes reject without a collision query
         return
     if verdict.passed and dense.collides:  # type: ignore[attr-defined]
-        depth = threshold_m - dense.min_distance  # type: ignore[attr-defined]
-        if depth > PYBULLET_PADDING_M:
+        if _deepest_sample(reference, path) > PYBULLET_PADDING_M:
             run.false_passes += 1
         else:
             run.grazes += 1
     elif not verdict.passed and not dense.collides:  # type: ignore[attr-defined]
         run.extra_rejects += 1
+
+
+def _deepest_sample(reference: object, path: np.ndarray) -> float:
+    """How far [m] the deepest PyBullet sample of ``path`` lies inside its own pair's margin (self pairs keep 0)."""
+    deepest = -np.inf
+    for k in range(path.shape[0] - 1):
+        for i in range(1, DENSE_SAMPLES + 1):
+            q = path[k] + (i / DENSE_SAMPLES) * (path[k + 1] - path[k])
+            inside = reference.pair_threshold - reference.pair_distances(q, max_distance=0.05)  # type: ignore[attr-defined]
+            deepest = max(deepest, float(inside.max()))
+    return deepest
 
 
 def bench_wide(n_chunks: int = 1000, seed: int = 0, quick: bool = False) -> str:
@@ -245,7 +255,7 @@ def bench_wide(n_chunks: int = 1000, seed: int = 0, quick: bool = False) -> str:
         ours, theirs = np.array(run.ours), np.array(run.theirs)
         lines.append(
             f"| {name} | {run.pairs} | {len(ours)} ({run.passed}) | {percentiles_ms(ours)} | {percentiles_ms(theirs)}"
-            f" | {np.median(theirs) / np.median(ours):.1f}x | {run.false_passes} ({run.grazes} within"
-            f" {1e3 * PYBULLET_PADDING_M:.0f} mm) | {run.extra_rejects} |"
+            f" | {np.median(theirs) / np.median(ours):.1f}x | {run.false_passes} ({run.grazes} within PyBullet's"
+            f" {1e3 * PYBULLET_PADDING_M:.0f} mm padding) | {run.extra_rejects} |"
         )
     return "\n".join(lines)
