@@ -143,3 +143,12 @@ def test_the_verifier_profile_and_backend_scripts_print_their_tables(
     runpy.run_path(str(ROOT / "docs" / "examples" / "profile_verifier.py"), run_name="__main__")
     out = capsys.readouterr().out
     assert "| fused forward (`FusedForward(batch)`) |" in out and "| tensor operations per call, fused forward |" in out
+
+
+def test_the_check_many_sharing_script_prints_its_saving(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(sys, "argv", ["check_many_sharing.py", "--candidates", "3", "--states", "4"])
+    runpy.run_path(str(ROOT / "docs" / "examples" / "check_many_sharing.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    assert "check_many of N = 3 from one state, 4 states" in out and "% of the call" in out
