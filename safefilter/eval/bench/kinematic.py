@@ -65,6 +65,17 @@ def latency(checker: sf.KinematicChecker, cases: list[Case], repeats: int = 1) -
     return np.array(times), verdicts[: len(cases)]
 
 
+def limits_pass(checker: sf.KinematicChecker, path: np.ndarray, dq0: np.ndarray | None) -> bool:
+    """The reference routes' limit test: the checker's limit classes (position, velocity, acceleration, braking)
+    in NumPy, as a user without safefilter would write them."""
+    return not (
+        checker.position_limit.violations(path)
+        or checker.velocity_limit.violations(path)
+        or checker.acceleration_limit.violations(path, dq0)
+        or checker.braking_limit.violations(path)
+    )
+
+
 def _checker(robot_name: str, n_objects: int, seed: int = 0) -> sf.KinematicChecker:
     robot = sf.Robot.from_preset(robot_name)
     scene = sf.Scene.table_with_boxes(n_objects, seed=seed)
@@ -84,11 +95,7 @@ def _against_pybullet(checker: sf.KinematicChecker, cases: list[Case], verdicts:
         paired.append(time.perf_counter() - start)
         start = time.perf_counter()
         path = np.vstack([case.state.q, case.chunk])
-        limits_ok = not (
-            checker.position_limit.violations(path)
-            or checker.velocity_limit.violations(path)
-            or checker.acceleration_limit.violations(path, case.state.dq)
-        )
+        limits_ok = limits_pass(checker, path, case.state.dq)
         result = reference.check_path(path, resolution_m=0.01)
         ref_times.append(time.perf_counter() - start)
         agree += (limits_ok and not result.collides) == verdict.passed

@@ -21,7 +21,7 @@ import pinocchio as pin
 from tqdm import tqdm
 
 import safefilter as sf
-from safefilter.eval.bench.kinematic import Case, policy_like_cases
+from safefilter.eval.bench.kinematic import Case, limits_pass, policy_like_cases
 from safefilter.eval.bench.report import percentiles_ms, report_title
 
 #: The two arms of the bench: the Panda preset, and the UR10 of example-robot-data (its UR5 sibling is a preset).
@@ -157,15 +157,6 @@ class WideRun:
     extra_rejects: int = 0
 
 
-def _limits_pass(checker: sf.KinematicChecker, path: np.ndarray, dq0: np.ndarray) -> bool:
-    return not (
-        checker.position_limit.violations(path)
-        or checker.velocity_limit.violations(path)
-        or checker.acceleration_limit.violations(path, dq0)
-        or checker.braking_limit.violations(path)
-    )
-
-
 def run_wide(robot_name: str, n_chunks: int, seed: int) -> WideRun:
     """Cases on 1, 2 and 3 obstacles in turn; per scene, every chunk through ``check()``, then through PyBullet.
 
@@ -194,7 +185,7 @@ def run_wide(robot_name: str, n_chunks: int, seed: int) -> WideRun:
                 _place(scene, case.poses)
                 path = np.vstack([case.state.q, case.chunk])
                 start = time.perf_counter()
-                limits_ok = _limits_pass(checker, path, case.state.dq)
+                limits_ok = limits_pass(checker, path, case.state.dq)
                 dense = reference.check_path(path, samples_per_segment=DENSE_SAMPLES) if limits_ok else None
                 run.theirs.append(time.perf_counter() - start)
                 _tally(run, verdict, dense, reference, path)
