@@ -152,3 +152,12 @@ def test_the_check_many_sharing_script_prints_its_saving(
     runpy.run_path(str(ROOT / "docs" / "examples" / "check_many_sharing.py"), run_name="__main__")
     out = capsys.readouterr().out
     assert "check_many of N = 3 from one state, 4 states" in out and "% of the call" in out
+
+
+def test_the_wide_steady_script_prints_latency_stages_and_coal_work(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(sys, "argv", ["wide_steady.py", "--robot", "ur10", "--chunks", "3"])
+    runpy.run_path(str(ROOT / "docs" / "examples" / "wide_steady.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    assert "ur10: 9 wide chunks" in out and "sweep      median" in out and "pair distances" in out

@@ -1,0 +1,69 @@
+"""``check()`` alone on the wide-motion chunks of ``safefilter bench wide``: latency, stage times and coal work.
+
+A steady loop over 100 chunks per obstacle count (1, 2, 3), after one warm-up pass, without the PyBullet peer, so
+that two versions of the kinematic code can be compared by running it on each (the A/B in docs/performance.md)::
+
+    .venv/bin/python docs/examples/wide_steady.py --robot panda
+    .venv/bin/python docs/examples/wide_steady.py --robot ur10 --chunks 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import safefilter as sf
+from safefilter.eval.bench.wide import _place, wide_cases, wide_robot, wide_scene
+from safefilter.kinematic.collision import CollisionModel
+
+STAGES = ("validate", "waypoints", "limits", "collision", "sweep", "total")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robot", default="panda", choices=["panda", "ur10"])
+    parser.add_argument("--chunks", type=int, default=100, help="chunks per obstacle count")
+    args = parser.parse_args()
+    robot = wide_robot(args.robot)
+    rng = np.random.default_rng(0)
+    sets = []
+    for n_obstacles in (1, 2, 3):
+        scene = wide_scene(rng, n_obstacles)
+        checker = sf.KinematicChecker(robot, scene, sf.JointPosition(dt=0.05), margin=0.01)
+        sets.append((checker, wide_cases(checker, args.chunks, seed=n_obstacles)))
+
+    work = {"placements": 0, "pairs": 0}
+    exact = CollisionModel.distances
+
+    def counted(model: CollisionModel, q: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+        work["placements"] += 1
+        work["pairs"] += len(pairs)
+        return exact(model, q, pairs)
+
+    def run() -> tuple[np.ndarray, list[sf.Verdict]]:
+        times, verdicts = [], []
+        for checker, cases in sets:
+            for case in cases:
+                _place(checker.scene, case.poses)
+                start = time.perf_counter()
+                verdicts.append(checker.check(case.chunk, case.state))
+                times.append(time.perf_counter() - start)
+        return np.array(times), verdicts
+
+    run()  # warm-up: kernels, caches
+    times, verdicts = run()
+    CollisionModel.distances = counted  # type: ignore[method-assign]
+    run()
+    CollisionModel.distances = exact  # type: ignore[method-assign]
+    n = len(times)
+    print(f"{args.robot}: {n} wide chunks, {sum(v.passed for v in verdicts)} pass")
+    print(f"  check() p50 {1e3 * np.median(times):.3f} ms   p90 {1e3 * np.percentile(times, 90):.3f} ms")
+    for stage in STAGES:
+        print(f"  {stage:10s} median {1e6 * np.median([v.timings.get(stage, 0.0) for v in verdicts]):7.1f} us")
+    print(f"  coal per chunk: {work['placements'] / n:.1f} placements, {work['pairs'] / n:.1f} pair distances")
+
+
+if __name__ == "__main__":
+    main()
