@@ -10,13 +10,13 @@ subject to the position, velocity and acceleration limits (linear in x and coupl
 braking-feasible end state, and for every close pair (at waypoints and at the sweep's hits between them) the
 linearised clearance :math:`d(q) + \\nabla d \\cdot (q' - q) \\ge m + \\beta`. It is solved sequentially: re-linearise
 at the new solution and re-solve, warm-starting OSQP, until the full kinematic check (certified sweep included)
-passes or M iterations are spent. See ``docs/repair.md``.
+passes or M iterations are spent. See ``docs/repair.md``; the rows are built in :mod:`~.repair_rows`, the OSQP
+workspace (one per chunk shape, kept across iterations and across chunks) is :mod:`~.repair_qp`.
 """
 
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,46 +36,16 @@ from safefilter.core import (
 from safefilter.kinematic.action_space import EEDelta, chunk_from_waypoints
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.limits import BrakingLimit
-from safefilter.kinematic.repair_qp import QPWorkspace, check_osqp_settings
+from safefilter.kinematic.repair_qp import QPWorkspace, WorkspaceCache, check_osqp_settings
+from safefilter.kinematic.repair_rows import DistanceRow, RepairRows
 from safefilter.kinematic.retime import Retimer
 
-# Joint-space slack kept inside every linear bound [rad] or [m], so that solver tolerance never breaks a limit.
-_BOUND_SLACK = 1e-6
 # The longest chunk repaired by default: above the chunk lengths policies emit, and short enough that a near-miss
 # repair of it, the first one of its length included (its workspace is built then), stays well under a second.
 _DEFAULT_MAX_CHUNK_LEN = 128
 # Upper bounds of the work settings: each multiplies the work of one repair.
 _MAX_ITERATIONS = 100
 _MAX_ROWS = 64
-
-
-@dataclass(frozen=True)
-class DistanceRow:
-    """One linearised clearance constraint, with what the nonlinear reference needs to restate it.
-
-    Attributes:
-        step: Waypoint (``s`` = 1) or segment end k.
-        s: Fraction along the segment q_{k-1} -> q_k where the pair was linearised (1.0 at the waypoint).
-        pair: Pair index in the collision model.
-        distance: Signed distance at the linearisation point [m].
-        required: Clearance the row asks for, margin + buffer [m].
-        joint_a: Parent joint of geometry a (0: fixed in the world).
-        joint_b: Parent joint of geometry b.
-        local_a: Witness point on a, in its joint frame [m].
-        local_b: Witness point on b, in its joint frame [m].
-        normal: Unit normal from a to b at the linearisation point, world frame.
-    """
-
-    step: int
-    s: float
-    pair: int
-    distance: float
-    required: float
-    joint_a: int
-    joint_b: int
-    local_a: np.ndarray
-    local_b: np.ndarray
-    normal: np.ndarray
 
 
 @dataclass
@@ -181,8 +151,20 @@ class Repair:
         )
         self.retime = bool(retime)
         self._retimer = Retimer(checker)
-        # Least recently used first; a workspace holds a factorised QP, so only a few are kept.
-        self._workspaces: OrderedDict[tuple[int, bool], QPWorkspace] = OrderedDict()
+        self._rows = RepairRows(
+            checker.position_limit,
+            checker.velocity_limit,
+            checker.acceleration_limit,
+            self.braking,
+            self.weights,
+            self.smoothness,
+            self.max_rows_per_step,
+            self.max_segment_rows,
+            self.activation_m,
+            self.linearization_buffer_m,
+        )
+        # A workspace holds a factorised QP, so only a few are kept.
+        self._workspaces = WorkspaceCache(self.workspace_cache, self._new_workspace)
 
     # ------------------------------------------------------------------------------------------- near-miss
     def beyond_radii(self, verdict: Verdict) -> list[Violation]:
@@ -252,16 +234,14 @@ class Repair:
         if original.info.get("stopped_at") == "limits":
             # The check stopped at the limits: a limit far beyond its radius refuses the repair before the
             # collision stages run (a 1e30 chunk costs microseconds); otherwise the QP needs every reason.
-            far = self.beyond_radii(original)
-            if far:
+            if far := self.beyond_radii(original):
                 return self._fail(
                     original, "not a near-miss", f"{len(far)} violation(s) beyond the radii: {far[0]}", t_start
                 )
             original = self.checker.check(array, state, complete=True)
         if original.passed:
             return original
-        far = self.beyond_radii(original)
-        if far:
+        if far := self.beyond_radii(original):
             return self._fail(
                 original, "not a near-miss", f"{len(far)} violation(s) beyond the radii: {far[0]}", t_start
             )
@@ -289,10 +269,11 @@ class Repair:
         q0, dq0 = state.q, state.dq
         target = original.waypoints
         n_steps, nq = target.shape
-        workspace = self._workspace(n_steps, dq0 is not None)
+        workspace = self._workspaces.get_or_build(n_steps, dq0 is not None)
         fixed = robot.gripper_indices if isinstance(checker.action_space, EEDelta) else np.zeros(0, dtype=int)
-        linear_a, linear_l, linear_u = self._linear_rows(q0, dq0, n_steps, target, fixed)
-        segment_rows: list[tuple[int, float, int]] = []  # (segment end k, s, pair), kept across iterations
+        _, linear_l, linear_u = self._linear_rows(q0, dq0, n_steps, target, fixed)
+        upper = np.concatenate([linear_u, np.full(self._rows.n_slots(n_steps), np.inf)])  # clearance: l only
+        segment_hits: list[tuple[int, float, int]] = []  # (segment end k, s, pair), kept across iterations
         x = np.clip(target, robot.lower, robot.upper)
         report = RepairReport()
         verdict = original
@@ -301,37 +282,31 @@ class Repair:
             remaining_s = self.time_limit_s - (time.perf_counter() - t_start)
             if remaining_s <= 0:
                 return self._fail(original, "time limit", f"time_limit_s={self.time_limit_s} spent", t_start)
-            distance_a, distance_l, distance_u, rows = self._distance_rows(q0, x, segment_rows, n_steps)
-            a_matrix = sparse.vstack([linear_a, distance_a], format="csr")
-            lower = np.concatenate([linear_l, distance_l])
-            upper = np.concatenate([linear_u, distance_u])
-            solution, status = workspace.solve(target.ravel(), a_matrix, lower, upper, x.ravel(), remaining_s)
-            if status == "infeasible":
+            block = self._rows.clearance(checker.collision, q0, x, segment_hits)
+            values = workspace.values(block)
+            lower = np.concatenate([linear_l, block.lower])
+            solution = workspace.solve(target.ravel(), values, lower, upper, x.ravel(), remaining_s)
+            if solution.status == "infeasible":
                 return self._fail(original, "infeasible", "the linearised QP has no solution", t_start)
-            if status == "time limit":
+            if solution.status == "time limit":
                 return self._fail(original, "time limit", f"OSQP stopped at time_limit_s={self.time_limit_s}", t_start)
-            if solution is None:
-                return self._fail(original, "not converged", f"OSQP status: {status}", t_start)
-            x = solution.reshape(n_steps, nq)
-            report.rows = rows
+            if solution.x is None:
+                return self._fail(original, "not converged", f"OSQP status: {solution.status}", t_start)
+            x = solution.x.reshape(n_steps, nq)
+            report.rows = block.rows
             candidate = self._candidate_chunk(x, state, original.chunk)
             verdict = checker.check(candidate, state, complete=True)  # collision rows even past a limit
             braking = self.braking.violations(np.vstack([q0, verdict.waypoints]))
             if verdict.passed and not braking:
-                return self._repaired(
-                    original, verdict, candidate, x, report, a_matrix, lower, upper, dq0 is not None, t_start
+                row_values = workspace.constraint_values(values, solution.x)
+                active = np.nonzero((row_values <= lower + 1e-6) | (row_values >= upper - 1e-6))[0]
+                report.active_constraints = self._rows.labels(
+                    active, n_steps, dq0 is not None, robot.joint_names, block, checker.collision.pair_names
                 )
-            # A link pair names up to several geometry pairs (the Panda's fingers carry four boxes): all of them
-            # get a row at the sweep's hit.
-            pair_names = checker.collision.pair_names
-            path = np.vstack([q0, verdict.waypoints])
-            for v in verdict.reasons:
-                if not v.segment or v.pair is None or not v.s:
-                    continue
-                for pair in (i for i, name in enumerate(pair_names) if name == v.pair):
-                    s_hit = self._closest_fraction(path, v.step, pair)
-                    if (v.step, s_hit, pair) not in segment_rows:
-                        segment_rows.append((v.step, s_hit, pair))
+                return self._repaired(original, verdict, candidate, report, t_start)
+            self._rows.add_segment_hits(
+                checker.collision, np.vstack([q0, verdict.waypoints]), verdict.reasons, segment_hits
+            )
             if self.beyond_radii(verdict):
                 break
         return self._fail(
@@ -343,27 +318,13 @@ class Repair:
         )
 
     def _repaired(
-        self,
-        original: Verdict,
-        verdict: Verdict,
-        candidate: np.ndarray,
-        x: np.ndarray,
-        report: RepairReport,
-        a_matrix: np.ndarray,
-        lower: np.ndarray,
-        upper: np.ndarray,
-        verdict_has_dq0: bool,
-        t_start: float,
+        self, original: Verdict, verdict: Verdict, candidate: np.ndarray, report: RepairReport, t_start: float
     ) -> Verdict:
         assert original.waypoints is not None and verdict.waypoints is not None
         deviation = verdict.waypoints - original.waypoints
         report.deviation_max = np.abs(deviation).max(axis=0)
         report.deviation_rms = np.sqrt((deviation**2).mean(axis=0))
         report.objective = self.objective(verdict.waypoints, original.waypoints)
-        values = a_matrix @ x.ravel()
-        active = np.nonzero((values <= lower + 1e-6) | (values >= upper - 1e-6))[0]
-        labels = self._labels(x.shape[0], verdict_has_dq0, report.rows)
-        report.active_constraints = [labels[i] for i in active if labels[i]]
         timings = dict(verdict.timings)
         timings["repair"] = time.perf_counter() - t_start
         return verdict.repaired(
@@ -382,39 +343,14 @@ class Repair:
     # ------------------------------------------------------------------------------------------- QP parts
     def objective(self, waypoints: np.ndarray, target: np.ndarray) -> float:
         """The QP objective at ``waypoints`` (the quantity the casadi reference also minimises)."""
-        correction = waypoints - target
-        padded = np.vstack([np.zeros((1, correction.shape[1])), correction])
-        second = padded[2:] - 2 * padded[1:-1] + padded[:-2] if len(padded) > 2 else np.zeros((0, padded.shape[1]))
-        first = padded[1:2] - 2 * padded[:1]  # the correction of q_1 against the fixed q_0 and q_{-1}
-        smooth = (second**2).sum() + (first**2).sum()
-        return float((self.weights * correction**2).sum() + self.smoothness * smooth)
+        return self._rows.objective(waypoints, target)
 
     def hessian(self, n_steps: int) -> np.ndarray:
         """P of the QP objective :math:`\\tfrac12 c^\\top P c` in the correction c = x - x̂: P = 2 (W + λ_s DᵀD).
 
-        D takes the second differences of the correction, with q_0 (and q_{-1}) fixed at zero correction. Dense,
-        for references and tests; the QP itself uses :meth:`_hessian`.
+        D takes the second differences of c, with q_0 (and q_{-1}) fixed; dense, for references and tests.
         """
-        return self._hessian(n_steps).toarray()
-
-    def _hessian(self, n_steps: int) -> sparse.csc_matrix:
-        """:meth:`hessian`, sparse."""
-        steps = sparse.diags([1.0, -2.0, 1.0], [0, -1, -2], shape=(n_steps, n_steps))
-        difference = sparse.kron(steps, sparse.identity(self.robot.nq), format="csc")
-        weights = sparse.diags(np.tile(self.weights, n_steps))
-        return sparse.csc_matrix(2.0 * (weights + self.smoothness * (difference.T @ difference)))
-
-    def _limit_blocks(
-        self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int
-    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Rows (A, l, u) of the limit classes, in assembly order."""
-        checker = self.checker
-        return [
-            checker.position_limit.qp_rows(q0, dq0, n_steps),
-            checker.velocity_limit.qp_rows(q0, dq0, n_steps),
-            checker.acceleration_limit.qp_rows(q0, dq0, n_steps),
-            self.braking.qp_rows(q0, dq0, n_steps),
-        ]
+        return self._rows.hessian(n_steps).toarray()
 
     def linear_rows(
         self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int, target: np.ndarray, fixed: np.ndarray
@@ -427,174 +363,22 @@ class Repair:
         self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int, target: np.ndarray, fixed: np.ndarray
     ) -> tuple[sparse.csr_matrix, np.ndarray, np.ndarray]:
         """:meth:`linear_rows`, A sparse; A depends on the shape only and comes from the workspace."""
-        blocks = self._limit_blocks(q0, dq0, n_steps)
-        a_matrix = self._workspace(n_steps, dq0 is not None).limit_matrix
-        lower = np.concatenate([b[1] for b in blocks]) + _BOUND_SLACK
-        upper = np.concatenate([b[2] for b in blocks]) - _BOUND_SLACK
-        lower, upper = np.minimum(lower, upper), np.maximum(lower, upper)
-        if len(fixed):
-            # EEDelta drives the fingers from the gripper command, not from the joints: keep them as commanded, and
-            # let their own rows admit that command (the action space already keeps it within the finger limits).
-            nq = len(q0)
-            columns = np.zeros(n_steps * nq, dtype=bool)
-            for k in range(n_steps):
-                columns[k * nq + fixed] = True
-                lower[k * nq + fixed] = upper[k * nq + fixed] = target[k, fixed]
-            magnitude = abs(a_matrix)
-            outside = np.asarray(magnitude[:, ~columns].sum(axis=1)).ravel()
-            inside = np.asarray(magnitude[:, columns].sum(axis=1)).ravel()
-            only_fixed = (outside == 0) & (inside > 0)
-            value = a_matrix[only_fixed] @ target.ravel()
-            lower[only_fixed] = np.minimum(lower[only_fixed], value)
-            upper[only_fixed] = np.maximum(upper[only_fixed], value)
-        return a_matrix, lower, upper
-
-    def _distance_rows(
-        self, q0: np.ndarray, x: np.ndarray, segment_rows: list[tuple[int, float, int]], n_steps: int
-    ) -> tuple[sparse.csr_matrix, np.ndarray, np.ndarray, list[DistanceRow]]:
-        """Fixed-size block of linearised clearance rows, sparse; unused rows are left free (l = -inf)."""
-        collision = self.checker.collision
-        nq = self.robot.nq
-        n_rows = n_steps * (self.max_rows_per_step + self.max_segment_rows)
-        a_matrix = sparse.lil_matrix((n_rows, n_steps * nq))
-        lower = np.full(n_rows, -np.inf)
-        upper = np.full(n_rows, np.inf)
-        rows: list[DistanceRow] = []
-        if collision.n_pairs == 0:
-            return a_matrix.tocsr(), lower, upper, rows
-        path = np.vstack([q0, x])
-        bounds = collision.sphere_lower_bounds(x)
-        reach = collision.pair_margin + self.activation_m
-        for k in range(n_steps):
-            candidates = np.nonzero(bounds[k] < reach)[0]
-            if len(candidates) == 0:
-                continue
-            distances = collision.distances(x[k], candidates)
-            close = candidates[distances < reach[candidates]]
-            close = close[np.argsort(distances[distances < reach[candidates]])][: self.max_rows_per_step]
-            if len(close) == 0:
-                continue
-            d, gradient, witnesses = collision.distance_gradients(x[k], close)
-            for j, pair in enumerate(close):
-                row = k * self.max_rows_per_step + j
-                required = collision.pair_margin[pair] + self.linearization_buffer_m
-                a_matrix[row, k * nq : (k + 1) * nq] = gradient[j]
-                lower[row] = required - d[j] + gradient[j] @ x[k]
-                rows.append(self._row(k + 1, 1.0, int(pair), float(d[j]), float(required), witnesses[j]))
-        base = n_steps * self.max_rows_per_step
-        used = [0] * n_steps
-        for step, s, pair in segment_rows:
-            k = step - 1
-            if used[k] >= self.max_segment_rows:
-                continue
-            q_s = path[k] + s * (path[k + 1] - path[k])
-            d, gradient, witnesses = collision.distance_gradients(q_s, np.array([pair]))
-            required = collision.pair_margin[pair] + self.linearization_buffer_m
-            record = self._row(step, s, pair, float(d[0]), float(required), witnesses[0])
-            row = base + k * self.max_segment_rows + used[k]
-            used[k] += 1
-            # q(s) = (1 - s) q_{k-1} + s q_k: the row couples both waypoints (q_0 is fixed).
-            a_matrix[row, k * nq : (k + 1) * nq] = s * gradient[0]
-            constant = gradient[0] @ q_s
-            if k > 0:
-                a_matrix[row, (k - 1) * nq : k * nq] = (1.0 - s) * gradient[0]
-            else:
-                constant -= (1.0 - s) * gradient[0] @ q0
-            lower[row] = required - d[0] + constant
-            rows.append(record)
-        return a_matrix.tocsr(), lower, upper, rows
-
-    def _row(self, step: int, s: float, pair: int, distance: float, required: float, witness: object) -> DistanceRow:
-        """Record a row; the collision model's data still holds the kinematics of its linearisation point."""
-        collision = self.checker.collision
-        joint_a, joint_b = (
-            int(collision.parent_joint[collision.pair_a[pair]]),
-            int(collision.parent_joint[collision.pair_b[pair]]),
-        )
-
-        def local(joint: int, point: np.ndarray) -> np.ndarray:
-            return point.copy() if joint == 0 else collision.data.oMi[joint].actInv(point)
-
-        return DistanceRow(
-            step,
-            s,
-            int(pair),
-            distance,
-            required,
-            joint_a,
-            joint_b,
-            local(joint_a, witness.point_a),
-            local(joint_b, witness.point_b),
-            witness.normal.copy(),  # type: ignore[attr-defined]
-        )
-
-    def _closest_fraction(self, path: np.ndarray, step: int, pair: int, samples: int = 9) -> float:
-        """Where along segment ``step`` the pair comes closest (sampled): the sweep reports the first hit, not it."""
-        collision = self.checker.collision
-        fractions = np.linspace(0.0, 1.0, samples + 2)[1:-1]
-        q_a, q_b = path[step - 1], path[step]
-        distances = [collision.distances(q_a + s * (q_b - q_a), np.array([pair]))[0] for s in fractions]
-        return float(np.round(fractions[int(np.argmin(distances))], 6))
+        a_matrix = self._workspaces.get_or_build(n_steps, dq0 is not None).limit_matrix
+        return a_matrix, *self._rows.limit_bounds(a_matrix, q0, dq0, target, fixed)
 
     def _candidate_chunk(self, x: np.ndarray, state: State, original_chunk: np.ndarray) -> np.ndarray:
         """The repaired waypoints expressed in the checker's action space."""
         return chunk_from_waypoints(self.checker.action_space, self.robot, state.q, x, original_chunk, state.dq)
 
-    def _labels(self, n_steps: int, has_dq0: bool, rows: list[DistanceRow]) -> list[str]:
-        """A name for every QP row, in assembly order (for the report of active constraints)."""
-        names, labels = self.robot.joint_names, []
-        for kind in ("position", "velocity"):
-            labels += [f"{kind} {joint} step {k}" for k in range(1, n_steps + 1) for joint in names]
-        first = 1 if has_dq0 else 2
-        labels += [f"acceleration {joint} step {k}" for k in range(first, n_steps + 1) for joint in names]
-        labels += [f"braking {joint}" for joint in names]
-        pair_names = self.checker.collision.pair_names
-        slots = [""] * (n_steps * (self.max_rows_per_step + self.max_segment_rows))
-        used = [0] * (2 * n_steps)
-        for row in rows:
-            name = " vs ".join(pair_names[row.pair])
-            if row.s == 1.0:
-                index = (row.step - 1) * self.max_rows_per_step + used[row.step - 1]
-                used[row.step - 1] += 1
-                slots[index] = f"clearance {name} step {row.step}"
-            else:
-                k = row.step - 1
-                index = n_steps * self.max_rows_per_step + k * self.max_segment_rows + used[n_steps + k]
-                used[n_steps + k] += 1
-                slots[index] = f"clearance {name} step {row.step} s={row.s:.3f}"
-        return labels + slots
-
-    def _workspace(self, n_steps: int, has_dq0: bool) -> QPWorkspace:
-        """The workspace of this shape, built on first use; the least recently used one beyond the cache is freed."""
-        key = (n_steps, has_dq0)
-        workspace = self._workspaces.pop(key, None)
-        if workspace is None:
-            workspace = self._new_workspace(n_steps, has_dq0)
-        self._workspaces[key] = workspace
-        while len(self._workspaces) > self.workspace_cache:
-            self._workspaces.popitem(last=False)
-        return workspace
-
     def _new_workspace(self, n_steps: int, has_dq0: bool) -> QPWorkspace:
         """The QP of one (K, dq0-known) shape: its sparsity never changes, so OSQP is set up once per shape."""
-        nq = self.robot.nq
-        probe_dq0 = np.zeros(nq) if has_dq0 else None
-        limit_matrix = sparse.csr_matrix(
-            np.vstack([b[0] for b in self._limit_blocks(self.robot.home, probe_dq0, n_steps)])
+        probe_dq0 = np.zeros(self.robot.nq) if has_dq0 else None
+        blocks = self._rows.limit_blocks(self.robot.home, probe_dq0, n_steps)
+        return QPWorkspace(
+            self._rows.hessian(n_steps),
+            sparse.csr_matrix(np.vstack([b[0] for b in blocks])),
+            n_steps,
+            self.max_rows_per_step,
+            self.max_segment_rows,
+            self.osqp_settings,
         )
-        # Distance rows may touch the whole block of their waypoint (and, for a segment row, the one before it).
-        row_ids, column_ids = [], []
-        columns = np.arange(nq)
-        for k in range(n_steps):
-            for j in range(self.max_rows_per_step):
-                row_ids.append(np.full(nq, k * self.max_rows_per_step + j))
-                column_ids.append(k * nq + columns)
-            span = np.arange(max(0, k - 1) * nq, (k + 1) * nq)
-            for j in range(self.max_segment_rows):
-                row_ids.append(np.full(len(span), n_steps * self.max_rows_per_step + k * self.max_segment_rows + j))
-                column_ids.append(span)
-        n_distance = n_steps * (self.max_rows_per_step + self.max_segment_rows)
-        rows, cols = np.concatenate(row_ids), np.concatenate(column_ids)
-        distance_pattern = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_distance, n_steps * nq))
-        pattern = sparse.vstack([limit_matrix != 0, distance_pattern != 0], format="csc")
-        return QPWorkspace(self._hessian(n_steps), limit_matrix, pattern, self.osqp_settings)

@@ -1,19 +1,27 @@
 """The repair's QP machinery: checked OSQP settings, and one OSQP workspace per chunk shape.
 
-A workspace holds a sparse problem whose sparsity pattern is fixed at set-up, so that every later solve of the same
-shape only updates values (OSQP keeps its factorisation's symbolic part). All matrices are sparse: the memory and
-the set-up time of a workspace grow linearly with the chunk length K.
+A workspace holds a sparse problem whose sparsity pattern is fixed at set-up (the limit rows, and a slot for every
+clearance row a waypoint or segment may get), so that every later solve of the same shape only updates values: the
+clearance rows are scattered into A's CSC values with one indexed assignment, and OSQP keeps its factorisation's
+symbolic part. All matrices are sparse: the memory and the set-up time of a workspace grow linearly with the chunk
+length K.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 import osqp
 import scipy.sparse as sparse
 
 from safefilter.core import InputError, check_int, check_real
+from safefilter.kinematic.repair_rows import ClearanceBlock
+
+_INFEASIBLE = (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
+_SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 _BOOL_SETTINGS = frozenset(
     {"verbose", "polishing", "warm_starting", "adaptive_rho", "scaled_termination", "check_dualgap"}
@@ -76,82 +84,163 @@ def check_osqp_settings(settings: object) -> dict[str, object]:
     return checked
 
 
+@dataclass
+class QPSolution:
+    """One solve's outcome.
+
+    Attributes:
+        x: The solution, or None.
+        status: ``solved``, ``infeasible``, ``time limit`` or OSQP's own status.
+        iterations: ADMM iterations.
+        y: OSQP's multipliers at the solution, or None.
+    """
+
+    x: np.ndarray | None
+    status: str
+    iterations: int = 0
+    y: np.ndarray | None = None
+
+
 class QPWorkspace:
     """One OSQP problem of a fixed shape and sparsity: ½ cᵀ P c over the correction c = x - x̂, l <= A x <= u.
 
+    A stacks the limit rows and the clearance slots of :class:`~safefilter.kinematic.repair_rows.ClearanceBlock`.
+
     Args:
-        hessian: P, sparse (n, n).
-        limit_matrix: The limit rows of A, which depend on the shape only, sparse.
-        pattern: Where A may ever hold a non-zero (limit rows and every distance row slot), sparse (m, n).
+        hessian: P, sparse (n, n), n = K nq.
+        limit_matrix: The limit rows of A, which depend on the shape only, sparse (m_limit, n).
+        n_steps: K.
+        rows_per_step: R, clearance slots per waypoint.
+        segment_rows: Rs, clearance slots per segment.
         settings: OSQP settings.
     """
 
     def __init__(
         self,
         hessian: sparse.spmatrix,
-        limit_matrix: sparse.csr_matrix,
-        pattern: sparse.spmatrix,
+        limit_matrix: sparse.spmatrix,
+        n_steps: int,
+        rows_per_step: int,
+        segment_rows: int,
         settings: dict[str, object],
     ) -> None:
         self.hessian = sparse.csc_matrix(hessian)
-        self.limit_matrix = limit_matrix
-        csc = sparse.csc_matrix(pattern, dtype=np.float64)
-        csc.sum_duplicates()
-        csc.sort_indices()
-        csc.data[:] = 1.0
-        self.shape = csc.shape
-        self._indptr, self._rows = csc.indptr, csc.indices
-        self._columns = np.repeat(np.arange(csc.shape[1]), np.diff(csc.indptr))  # CSC order
-        self._pattern = csc.tocsr()
+        self._hessian_upper = sparse.triu(self.hessian, format="csc")
+        self.limit_matrix = sparse.csr_matrix(limit_matrix)
         self.settings = settings
+        self._layout(n_steps, rows_per_step, segment_rows)
         self.solver: osqp.OSQP | None = None
 
-    def values(self, a_matrix: sparse.spmatrix) -> np.ndarray:
-        """A's entries in the pattern's CSC order.
+    def _layout(self, n_steps: int, per_step: int, per_segment: int) -> None:
+        """A's CSC structure, and where each clearance coefficient lands in its value array."""
+        n = self.hessian.shape[0]
+        nq = n // n_steps
+        limit = self.limit_matrix.tocoo()
+        m_limit = limit.shape[0]
+        k, j, c = np.ogrid[:n_steps, :per_step, :nq]
+        waypoint_rows = np.broadcast_to(m_limit + k * per_step + j, (n_steps, per_step, nq))
+        waypoint_cols = np.broadcast_to(k * nq + c, (n_steps, per_step, nq))
+        k, j, side, c = np.ogrid[:n_steps, :per_segment, :2, :nq]
+        shape = (n_steps, per_segment, 2, nq)
+        segment_rows = np.broadcast_to(m_limit + n_steps * per_step + k * per_segment + j, shape)
+        segment_step = np.broadcast_to(k - 1 + side, shape)  # the waypoint index the coefficient multiplies
+        segment_cols = segment_step * nq + c
+        used = segment_step >= 0  # the segment from q_0 has no q_0 column: q_0 is fixed
+        rows = np.concatenate([limit.row, waypoint_rows.ravel(), segment_rows[used]])
+        cols = np.concatenate([limit.col, waypoint_cols.ravel(), segment_cols[used]])
+        order = np.lexsort((rows, cols))  # CSC: by column, then by row
+        self.shape = (m_limit + n_steps * (per_step + per_segment), n)
+        self._indices = rows[order].astype(np.int64)
+        self._indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n))]).astype(np.int64)
+        position = np.empty(len(order), dtype=np.int64)
+        position[order] = np.arange(len(order))
+        nnz = len(order)
+        # One spare value at the end takes the segment coefficients on the fixed q_0 (always zero), so that both
+        # blocks scatter with one assignment each.
+        self._base = np.zeros(nnz + 1)
+        self._base[position[: limit.nnz]] = limit.data
+        self._waypoint_at = position[limit.nnz : limit.nnz + waypoint_rows.size].reshape(waypoint_rows.shape)
+        self._segment_at = np.full(shape, nnz, dtype=np.int64)
+        self._segment_at[used] = position[limit.nnz + waypoint_rows.size :]
+        self._matrix = sparse.csc_matrix((self._base[:-1].copy(), self._indices, self._indptr), shape=self.shape)
+
+    def values(self, block: ClearanceBlock) -> np.ndarray:
+        """A's values in CSC order: the limit rows' and ``block``'s coefficients.
 
         Raises:
-            ValueError: when A has a non-zero outside the pattern (the workspace cannot be reused then).
+            ValueError: when the block does not have this workspace's slots.
         """
-        coo = sparse.coo_matrix(a_matrix)
-        nonzero = coo.data != 0
-        inside = np.asarray(self._pattern[coo.row[nonzero], coo.col[nonzero]]).ravel()
-        if coo.shape != self.shape or not np.all(inside == 1.0):
-            raise ValueError("the QP's sparsity changed; the workspace cannot be reused")
-        return np.asarray(sparse.csr_matrix(a_matrix)[self._rows, self._columns], dtype=np.float64).ravel()
+        if block.waypoint.shape != self._waypoint_at.shape or block.segment.shape != self._segment_at.shape:
+            raise ValueError(
+                f"clearance block of shape {block.waypoint.shape} / {block.segment.shape}; the workspace has "
+                f"{self._waypoint_at.shape} / {self._segment_at.shape}"
+            )
+        data = self._base.copy()
+        data[self._waypoint_at] = block.waypoint
+        data[self._segment_at] = block.segment
+        return data[:-1]
+
+    def constraint_values(self, values: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """A x for A with ``values`` (from :meth:`values`)."""
+        self._matrix.data = values
+        return self._matrix @ x
 
     def solve(
         self,
         target: np.ndarray,
-        a_matrix: sparse.spmatrix,
+        values: np.ndarray,
         lower: np.ndarray,
         upper: np.ndarray,
         warm: np.ndarray,
         time_limit_s: float,
-    ) -> tuple[np.ndarray | None, str]:
-        """Solve within ``time_limit_s`` [s].
+    ) -> QPSolution:
+        """Solve for x̂ = ``target`` with A's ``values``, within ``time_limit_s`` [s], warm-started from ``warm``.
 
         Returns:
-            (x or None, status), status ``solved``, ``infeasible``, ``time limit`` or OSQP's own.
+            The solution; its x is None unless the status is ``solved`` (finite, and an inaccurate one still only a
+            candidate: the full kinematic check decides).
         """
-        values = self.values(a_matrix)
         linear = -(self.hessian @ target)
         lower = np.where(np.isfinite(lower), lower, -np.inf)
         if self.solver is None:
             self.solver = osqp.OSQP()
-            a_csc = sparse.csc_matrix((values, self._rows, self._indptr), shape=self.shape)
-            self.solver.setup(sparse.triu(self.hessian, format="csc"), linear, a_csc, lower, upper, **self.settings)
+            matrix = sparse.csc_matrix((values, self._indices, self._indptr), shape=self.shape)
+            self.solver.setup(self._hessian_upper, linear, matrix, lower, upper, **self.settings)
         else:
             self.solver.update(q=linear, Ax=values, l=lower, u=upper)
         self.solver.update_settings(time_limit=time_limit_s)
         self.solver.warm_start(x=warm)
         result = self.solver.solve(raise_error=False)
-        status = int(result.info.status_val)
-        if status in (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
-            return None, "infeasible"
+        iterations, status = int(result.info.iter), int(result.info.status_val)
+        if status in _INFEASIBLE:
+            return QPSolution(None, "infeasible", iterations)
         if status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
-            return None, "time limit"
-        solved = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
-        if status not in solved or result.x is None or not np.all(np.isfinite(result.x)):
-            return None, str(result.info.status)
-        # An inaccurate solution is still only a candidate: the full kinematic check decides.
-        return np.asarray(result.x, dtype=np.float64), "solved"
+            return QPSolution(None, "time limit", iterations)
+        if status not in _SOLVED or result.x is None or not np.all(np.isfinite(result.x)):
+            return QPSolution(None, str(result.info.status), iterations)
+        return QPSolution(np.array(result.x, dtype=np.float64), "solved", iterations, y=result.y)
+
+
+class WorkspaceCache(OrderedDict[tuple[int, bool], QPWorkspace]):
+    """The workspaces of the recently used shapes (K, dq0 known), least recently used first.
+
+    Args:
+        size: How many are kept; beyond it the least recently used one is freed.
+        build: Builds the workspace of a shape on its first use.
+    """
+
+    def __init__(self, size: int, build: Callable[[int, bool], QPWorkspace]) -> None:
+        super().__init__()
+        self.size = size
+        self._build = build
+
+    def get_or_build(self, n_steps: int, has_dq0: bool) -> QPWorkspace:
+        """The workspace of this shape, now the most recently used."""
+        key = (n_steps, has_dq0)
+        workspace = self.pop(key, None)
+        if workspace is None:
+            workspace = self._build(n_steps, has_dq0)
+        self[key] = workspace
+        while len(self) > self.size:
+            self.popitem(last=False)
+        return workspace
