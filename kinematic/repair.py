@@ -53,6 +53,8 @@ class RepairReport:
     """What the repair did (kept in ``Verdict.info["repair"]``)."""
 
     iterations: int = 0
+    solver_iterations: int = 0  # OSQP's ADMM iterations, summed over the SQP iterations
+    second_passes: int = 0  # QP solves whose loose, polished first pass failed the KKT check (repair_qp)
     deviation_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
     deviation_rms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     active_constraints: list[str] = field(default_factory=list)
@@ -86,6 +88,9 @@ class Repair:
         retime: Try a time-scaling first (:class:`~safefilter.kinematic.retime.Retimer`) when the chunk breaks
             only velocity, acceleration or braking limits (and joint limits within ``joint_radius``), whatever
             the size of the overshoot: the path is kept and the progress along it slowed.
+        warm_start: Keep each chunk length's OSQP problem (set up once, its factorisation reused while A is
+            unchanged) and start every solve from the last solution; False sets up every QP afresh and solves it
+            from OSQP's default start (the cold reference of the tests and ``safefilter bench repair``).
     """
 
     def __init__(
@@ -107,6 +112,7 @@ class Repair:
         workspace_cache: int = 4,
         time_limit_s: float = 1.0,
         retime: bool = True,
+        warm_start: bool = True,
     ) -> None:
         if not isinstance(checker, KinematicChecker):
             raise InputError(f"checker: expected a KinematicChecker, got {type(checker).__name__}")
@@ -137,6 +143,9 @@ class Repair:
             "polishing": True,
             "max_iter": 4000,
             "warm_starting": True,
+            # Residuals every 5 ADMM iterations, not OSQP's 25: the loose first pass (repair_qp.LOOSE_EPS) stops
+            # after a median 10 instead of 25 iterations on the bench; a check costs less than an iteration here.
+            "check_termination": 5,
         }
         self.osqp_settings.update(check_osqp_settings(osqp_settings))
         robot = self.robot
@@ -150,6 +159,7 @@ class Repair:
             blend_s=robot.acceleration_blend_s,
         )
         self.retime = bool(retime)
+        self.warm_start = bool(warm_start)
         self._retimer = Retimer(checker)
         self._rows = RepairRows(
             checker.position_limit,
@@ -286,6 +296,8 @@ class Repair:
             values = workspace.values(block)
             lower = np.concatenate([linear_l, block.lower])
             solution = workspace.solve(target.ravel(), values, lower, upper, x.ravel(), remaining_s)
+            report.solver_iterations += solution.iterations
+            report.second_passes += solution.passes - 1
             if solution.status == "infeasible":
                 return self._fail(original, "infeasible", "the linearised QP has no solution", t_start)
             if solution.status == "time limit":
@@ -298,7 +310,9 @@ class Repair:
             verdict = checker.check(candidate, state, complete=True)  # collision rows even past a limit
             braking = self.braking.violations(np.vstack([q0, verdict.waypoints]))
             if verdict.passed and not braking:
-                row_values = workspace.constraint_values(values, solution.x)
+                row_values = solution.rows
+                if row_values is None:
+                    row_values = workspace.constraint_values(values, solution.x)
                 active = np.nonzero((row_values <= lower + 1e-6) | (row_values >= upper - 1e-6))[0]
                 report.active_constraints = self._rows.labels(
                     active, n_steps, dq0 is not None, robot.joint_names, block, checker.collision.pair_names
@@ -381,4 +395,5 @@ class Repair:
             self.max_rows_per_step,
             self.max_segment_rows,
             self.osqp_settings,
+            warm=self.warm_start,
         )

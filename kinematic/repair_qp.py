@@ -1,14 +1,21 @@
 """The repair's QP machinery: checked OSQP settings, and one OSQP workspace per chunk shape.
 
 A workspace holds a sparse problem whose sparsity pattern is fixed at set-up (the limit rows, and a slot for every
-clearance row a waypoint or segment may get), so that every later solve of the same shape only updates values: the
-clearance rows are scattered into A's CSC values with one indexed assignment, and OSQP keeps its factorisation's
-symbolic part. All matrices are sparse: the memory and the set-up time of a workspace grow linearly with the chunk
-length K.
+clearance row a waypoint or segment may get), so that every later solve of the same shape only updates values:
+OSQP is set up once, keeps its factorisation when A has not changed (a chunk with no clearance row), and starts
+from the last solution. All matrices are sparse: the memory and the set-up time of a workspace grow linearly with
+the chunk length K.
+
+Each solve runs in two passes. ADMM first stops at the loose tolerance :data:`LOOSE_EPS` and OSQP's polishing
+solves the equality-constrained QP of the active set that ADMM guessed, exactly; that solution is kept only when
+it satisfies the KKT conditions (primal feasibility, stationarity, the sign of every multiplier), which for this
+strictly convex QP make it the optimum. Otherwise ADMM resumes from where it stopped down to the settings' own
+tolerance (``eps_abs``, ``eps_rel``), as a single pass would have.
 """
 
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -18,10 +25,22 @@ import osqp
 import scipy.sparse as sparse
 
 from safefilter.core import InputError, check_int, check_real
+from safefilter.kinematic.osqp_problem import OSQPProblem
 from safefilter.kinematic.repair_rows import ClearanceBlock
 
+#: The first pass's eps_abs and eps_rel. On the QPs of ``safefilter bench repair`` ADMM stops after a median 10
+#: iterations instead of 45 at 1e-6, and about 9 polished guesses in 10 pass the KKT check (docs/performance.md,
+#: "Repair"); a looser eps sends more QPs to the second pass, a tighter one costs more iterations in the first.
+LOOSE_EPS = 1e-3
+# KKT tolerances of a polished solution (it is exact to about 1e-12; a wrong active-set guess misses by >= 1e-6):
+# how far A x may leave [l, u], which multipliers count as zero, and the largest |P (x - x̂) + Aᵀ y|.
+_KKT_PRIMAL = 1e-9
+_KKT_MULTIPLIER = 1e-9
+_KKT_STATIONARITY = 1e-9
 _INFEASIBLE = (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE)
 _SOLVED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+# Outcomes a second pass cannot change: infeasibility is decided by eps_prim_inf, not by eps_abs / eps_rel.
+_FINAL = (*_INFEASIBLE, osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
 
 _BOOL_SETTINGS = frozenset(
     {"verbose", "polishing", "warm_starting", "adaptive_rho", "scaled_termination", "check_dualgap"}
@@ -91,13 +110,17 @@ class QPSolution:
     Attributes:
         x: The solution, or None.
         status: ``solved``, ``infeasible``, ``time limit`` or OSQP's own status.
-        iterations: ADMM iterations.
+        iterations: ADMM iterations of both passes.
+        passes: 1, or 2 when the first pass's polished solution failed the KKT check and ADMM resumed.
+        rows: A x at the solution when the KKT check computed it, else None.
         y: OSQP's multipliers at the solution, or None.
     """
 
     x: np.ndarray | None
     status: str
     iterations: int = 0
+    passes: int = 1
+    rows: np.ndarray | None = None
     y: np.ndarray | None = None
 
 
@@ -113,6 +136,8 @@ class QPWorkspace:
         rows_per_step: R, clearance slots per waypoint.
         segment_rows: Rs, clearance slots per segment.
         settings: OSQP settings.
+        warm: Keep the OSQP problem between solves (update its values, warm-start from the last solution); False
+            sets up a fresh one for every solve, started from OSQP's default point (the cold reference).
     """
 
     def __init__(
@@ -123,13 +148,21 @@ class QPWorkspace:
         rows_per_step: int,
         segment_rows: int,
         settings: dict[str, object],
+        warm: bool = True,
     ) -> None:
         self.hessian = sparse.csc_matrix(hessian)
         self._hessian_upper = sparse.triu(self.hessian, format="csc")
         self.limit_matrix = sparse.csr_matrix(limit_matrix)
         self.settings = settings
+        self.warm = warm
+        self._eps = {"eps_abs": settings.get("eps_abs", 1e-3), "eps_rel": settings.get("eps_rel", 1e-3)}
+        tight = max(float(v) for v in self._eps.values())  # type: ignore[arg-type]
+        # Polishing is what makes the loose pass exact; without it (or at a looser eps) one pass is all there is.
+        self.two_pass = bool(settings.get("polishing", False)) and tight < LOOSE_EPS
+        self._loose = {"eps_abs": LOOSE_EPS, "eps_rel": LOOSE_EPS} if self.two_pass else self._eps
         self._layout(n_steps, rows_per_step, segment_rows)
-        self.solver: osqp.OSQP | None = None
+        self.solver: OSQPProblem | None = None
+        self._sent = self._base[:-1].copy()  # the A values the OSQP problem holds
 
     def _layout(self, n_steps: int, per_step: int, per_segment: int) -> None:
         """A's CSC structure, and where each clearance coefficient lands in its value array."""
@@ -152,6 +185,7 @@ class QPWorkspace:
         self.shape = (m_limit + n_steps * (per_step + per_segment), n)
         self._indices = rows[order].astype(np.int64)
         self._indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n))]).astype(np.int64)
+        self._columns = cols[order].astype(np.int64)
         position = np.empty(len(order), dtype=np.int64)
         position[order] = np.arange(len(order))
         nnz = len(order)
@@ -194,31 +228,107 @@ class QPWorkspace:
         warm: np.ndarray,
         time_limit_s: float,
     ) -> QPSolution:
-        """Solve for x̂ = ``target`` with A's ``values``, within ``time_limit_s`` [s], warm-started from ``warm``.
+        """Solve for x̂ = ``target`` with A's ``values``, within ``time_limit_s`` [s], from ``warm`` when warm.
 
         Returns:
             The solution; its x is None unless the status is ``solved`` (finite, and an inaccurate one still only a
             candidate: the full kinematic check decides).
+
+        Raises:
+            Whatever OSQP raises; the problem is then dropped, and the next solve sets up a fresh one.
         """
-        linear = -(self.hessian @ target)
-        lower = np.where(np.isfinite(lower), lower, -np.inf)
-        if self.solver is None:
-            self.solver = osqp.OSQP()
+        try:
+            t_start = time.perf_counter()
+            linear = -(self.hessian @ target)
+            lower = np.where(np.isfinite(lower), lower, -np.inf)
+            solver = self._problem(linear, values, lower, upper, warm, time_limit_s)
+            result = solver.solve()
+            iterations, passes = result.iterations, 1
+            if self.two_pass and result.status_val == osqp.SolverStatus.OSQP_SOLVED and result.status_polish == 1:
+                rows = self._kkt_rows(target, values, lower, upper, result.x, result.y)
+                if rows is not None:
+                    return QPSolution(np.array(result.x, dtype=np.float64), "solved", iterations, rows=rows, y=result.y)
+            if self.two_pass and result.status_val not in _FINAL:
+                remaining_s = time_limit_s - (time.perf_counter() - t_start)
+                if remaining_s <= 0:
+                    return QPSolution(None, "time limit", iterations)
+                # The second pass resumes ADMM from the first one's iterate, to the settings' own tolerance.
+                solver.update_settings(**self._eps, time_limit=remaining_s)
+                if result.x is not None and result.y is not None and np.isfinite(np.r_[result.x, result.y]).all():
+                    solver.warm_start(result.x, result.y)
+                result = solver.solve()
+                solver.update_settings(**self._loose)
+                iterations, passes = iterations + result.iterations, 2
+            status = result.status_val
+            if status in _INFEASIBLE:
+                return QPSolution(None, "infeasible", iterations, passes)
+            if status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
+                return QPSolution(None, "time limit", iterations, passes)
+            if status not in _SOLVED or result.x is None or not np.all(np.isfinite(result.x)):
+                return QPSolution(None, result.status, iterations, passes)
+            return QPSolution(np.array(result.x, dtype=np.float64), "solved", iterations, passes, y=result.y)
+        except BaseException:
+            # An exception may leave OSQP's data half updated: never warm-start from it.
+            self.solver = None
+            raise
+
+    def _problem(
+        self,
+        linear: np.ndarray,
+        values: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        warm: np.ndarray,
+        time_limit_s: float,
+    ) -> OSQPProblem:
+        """The OSQP problem with this data: the kept one updated and warm-started, or (cold) a fresh one."""
+        if self.solver is None or not self.warm:
             matrix = sparse.csc_matrix((values, self._indices, self._indptr), shape=self.shape)
-            self.solver.setup(self._hessian_upper, linear, matrix, lower, upper, **self.settings)
-        else:
-            self.solver.update(q=linear, Ax=values, l=lower, u=upper)
-        self.solver.update_settings(time_limit=time_limit_s)
-        self.solver.warm_start(x=warm)
-        result = self.solver.solve(raise_error=False)
-        iterations, status = int(result.info.iter), int(result.info.status_val)
-        if status in _INFEASIBLE:
-            return QPSolution(None, "infeasible", iterations)
-        if status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
-            return QPSolution(None, "time limit", iterations)
-        if status not in _SOLVED or result.x is None or not np.all(np.isfinite(result.x)):
-            return QPSolution(None, str(result.info.status), iterations)
-        return QPSolution(np.array(result.x, dtype=np.float64), "solved", iterations, y=result.y)
+            settings = {**self.settings, **self._loose, "time_limit": time_limit_s}
+            solver = OSQPProblem(self._hessian_upper, linear, matrix, lower, upper, settings)
+            self._sent = values.copy()
+            if self.warm:
+                self.solver = solver
+            return solver
+        solver = self.solver
+        # Same A (no clearance row changed): OSQP keeps its scaling and KKT factorisation.
+        changed = not np.array_equal(values, self._sent)
+        solver.update(linear, lower, upper, values if changed else None)
+        if changed:
+            self._sent = values.copy()
+        solver.update_settings(time_limit=time_limit_s)
+        solver.warm_start(warm)
+        return solver
+
+    def _kkt_rows(
+        self,
+        target: np.ndarray,
+        values: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        x: np.ndarray,
+        y: np.ndarray,
+    ) -> np.ndarray | None:
+        """A x if the KKT conditions hold at (x, y), else None: with P positive definite they hold at the optimum only.
+
+        OSQP's multiplier y_i is negative when row i sits on its lower bound, positive on its upper bound, and zero
+        for an inactive row.
+        """
+        if x is None or y is None or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+            return None
+        rows = self.constraint_values(values, x)
+        inside_lower, inside_upper = rows - lower, upper - rows
+        if inside_lower.min() < -_KKT_PRIMAL or inside_upper.min() < -_KKT_PRIMAL:
+            return None
+        wrong_sign = ((y < -_KKT_MULTIPLIER) & (inside_lower > _KKT_PRIMAL)) | (
+            (y > _KKT_MULTIPLIER) & (inside_upper > _KKT_PRIMAL)
+        )
+        if wrong_sign.any():
+            return None
+        # Aᵀ y from the CSC arrays: scipy's transpose product costs four times as much on these small problems.
+        dual = np.bincount(self._columns, weights=values * y[self._indices], minlength=self.shape[1])
+        stationarity = self.hessian @ (x - target) + dual
+        return rows if np.max(np.abs(stationarity)) <= _KKT_STATIONARITY else None
 
 
 class WorkspaceCache(OrderedDict[tuple[int, bool], QPWorkspace]):
