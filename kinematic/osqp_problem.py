@@ -1,7 +1,7 @@
-"""One set-up OSQP problem, behind the calls the repair makes on every solve.
+"""One set-up OSQP problem, with the calls made on every solve going to OSQP's compiled solver where it is exposed.
 
-The repair solves thousands of small QPs (n = 45, m = 204 for a K = 5 Panda chunk); its workspace
-(:mod:`~.repair_qp`) drives OSQP through this class only.
+The repair solves thousands of small QPs (n = 45, m = 204 for a K = 5 Panda chunk), so the Python wrapper's fixed
+cost per call is measurable next to the solve itself (see :class:`OSQPProblem`).
 """
 
 from __future__ import annotations
@@ -10,6 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import osqp
+
+_OSQP_INFINITY = float(osqp.constant("OSQP_INFTY"))
+# What the compiled solver of osqp 1.1.3 (``OSQP._solver``) offers the per-solve calls.
+_CORE_CALLS = ("update_data_vec", "update_data_mat", "update_settings", "warm_start", "solve", "info", "solution")
 
 
 @dataclass
@@ -25,7 +29,12 @@ class OSQPResult:
 
 
 class OSQPProblem:
-    """One set-up OSQP problem (``osqp.OSQP``).
+    """One set-up OSQP problem; the calls made on every solve go to the compiled solver where it is exposed.
+
+    The Python wrapper of ``osqp.OSQP`` (1.1.3) copies its whole info struct into a namespace on every ``solve``,
+    imports its constants module on every ``update`` and walks every setting on ``update_settings``: 43 µs of a
+    0.9 ms repair on the bench (paired A/B over 1000 cases). ``OSQP._solver`` and ``OSQP.settings`` take the same
+    calls directly; with an osqp that does not expose them, the public API is used.
 
     Args:
         hessian_upper: The upper triangle of P, sparse CSC (n, n).
@@ -47,24 +56,40 @@ class OSQPProblem:
     ) -> None:
         self.osqp = osqp.OSQP()
         self.osqp.setup(hessian_upper, linear, a_matrix, lower, upper, **settings)
+        core = getattr(self.osqp, "_solver", None)
+        usable = core is not None and hasattr(self.osqp, "settings") and all(hasattr(core, n) for n in _CORE_CALLS)
+        self.core = core if usable else None
 
     def update(self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray, a_values: np.ndarray | None) -> None:
         """New q, l, u and, unless None, A's values (OSQP then rescales and refactorises)."""
-        matrix = {} if a_values is None else {"Ax": a_values}
-        self.osqp.update(q=q, l=lower, u=upper, **matrix)
+        if self.core is None:
+            matrix = {} if a_values is None else {"Ax": a_values}
+            self.osqp.update(q=q, l=lower, u=upper, **matrix)
+            return
+        lower, upper = np.maximum(lower, -_OSQP_INFINITY), np.minimum(upper, _OSQP_INFINITY)
+        self.core.update_data_vec(q=q, l=lower, u=upper)
+        if a_values is not None:
+            self.core.update_data_mat(P_x=None, P_i=None, A_x=a_values, A_i=None)
 
     def update_settings(self, **changes: object) -> None:
         """Change settings (``time_limit``, ``eps_abs``, ...) of the set-up problem."""
-        self.osqp.update_settings(**changes)
+        if self.core is None:
+            self.osqp.update_settings(**changes)
+            return
+        for key, value in changes.items():
+            setattr(self.osqp.settings, key, value)
+        self.core.update_settings(self.osqp.settings)
 
     def warm_start(self, x: np.ndarray, y: np.ndarray | None = None) -> None:
         """Start the next solve from x (and y; None keeps the last multipliers)."""
-        self.osqp.warm_start(x=x, y=y)
+        (self.osqp if self.core is None else self.core).warm_start(x, y)
 
     def solve(self) -> OSQPResult:
         """Solve; never raises for a failed solve (see the status)."""
-        result = self.osqp.solve(raise_error=False)
-        info = result.info
-        return OSQPResult(
-            int(info.status_val), str(info.status), int(info.status_polish), int(info.iter), result.x, result.y
-        )
+        if self.core is None:
+            result = self.osqp.solve(raise_error=False)
+            info, x, y = result.info, result.x, result.y
+        else:
+            self.core.solve()
+            info, x, y = self.core.info, self.core.solution.x, self.core.solution.y
+        return OSQPResult(int(info.status_val), str(info.status), int(info.status_polish), int(info.iter), x, y)

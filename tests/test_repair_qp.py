@@ -8,6 +8,7 @@ import pytest
 
 import safefilter as sf
 from safefilter.eval.bench.repair import near_miss_cases, near_miss_scene, place_obstacle
+from safefilter.kinematic import osqp_problem
 from safefilter.kinematic.osqp_problem import OSQPProblem, OSQPResult
 from safefilter.kinematic.repair import Repair
 
@@ -39,6 +40,19 @@ def test_warm_repairs_equal_cold_ones(setup: tuple) -> None:
         # Both are the polished optimum of the same QP (or ADMM's to eps 1e-6 after a second pass).
         np.testing.assert_allclose(w.waypoints, c.waypoints, rtol=0.0, atol=1e-6)
         assert w.info["active_constraints"] == c.info["active_constraints"]
+
+
+def test_the_compiled_calls_and_the_public_api_agree(setup: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
+    checker, cases = setup
+    fast = _repairs(Repair(checker, retime=False), checker, cases[:8])
+    # An osqp without the compiled solver's calls: the problem drives the public wrapper instead.
+    monkeypatch.setattr(osqp_problem, "_CORE_CALLS", (*osqp_problem._CORE_CALLS, "not_in_this_osqp"))
+    public = Repair(checker, retime=False)
+    slow = _repairs(public, checker, cases[:8])
+    assert all(w.solver.core is None for w in public._workspaces.values())
+    for a, b in zip(fast, slow):
+        assert a.status == b.status == sf.Status.REPAIRED
+        np.testing.assert_allclose(a.waypoints, b.waypoints, rtol=0.0, atol=1e-9)
 
 
 def test_an_unchanged_a_keeps_its_factorisation(setup: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
