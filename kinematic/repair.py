@@ -172,6 +172,7 @@ class Repair:
             self.max_segment_rows,
             self.activation_m,
             self.linearization_buffer_m,
+            cache=self.workspace_cache,
         )
         # A workspace holds a factorised QP, so only a few are kept.
         self._workspaces = WorkspaceCache(self.workspace_cache, self._new_workspace)

@@ -7,6 +7,7 @@ into its constant sparsity pattern with one indexed assignment, and an unused sl
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,6 +87,7 @@ class RepairRows:
         segment_rows: Rs, clearance slots per segment.
         activation_m: Pairs closer than margin + this are linearised [m].
         buffer_m: :math:`\\beta`, extra clearance asked of the linearisation [m].
+        cache: How many chunk shapes keep their affine map of the limit bounds (least recently used dropped).
     """
 
     def __init__(
@@ -100,6 +102,7 @@ class RepairRows:
         segment_rows: int,
         activation_m: float,
         buffer_m: float,
+        cache: int = 4,
     ) -> None:
         self.limits = (position, velocity, acceleration, braking)
         self.weights = weights
@@ -108,6 +111,8 @@ class RepairRows:
         self.segment_rows = segment_rows
         self.activation_m = activation_m
         self.buffer_m = buffer_m
+        self.cache = cache
+        self._bounds_maps: OrderedDict[tuple[int, bool], tuple[np.ndarray, ...] | None] = OrderedDict()
 
     # ------------------------------------------------------------------------------------- objective, limits
     def objective(self, waypoints: np.ndarray, target: np.ndarray) -> float:
@@ -153,9 +158,14 @@ class RepairRows:
             fixed: Joints held at their target (EEDelta's fingers), indices.
         """
         n_steps = target.shape[0]
-        blocks = self.limit_blocks(q0, dq0, n_steps)
-        lower = np.concatenate([b[1] for b in blocks]) + BOUND_SLACK
-        upper = np.concatenate([b[2] for b in blocks]) - BOUND_SLACK
+        affine = self._bounds_map(n_steps, dq0 is not None, len(q0))
+        if affine is None:
+            lower, upper = self._raw_bounds(q0, dq0, n_steps)
+        else:
+            offset, by_q0, by_dq0 = affine
+            bounds = offset + by_q0 @ q0 + (by_dq0 @ dq0 if dq0 is not None else 0.0)
+            lower, upper = bounds[0], bounds[1]
+        lower, upper = lower + BOUND_SLACK, upper - BOUND_SLACK
         lower, upper = np.minimum(lower, upper), np.maximum(lower, upper)
         if len(fixed):
             # EEDelta drives the fingers from the gripper command, not from the joints: keep them as commanded, and
@@ -173,6 +183,44 @@ class RepairRows:
             lower[only_fixed] = np.minimum(lower[only_fixed], value)
             upper[only_fixed] = np.maximum(upper[only_fixed], value)
         return lower, upper
+
+    def _raw_bounds(self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+        blocks = self.limit_blocks(q0, dq0, n_steps)
+        return np.concatenate([b[1] for b in blocks]), np.concatenate([b[2] for b in blocks])
+
+    def _bounds_map(self, n_steps: int, has_dq0: bool, nq: int) -> tuple[np.ndarray, ...] | None:
+        """(offset (2, m), by q0 (2, m, nq), by dq0 (2, m, nq)) with bounds = offset + by_q0 q0 + by_dq0 dq0.
+
+        The limit classes' bounds are affine in (q0, dq0) for a fixed shape; the map, read off nq + 1 (2 nq + 1)
+        evaluations once per shape, replaces four ``qp_rows`` calls that build their matrices again on every
+        repair. It is trusted only if it reproduces a random state's bounds to 1e-9 and every bound is finite;
+        otherwise (None) the bounds are evaluated each time.
+        """
+        key = (n_steps, has_dq0)
+        if key in self._bounds_maps:
+            self._bounds_maps.move_to_end(key)
+            return self._bounds_maps[key]
+        zero = np.zeros(nq)
+
+        def bounds(q0: np.ndarray, dq0: np.ndarray) -> np.ndarray:
+            return np.array(self._raw_bounds(q0, dq0 if has_dq0 else None, n_steps))
+
+        offset = bounds(zero, zero)
+        eye = np.eye(nq)
+        by_q0 = np.stack([bounds(e, zero) - offset for e in eye], axis=-1)
+        by_dq0 = np.stack([bounds(zero, e) - offset for e in eye], axis=-1) if has_dq0 else np.zeros_like(by_q0)
+        rng = np.random.default_rng(0)
+        q0, dq0 = rng.normal(size=nq), rng.normal(size=nq)
+        expected = bounds(q0, dq0)
+        affine: tuple[np.ndarray, ...] | None = (offset, by_q0, by_dq0)
+        with np.errstate(invalid="ignore"):
+            predicted = offset + by_q0 @ q0 + by_dq0 @ dq0
+            if not (np.all(np.isfinite(expected)) and np.allclose(predicted, expected, rtol=0.0, atol=1e-9)):
+                affine = None
+        self._bounds_maps[key] = affine
+        while len(self._bounds_maps) > self.cache:
+            self._bounds_maps.popitem(last=False)
+        return affine
 
     # ---------------------------------------------------------------------------------------- clearance
     def n_slots(self, n_steps: int) -> int:

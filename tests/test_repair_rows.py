@@ -1,5 +1,5 @@
-"""The repair QP's rows (issue 17): the clearance slots' place in A's CSC values, the names of the rows, and the
-objective of a one-step chunk."""
+"""The repair QP's rows (issue 17): the affine map of the limit bounds, the clearance slots' place in A's CSC values,
+and the names of the rows."""
 
 from __future__ import annotations
 
@@ -10,13 +10,50 @@ import scipy.sparse as sparse
 import safefilter as sf
 from safefilter.eval.bench.repair import near_miss_scene
 from safefilter.kinematic.repair import Repair
-from safefilter.kinematic.repair_rows import ClearanceBlock, DistanceRow
+from safefilter.kinematic.repair_rows import BOUND_SLACK, ClearanceBlock, DistanceRow
 
 
 @pytest.fixture(scope="module")
 def repair() -> Repair:
     checker = sf.KinematicChecker(sf.Robot.from_preset("panda"), near_miss_scene(), sf.JointPosition(0.05), margin=0.01)
     return Repair(checker, retime=False)
+
+
+@pytest.mark.parametrize("n_steps", [1, 2, 5, 12])
+@pytest.mark.parametrize("with_velocity", [False, True])
+def test_the_affine_bounds_equal_the_limit_rows(
+    repair: Repair, rng: np.random.Generator, n_steps: int, with_velocity: bool
+) -> None:
+    robot, none = repair.robot, np.zeros(0, dtype=int)
+    matrix = repair._workspaces.get_or_build(n_steps, with_velocity).limit_matrix
+    for _ in range(10):
+        q0 = robot.home + rng.normal(0.0, 0.5, robot.nq)
+        dq0 = rng.normal(0.0, 1.0, robot.nq) if with_velocity else None
+        target = q0 + np.cumsum(rng.normal(0.0, 0.05, (n_steps, robot.nq)), axis=0)
+        lower, upper = repair._rows.limit_bounds(matrix, q0, dq0, target, none)
+        blocks = repair._rows.limit_blocks(q0, dq0, n_steps)
+        np.testing.assert_allclose(lower, np.concatenate([b[1] for b in blocks]) + BOUND_SLACK, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(upper, np.concatenate([b[2] for b in blocks]) - BOUND_SLACK, rtol=0, atol=1e-12)
+    assert repair._rows._bounds_maps[(n_steps, with_velocity)] is not None
+
+
+def test_bounds_that_are_not_affine_are_evaluated_each_time(repair: Repair, monkeypatch: pytest.MonkeyPatch) -> None:
+    rows = Repair(repair.checker, retime=False)._rows
+    velocity = rows.limits[1]
+    qp_rows = type(velocity).qp_rows
+
+    def squared(self: object, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int) -> tuple:
+        a_matrix, lower, upper = qp_rows(self, q0, dq0, n_steps)  # type: ignore[arg-type]
+        return a_matrix, lower - q0 @ q0, upper + q0 @ q0  # bounds quadratic in q0
+
+    monkeypatch.setattr(type(velocity), "qp_rows", squared)
+    robot, none = repair.robot, np.zeros(0, dtype=int)
+    q0 = robot.home + 0.1
+    target = np.repeat(q0[None], 4, axis=0)
+    matrix = sparse.csr_matrix(np.vstack([b[0] for b in rows.limit_blocks(q0, None, 4)]))
+    lower, _ = rows.limit_bounds(matrix, q0, None, target, none)
+    assert rows._bounds_maps[(4, False)] is None
+    np.testing.assert_allclose(lower, np.concatenate([b[1] for b in rows.limit_blocks(q0, None, 4)]) + BOUND_SLACK)
 
 
 def test_clearance_coefficients_land_in_their_rows_and_columns(repair: Repair, rng: np.random.Generator) -> None:
