@@ -41,7 +41,7 @@ def test_bench_quick_reports_its_figures(target: str, capsys: pytest.CaptureFixt
     elif target == "wide":
         assert "| panda |" in out and "| ur10 |" in out and "PyBullet getClosestPoints at 16 samples" in out
     else:
-        assert "repaired (passed the full check" in out and "objective gap" in out
+        assert "repaired (passed the full check" in out and "objective gap" in out and "cold vs warm" in out
 
 
 def test_rollout_then_label(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]

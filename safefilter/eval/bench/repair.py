@@ -1,4 +1,5 @@
-"""``safefilter bench repair``: repair success, deviation and latency on generated near-misses, against IPOPT.
+"""``safefilter bench repair``: repair success, deviation and latency on generated near-misses, against IPOPT and
+against the same repair solving every QP cold.
 
 The near-miss generator (:func:`near_miss_scene`, :func:`near_miss_cases`, :func:`place_obstacle`) also feeds the
 repair's tests.
@@ -137,7 +138,7 @@ def _obstacle_pose_near(
 
 @dataclass
 class _RepairRun:
-    """What the two passes of the repair bench measured."""
+    """What the three passes of the repair bench measured."""
 
     latency: list[float] = field(default_factory=list)  # [s], given the rejecting verdict
     with_check: list[float] = field(default_factory=list)  # [s], check + repair
@@ -146,6 +147,14 @@ class _RepairRun:
     gaps: list[float] = field(default_factory=list)  # relative objective gap to IPOPT
     ipopt_solve: list[float] = field(default_factory=list)  # [s]
     ipopt_total: list[float] = field(default_factory=list)  # [s], build + solve
+    solver_iterations: list[int] = field(default_factory=list)  # OSQP ADMM iterations per repaired chunk
+    qp_solves: int = 0  # over the repaired chunks
+    second_passes: int = 0  # QP solves whose loose, polished first pass failed the KKT check
+    warm: list[float] = field(default_factory=list)  # [s], pass 3
+    cold: list[float] = field(default_factory=list)  # [s], pass 3
+    cold_repaired: int = 0
+    warm_repaired: int = 0
+    cold_warm_difference: list[float] = field(default_factory=list)  # [rad], max |q_warm - q_cold| per chunk
     outcome: Counter[str] = field(default_factory=Counter)
     by_kind: Counter[tuple[str, bool]] = field(default_factory=Counter)
     repaired: list[tuple[NearMiss, sf.Verdict, sf.Verdict]] = field(default_factory=list)
@@ -171,6 +180,33 @@ def _osqp_pass(run: _RepairRun, repair: sf.Repair, cases: list[NearMiss]) -> Non
             run.deviation_max.append(deviation.max())
             run.deviation_rms.append(np.sqrt((deviation**2).mean()))
             run.repaired.append((case, original, verdict))
+            report = verdict.info["repair"]
+            run.solver_iterations.append(report.solver_iterations)
+            run.qp_solves += report.iterations
+            run.second_passes += report.second_passes
+
+
+def _cold_warm_pass(run: _RepairRun, warm: sf.Repair, cold: sf.Repair, cases: list[NearMiss]) -> None:
+    """The warm repair and a cold one (every QP set up afresh, from OSQP's default start) on every case, in turn.
+
+    The two alternate which goes first on each case, so that neither always finds the other's caches.
+    """
+    checker = warm.checker
+    for i, case in enumerate(tqdm(cases, desc="cold vs warm", leave=False)):
+        place_obstacle(checker.scene, case.obstacle_pose)
+        original = checker.check(case.chunk, case.state)
+        verdicts = {}
+        for name in ("warm", "cold") if i % 2 == 0 else ("cold", "warm"):
+            start = time.perf_counter()
+            verdicts[name] = (warm if name == "warm" else cold).repair(case.chunk, case.state, verdict=original)
+            getattr(run, name).append(time.perf_counter() - start)
+        repaired = [verdicts[name].status == sf.Status.REPAIRED for name in ("warm", "cold")]
+        run.warm_repaired += repaired[0]
+        run.cold_repaired += repaired[1]
+        if all(repaired):
+            run.cold_warm_difference.append(
+                float(np.abs(verdicts["warm"].waypoints - verdicts["cold"].waypoints).max())
+            )
 
 
 def _ipopt_pass(run: _RepairRun, repair: sf.Repair, reference: IpoptReference, n_reference: int) -> None:
@@ -190,6 +226,8 @@ def _report(run: _RepairRun, repair: sf.Repair, n_cases: int) -> str:
     lat, full = np.array(run.latency), np.array(run.with_check)
     solve, total = np.array(run.ipopt_solve), np.array(run.ipopt_total)
     gap = np.array(run.gaps)
+    warm, cold = np.array(run.warm), np.array(run.cold)
+    apart = np.array(run.cold_warm_difference or [np.nan])  # nan: no chunk that both repaired
     outcome, by_kind = run.outcome, run.by_kind
     kinds = sorted({kind for kind, _ in by_kind})
     per_kind = ", ".join(f"{k} {by_kind[(k, True)]}/{by_kind[(k, True)] + by_kind[(k, False)]}" for k in kinds)
@@ -210,18 +248,26 @@ def _report(run: _RepairRun, repair: sf.Repair, n_cases: int) -> str:
         f"- OSQP repair latency (given the rejecting verdict): p50 {np.median(lat) * 1e3:.3f} ms,"
         f" p99 {np.percentile(lat, 99) * 1e3:.3f} ms",
         f"- check + repair: p50 {np.median(full) * 1e3:.3f} ms, p99 {np.percentile(full, 99) * 1e3:.3f} ms",
+        f"- OSQP ADMM iterations per repaired chunk: mean {np.mean(run.solver_iterations):.1f}, p50"
+        f" {np.median(run.solver_iterations):.0f}; QP solves that took the second pass: {run.second_passes}/"
+        f"{run.qp_solves}",
         f"- IPOPT reference ({len(solve)} cases): solve p50 {np.median(solve) * 1e3:.2f} ms,"
         f" p99 {np.percentile(solve, 99) * 1e3:.2f} ms; build + solve p50 {np.median(total) * 1e3:.2f} ms",
         f"- speed-up, IPOPT solve p50 / OSQP repair p50: {np.median(solve) / np.median(lat):.1f}x;"
         f" IPOPT build + solve p50 / OSQP repair p50: {np.median(total) / np.median(lat):.1f}x",
         f"- objective gap (OSQP - IPOPT) / IPOPT on the {len(gap)} cases both solve: median {np.median(gap):+.2%},"
         f" p95 |gap| {np.percentile(np.abs(gap), 95):.2%}, share within 5%: {np.mean(np.abs(gap) <= 0.05):.1%}",
+        f"- cold vs warm, alternating per case: warm p50 {np.median(warm) * 1e3:.3f} ms, p99"
+        f" {np.percentile(warm, 99) * 1e3:.3f} ms; cold (set up per QP, default start) p50"
+        f" {np.median(cold) * 1e3:.3f} ms, p99 {np.percentile(cold, 99) * 1e3:.3f} ms; repaired warm"
+        f" {run.warm_repaired}, cold {run.cold_repaired}; max |q_warm - q_cold| per chunk: p99"
+        f" {np.percentile(apart, 99):.1e} rad, max {apart.max():.1e} rad",
     ]
     return "\n".join(lines)
 
 
 def bench_repair(n_cases: int = 1000, n_reference: int | None = None, seed: int = 0, quick: bool = False) -> str:
-    """Repair success, deviation and latency on generated near-misses, against the IPOPT reference, in one run.
+    """Repair success, deviation and latency on generated near-misses, against the IPOPT reference and a cold OSQP.
 
     Args:
         n_cases: Near-miss chunks to generate.
@@ -253,5 +299,7 @@ def bench_repair(n_cases: int = 1000, n_reference: int | None = None, seed: int 
     # that neither solver runs on caches the other has just evicted.
     _osqp_pass(run, repair, cases)
     _ipopt_pass(run, repair, reference, n_reference)
+    # Pass 3: the same repair beside a cold one, which sets every QP up afresh (repair_qp.QPWorkspace, warm=False).
+    _cold_warm_pass(run, repair, sf.Repair(checker, retime=False, warm_start=False), cases)
     place_obstacle(scene, None)
     return _report(run, repair, len(cases))
