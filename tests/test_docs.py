@@ -161,3 +161,14 @@ def test_the_wide_steady_script_prints_latency_stages_and_coal_work(
     runpy.run_path(str(ROOT / "docs" / "examples" / "wide_steady.py"), run_name="__main__")
     out = capsys.readouterr().out
     assert "ur10: 9 wide chunks" in out and "sweep      median" in out and "pair distances" in out
+
+
+def test_the_decision_tail_script_prints_the_slowest_decisions(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    checkpoint = str(ROOT / "data" / "defaults" / "filter_state")
+    argv = ["decision_tail.py", "--states", "6", "--checkpoint", checkpoint, "--top", "2"]
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(ROOT / "docs" / "examples" / "decision_tail.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    assert "6 decisions: p50" in out and "slowest decisions" in out and "repairs," in out

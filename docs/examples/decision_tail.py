@@ -1,0 +1,72 @@
+"""The slow tail of the layered decision: which layer it spends its time in, and what the repairs cost.
+
+Runs ``safefilter bench scheduler``'s states (the shipped filter, N = 5, T_w = 0, sequential mode) with every
+``SafetyFilter._repair`` call timed, and prints the slowest decisions with their per-layer times and the repair
+latencies by violation kind::
+
+    .venv/bin/python docs/examples/decision_tail.py --states 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+from safefilter.eval.bench import scheduler as bench
+from safefilter.filter import SafetyFilter
+from safefilter.paths import DEFAULT_FILTER
+from safefilter.scheduler.scheduler import TIMING_KEYS
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--states", type=int, default=200)
+    parser.add_argument("--checkpoint", default=str(DEFAULT_FILTER))
+    parser.add_argument("--top", type=int, default=8)
+    args = parser.parse_args()
+    repairs: list[tuple[float, bool, str]] = []
+    decisions: list[tuple[float, int, dict[str, float]]] = []
+    repair = SafetyFilter._repair
+    batching = bench.bench_scheduler_batching
+
+    def timed_repair(self: SafetyFilter, verdict: Any, state: Any) -> Any:
+        start = time.perf_counter()
+        out = repair(self, verdict, state)
+        kinds = "+".join(sorted({v.kind.value for v in verdict.reasons}))
+        repairs.append((1e3 * (time.perf_counter() - start), bool(out.passed), kinds))
+        return out
+
+    def recorded(factory: Any, sample: Any, sample_batch: Any, states: list, repeats: int = 1) -> dict:
+        scheduler = factory(False)
+        for state in states:
+            decision = scheduler.step(sample, state)
+            layers = {k: round(1e3 * v, 2) for k, v in decision.timings.items() if k in TIMING_KEYS}
+            decisions.append((1e3 * decision.timings["decision"], decision.attempts, layers))
+        return batching(factory, sample, sample_batch, states[:2], repeats)
+
+    SafetyFilter._repair = timed_repair  # type: ignore[method-assign]
+    bench.bench_scheduler_batching = recorded  # type: ignore[assignment]
+    try:
+        bench.bench_scheduler(args.checkpoint, n_states=args.states)
+    finally:
+        SafetyFilter._repair = repair  # type: ignore[method-assign]
+        bench.bench_scheduler_batching = batching  # type: ignore[assignment]
+    times = np.array([d[0] for d in decisions])
+    print(
+        f"{len(decisions)} decisions: p50 {np.median(times):.2f} ms, p90 {np.percentile(times, 90):.2f} ms,"
+        f" p99 {np.percentile(times, 99):.2f} ms (sampling excluded)"
+    )
+    print("slowest decisions (ms, attempts, ms per layer):")
+    for row in sorted(decisions, key=lambda d: -d[0])[: args.top]:
+        print(f"  {row[0]:7.2f}  {row[1]}  {row[2]}")
+    print(f"{len(repairs)} repairs, {sum(r[1] for r in repairs)} successful; by violation kind (p50 / max ms):")
+    for kind in sorted({r[2] for r in repairs}):
+        ms = np.array([r[0] for r in repairs if r[2] == kind])
+        print(f"  {kind or '(none)'}: {len(ms)}, {np.median(ms):.2f} / {ms.max():.2f}")
+
+
+if __name__ == "__main__":
+    main()
