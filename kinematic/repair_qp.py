@@ -314,8 +314,9 @@ class QPWorkspace:
         OSQP's multiplier y_i is negative when row i sits on its lower bound, positive on its upper bound, and zero
         for an inactive row.
         """
-        if x is None or y is None or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        if x is None or y is None:
             return None
+        # No separate finiteness test: a NaN or inf in x or y makes the stationarity residual NaN, which fails it.
         rows = self.constraint_values(values, x)
         inside_lower, inside_upper = rows - lower, upper - rows
         if inside_lower.min() < -_KKT_PRIMAL or inside_upper.min() < -_KKT_PRIMAL:
