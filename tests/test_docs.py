@@ -172,3 +172,18 @@ def test_the_decision_tail_script_prints_the_slowest_decisions(
     runpy.run_path(str(ROOT / "docs" / "examples" / "decision_tail.py"), run_name="__main__")
     out = capsys.readouterr().out
     assert "6 decisions: p50" in out and "slowest decisions" in out and "repairs," in out
+
+
+def test_the_repair_profile_prints_its_phases(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(sys, "argv", ["profile_repair.py", "--cases", "8", "--top", "3"])
+    runpy.run_path(str(ROOT / "docs" / "examples" / "profile_repair.py"), run_name="__main__")
+    out = capsys.readouterr().out
+    for row in (
+        "| re-check of each candidate |",
+        "| OSQP solve (ADMM, polishing) |",
+        "| KKT check of the loose pass |",
+    ):
+        assert row in out
+    assert "## cProfile:" in out and "tottime" in out
