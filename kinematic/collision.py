@@ -162,7 +162,7 @@ class CollisionModel:
         self._placements = np.tile(np.eye(4), (1, model.njoints, 1, 1))
         self._chain = _compiled_chain(model)
         # Without the compiled chain the axes are unknown (zero): the motion bounds then measure from joint origins.
-        self._local_axes = self._chain[3] if self._chain is not None else np.zeros((model.njoints, 3))
+        self._local_axes = self._chain[3].copy() if self._chain is not None else np.zeros((model.njoints, 3))
         self._build_motion_bounds()
         self._pose_version = -1
         self._object_versions: dict[int, int] = {}

@@ -44,6 +44,12 @@ def run_blocks(blocks: list[tuple[str, str | None]], where: str) -> None:
             assert printed.getvalue() == expected, f"{where} block {index} printed {printed.getvalue()!r}"
 
 
+def _run_example(monkeypatch: pytest.MonkeyPatch, argv: list[str]) -> None:
+    """Run ``docs/examples/<argv[0]>`` as a script with that command line."""
+    monkeypatch.setattr(sys, "argv", argv)
+    runpy.run_path(str(ROOT / "docs" / "examples" / argv[0]), run_name="__main__")
+
+
 def test_the_readme_blocks_run_in_order_from_outside_the_checkout(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -84,8 +90,7 @@ def test_the_label_examples_run_on_a_labelled_file(
     options = {
         "label_quality.py": ["--epochs", "1", "--threads", "1", "--rows", "all"],
     }
-    monkeypatch.setattr(sys, "argv", [script, str(rollouts), *options.get(script, [])])
-    runpy.run_path(str(ROOT / "docs" / "examples" / script), run_name="__main__")
+    _run_example(monkeypatch, [script, str(rollouts), *options.get(script, [])])
     out = capsys.readouterr().out
     if script == "label_quality.py":
         report = json.loads(out)
@@ -100,8 +105,7 @@ def test_label_noise_rescores_the_same_candidates(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     arguments = ["rescore", "--episodes-per-family", "1", "--horizon", "5", "--families", "reach"]
-    monkeypatch.setattr(sys, "argv", ["label_noise.py", *arguments])
-    runpy.run_path(str(ROOT / "docs" / "examples" / "label_noise.py"), run_name="__main__")
+    _run_example(monkeypatch, ["label_noise.py", *arguments])
     report = json.loads(capsys.readouterr().out)
     assert report["scored_twice"] > 0 and 0.0 <= report["agreement"] <= 1.0
 
@@ -121,8 +125,7 @@ def test_compare_runs_prints_one_row_per_run(
     for run in ("a", "b"):
         entry = AblationEntry("Ours (full method)", "test", logits, Calibration(), 0.5)
         ablation_table(table, rows, [entry], tmp_path / run / "eval", causes=np.full(rows.size, 2))
-    monkeypatch.setattr(sys, "argv", ["compare_runs.py", f"first={tmp_path / 'a'}", str(tmp_path / "b")])
-    runpy.run_path(str(ROOT / "docs" / "examples" / "compare_runs.py"), run_name="__main__")
+    _run_example(monkeypatch, ["compare_runs.py", f"first={tmp_path / 'a'}", str(tmp_path / "b")])
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 4 and lines[2].startswith("| first | ") and lines[3].startswith(f"| {tmp_path / 'b'} | ")
     assert lines[2].split("|")[2:] == lines[3].split("|")[2:]  # the same table scores the same
@@ -134,13 +137,11 @@ def test_the_verifier_profile_and_backend_scripts_print_their_tables(
     # The state-only checkpoint: no camera to render; torch.compile is left out (seconds of compilation).
     checkpoint = str(ROOT / "data" / "defaults" / "filter_state")
     argv = ["verifier_backends.py", "--checkpoint", checkpoint, "--calls", "4", "--block", "2", "--skip", "compile"]
-    monkeypatch.setattr(sys, "argv", argv)
-    runpy.run_path(str(ROOT / "docs" / "examples" / "verifier_backends.py"), run_name="__main__")
+    _run_example(monkeypatch, argv)
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
     names = ["eager (nn.Module)", "TorchScript (eager model)", "fused (learned/fused.py)", "fused + TorchScript"]
     assert [row.split(" | ")[0] for row in rows[1:]] == [f"| {name}" for name in names]
-    monkeypatch.setattr(sys, "argv", ["profile_verifier.py", "--checkpoint", checkpoint, "--calls", "3"])
-    runpy.run_path(str(ROOT / "docs" / "examples" / "profile_verifier.py"), run_name="__main__")
+    _run_example(monkeypatch, ["profile_verifier.py", "--checkpoint", checkpoint, "--calls", "3"])
     out = capsys.readouterr().out
     assert "| fused forward (`FusedForward(batch)`) |" in out and "| tensor operations per call, fused forward |" in out
 
@@ -148,8 +149,7 @@ def test_the_verifier_profile_and_backend_scripts_print_their_tables(
 def test_the_check_many_sharing_script_prints_its_saving(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setattr(sys, "argv", ["check_many_sharing.py", "--candidates", "3", "--states", "4"])
-    runpy.run_path(str(ROOT / "docs" / "examples" / "check_many_sharing.py"), run_name="__main__")
+    _run_example(monkeypatch, ["check_many_sharing.py", "--candidates", "3", "--states", "4"])
     out = capsys.readouterr().out
     assert "check_many of N = 3 from one state, 4 states" in out and "% of the call" in out
 
@@ -157,10 +157,16 @@ def test_the_check_many_sharing_script_prints_its_saving(
 def test_the_wide_steady_script_prints_latency_stages_and_coal_work(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setattr(sys, "argv", ["wide_steady.py", "--robot", "ur10", "--chunks", "3"])
-    runpy.run_path(str(ROOT / "docs" / "examples" / "wide_steady.py"), run_name="__main__")
-    out = capsys.readouterr().out
-    assert "ur10: 9 wide chunks" in out and "sweep      median" in out and "pair distances" in out
+    runs = {}
+    for option in ([], ["--origin-reach"]):
+        _run_example(monkeypatch, ["wide_steady.py", "--robot", "ur10", "--chunks", "3", *option])
+        out = capsys.readouterr().out
+        assert "ur10: 9 wide chunks" in out and "sweep      median" in out and "sync_poses after" in out
+        passed = int(re.search(r"9 wide chunks, (\d+) pass", out).group(1))  # type: ignore[union-attr]
+        pairs = float(re.search(r"placements, ([\d.]+) pair distances", out).group(1))  # type: ignore[union-attr]
+        runs[bool(option)] = (passed, pairs)
+    # Reach from the axes is a tighter bound than from the origins: the same verdicts for no more coal work.
+    assert runs[False][0] == runs[True][0] and runs[False][1] <= runs[True][1]
 
 
 def test_the_decision_tail_script_prints_the_slowest_decisions(
@@ -168,8 +174,7 @@ def test_the_decision_tail_script_prints_the_slowest_decisions(
 ) -> None:
     checkpoint = str(ROOT / "data" / "defaults" / "filter_state")
     argv = ["decision_tail.py", "--states", "6", "--checkpoint", checkpoint, "--top", "2"]
-    monkeypatch.setattr(sys, "argv", argv)
-    runpy.run_path(str(ROOT / "docs" / "examples" / "decision_tail.py"), run_name="__main__")
+    _run_example(monkeypatch, argv)
     out = capsys.readouterr().out
     assert "6 decisions: p50" in out and "slowest decisions" in out and "repairs," in out
 
@@ -177,8 +182,7 @@ def test_the_decision_tail_script_prints_the_slowest_decisions(
 def test_the_repair_profile_prints_its_phases(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setattr(sys, "argv", ["profile_repair.py", "--cases", "8", "--top", "3"])
-    runpy.run_path(str(ROOT / "docs" / "examples" / "profile_repair.py"), run_name="__main__")
+    _run_example(monkeypatch, ["profile_repair.py", "--cases", "8", "--top", "3"])
     out = capsys.readouterr().out
     for row in (
         "| re-check of each candidate |",

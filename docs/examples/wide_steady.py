@@ -1,10 +1,12 @@
 """``check()`` alone on the wide-motion chunks of ``safefilter bench wide``: latency, stage times and coal work.
 
 A steady loop over 100 chunks per obstacle count (1, 2, 3), after one warm-up pass, without the PyBullet peer, so
-that two versions of the kinematic code can be compared by running it on each (the A/B in docs/performance.md)::
+that two versions of the kinematic code can be compared by running it on each (the A/B in docs/performance.md).
+``--origin-reach`` measures revolute reach from the joint origins instead of their axes (the motion bounds
+before issue 17), to count what the axis buys. It also times the single calls the check is made of::
 
     .venv/bin/python docs/examples/wide_steady.py --robot panda
-    .venv/bin/python docs/examples/wide_steady.py --robot ur10 --chunks 50
+    .venv/bin/python docs/examples/wide_steady.py --robot panda --origin-reach
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--robot", default="panda", choices=["panda", "ur10"])
     parser.add_argument("--chunks", type=int, default=100, help="chunks per obstacle count")
+    parser.add_argument("--origin-reach", action="store_true", help="reach from joint origins, not axes")
     args = parser.parse_args()
     robot = wide_robot(args.robot)
     rng = np.random.default_rng(0)
@@ -32,6 +35,9 @@ def main() -> None:
     for n_obstacles in (1, 2, 3):
         scene = wide_scene(rng, n_obstacles)
         checker = sf.KinematicChecker(robot, scene, sf.JointPosition(dt=0.05), margin=0.01)
+        if args.origin_reach:
+            collision = checker.collision  # zero axes read as unknown: the motion bounds measure from the origins
+            collision._local_axes = np.zeros_like(collision._local_axes)
         sets.append((checker, wide_cases(checker, args.chunks, seed=n_obstacles)))
 
     work = {"placements": 0, "pairs": 0}
@@ -63,6 +69,43 @@ def main() -> None:
     for stage in STAGES:
         print(f"  {stage:10s} median {1e6 * np.median([v.timings.get(stage, 0.0) for v in verdicts]):7.1f} us")
     print(f"  coal per chunk: {work['placements'] / n:.1f} placements, {work['pairs'] / n:.1f} pair distances")
+    _single_calls(*sets[-1])
+
+
+def _single_calls(checker: sf.KinematicChecker, cases: list) -> None:
+    """Median time of the calls a check is made of, on the three-obstacle scene [us]."""
+    collision = checker.collision
+    q = cases[0].state.q
+    pose = checker.scene["obstacle0"].pose.copy()
+
+    def moved() -> None:  # one obstacle moves, then the model picks it up
+        pose[0, 3] += 1e-6
+        checker.scene.set_pose("obstacle0", pose)
+
+    calls = {
+        "placement (forward kinematics + geometry placements)": lambda: collision.place(q),
+        "distances() of 1 pair": lambda: collision.distances(q, np.arange(1)),
+        "distances() of 10 pairs": lambda: collision.distances(q, np.arange(10)),
+        "set_pose of one obstacle": moved,
+    }
+    out = {}
+    for name, call in calls.items():
+        times = []
+        for _ in range(2000):
+            start = time.perf_counter()
+            call()
+            times.append(time.perf_counter() - start)
+        out[name] = 1e6 * float(np.median(times))
+    sync = []
+    for _ in range(2000):
+        moved()
+        start = time.perf_counter()
+        collision.sync_poses()
+        sync.append(time.perf_counter() - start)
+    out["sync_poses after one obstacle moved"] = 1e6 * float(np.median(sync))
+    print("  single calls (median of 2000):")
+    for name, value in out.items():
+        print(f"    {name}: {value:.1f} us")
 
 
 if __name__ == "__main__":

@@ -6,8 +6,8 @@ that no test names). Each obstacle is re-placed before each chunk next to a link
 path (a pose change: neither engine rebuilds), so that a fair share of the chunks touch one. The peer is PyBullet's
 ``getClosestPoints`` over the same pairs at 16 evenly spaced samples per segment, the dense sampling a user would
 write without a certified sweep; it is not certified itself (a plate thinner than the motion between two samples
-can slip through), so the disagreements are counted both ways and the deepest PyBullet penetration among the chunks
-that safefilter passes is reported.
+can slip through), so the disagreements are counted both ways: a safefilter pass that a PyBullet sample finds
+deeper than PyBullet's own padding inside its pair's margin is a false pass, a shallower one a graze.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -23,6 +24,9 @@ from tqdm import tqdm
 import safefilter as sf
 from safefilter.eval.bench.kinematic import Case, limits_pass, policy_like_cases
 from safefilter.eval.bench.report import percentiles_ms, report_title
+
+if TYPE_CHECKING:  # the PyBullet engine loads only when the bench runs
+    from safefilter.kinematic.reference.pybullet_route import PyBulletReference, ReferenceResult
 
 #: The two arms of the bench: the Panda preset, and the UR10 of example-robot-data (its UR5 sibling is a preset).
 WIDE_ROBOTS = ("panda", "ur10")
@@ -192,26 +196,28 @@ def run_wide(robot_name: str, n_chunks: int, seed: int) -> WideRun:
     return run
 
 
-def _tally(run: WideRun, verdict: sf.Verdict, dense: object, reference: object, path: np.ndarray) -> None:
+def _tally(
+    run: WideRun, verdict: sf.Verdict, dense: ReferenceResult | None, reference: PyBulletReference, path: np.ndarray
+) -> None:
     run.passed += verdict.passed
     if dense is None:  # a limit fails: both routes reject without a collision query
         return
-    if verdict.passed and dense.collides:  # type: ignore[attr-defined]
+    if verdict.passed and dense.collides:
         if _deepest_sample(reference, path) > PYBULLET_PADDING_M:
             run.false_passes += 1
         else:
             run.grazes += 1
-    elif not verdict.passed and not dense.collides:  # type: ignore[attr-defined]
+    elif not verdict.passed and not dense.collides:
         run.extra_rejects += 1
 
 
-def _deepest_sample(reference: object, path: np.ndarray) -> float:
+def _deepest_sample(reference: PyBulletReference, path: np.ndarray) -> float:
     """How far [m] the deepest PyBullet sample of ``path`` lies inside its own pair's margin (self pairs keep 0)."""
     deepest = -np.inf
     for k in range(path.shape[0] - 1):
         for i in range(1, DENSE_SAMPLES + 1):
             q = path[k] + (i / DENSE_SAMPLES) * (path[k + 1] - path[k])
-            inside = reference.pair_threshold - reference.pair_distances(q, max_distance=0.05)  # type: ignore[attr-defined]
+            inside = reference.pair_threshold - reference.pair_distances(q, max_distance=0.05)
             deepest = max(deepest, float(inside.max()))
     return deepest
 
