@@ -32,6 +32,7 @@ from safefilter.kinematic.limits import (
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 from safefilter.kinematic.sweep import SweepBudget, SweepStats, sweep_segments
+from safefilter.kinematic.sweep import load_kernels as load_sweep_kernels
 
 # Exact pair-distance evaluations the sweep may spend per check: far more than a policy's chunk needs, and the bound
 # that stops a huge step from bisecting for minutes (it is rejected instead).
@@ -144,6 +145,7 @@ class KinematicChecker:
         self._start: _StartState | None = None
         _ = self.collision  # compile the pairs and load the kernels here, not in the first check of a loop
         self._limits_pass(np.vstack([robot.home, robot.home]), None)
+        load_sweep_kernels()
 
     # ------------------------------------------------------------------------------------------- plumbing
     @property

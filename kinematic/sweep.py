@@ -112,7 +112,8 @@ def sweep_segments(
     pair_margin = collision.pair_margin
     found = np.zeros(open_.shape, dtype=bool)  # (segment, pair) already reported
     hits: list[SegmentHit] = []
-    segment, pair = np.nonzero(open_)
+    # Contiguous copies: np.nonzero's strided views would make numba compile the level kernel a second time.
+    segment, pair = (np.ascontiguousarray(index) for index in np.nonzero(open_))
     # One row per interval: its segment, pair, start fraction, width and end distances.
     s_lo, width = np.zeros(len(segment)), np.ones(len(segment))
     d_lo, d_hi = distance[segment, pair], distance[segment + 1, pair]
@@ -160,6 +161,20 @@ def sweep_segments(
         # Both halves of every bisected interval; a reported pair drops out at the next level.
         segment, pair, s_lo, width, d_lo, d_hi = _kernels.sweep_children(segment, pair, s_lo, width, d_lo, d_hi, d_mid)
     return hits
+
+
+def load_kernels() -> None:
+    """Load (or, on a cold numba cache, compile) the sweep's level kernels with the argument types it passes.
+
+    A checker calls this when it is built, so that the first check of a control loop that needs the sweep does not
+    spend seconds compiling.
+    """
+    open_ = np.ones((1, 1), dtype=bool)
+    segment, pair = (np.ascontiguousarray(index) for index in np.nonzero(open_))
+    level = (segment, pair, np.zeros(1), np.ones(1), np.zeros(1), np.zeros(1))
+    motion, pair_margin = np.ones((1, 1)), np.zeros(1)
+    selected = _kernels.sweep_select(*level, motion, pair_margin, np.zeros((1, 1), dtype=bool), 1e-4)
+    _kernels.sweep_children(*selected[2:8], np.zeros(len(selected[2])))
 
 
 def _report(

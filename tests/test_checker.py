@@ -270,6 +270,20 @@ def test_a_complete_check_of_a_huge_ramp_stops_at_the_sweep_budget(panda: sf.Rob
     assert sf.ViolationKind.SWEEP_BUDGET in {v.kind for v in verdict.reasons}
 
 
+def test_a_built_checker_leaves_no_kernel_to_compile_in_its_first_check(panda: sf.Robot) -> None:
+    # CI's cold numba cache once put 6 s of compilation into the first check that reached the sweep.
+    from safefilter.kinematic import _kernels
+
+    checker = sf.KinematicChecker(panda, sf.Scene.table_with_boxes(8, seed=0), sf.JointPosition())
+    kernels = (_kernels.sweep_select, _kernels.sweep_children, _kernels.limits_pass, _kernels.segment_motion_bounds)
+    before = [len(kernel.signatures) for kernel in kernels]
+    assert all(before)
+    chunk = panda.home + np.arange(1, 6)[:, None] * np.linspace(0.01, 0.05, panda.nq)
+    checker.check(chunk, sf.State(panda.home), complete=True)
+    checker.check(panda.home + np.arange(1, 6)[:, None] * 1e5, sf.State(panda.home), complete=True)
+    assert [len(kernel.signatures) for kernel in kernels] == before
+
+
 def test_an_exhausted_sweep_budget_rejects_a_segment_the_full_sweep_decides(fast_panda: sf.Robot) -> None:
     scene = sf.Scene().add_box("wall", (0.3, 0.004, 0.4), ((0.45, 0.0, 0.35), (0, 0, 0, 1)))
     q_left, q_right = fast_panda.home.copy(), fast_panda.home.copy()
