@@ -35,7 +35,17 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from safefilter.core import InputError, State, Status, Verdict, Violation, ViolationKind, check_probability, check_real
+from safefilter.core import (
+    InputError,
+    State,
+    Status,
+    Verdict,
+    Violation,
+    ViolationKind,
+    check_int,
+    check_probability,
+    check_real,
+)
 from safefilter.deadline import DeadlineRunner, Outcome
 from safefilter.kinematic.action_space import ActionSpace
 from safefilter.kinematic.checker import KinematicChecker
@@ -168,7 +178,11 @@ class SafetyFilter:
         return self._after_kinematics(self.checker.check_many(chunks, state), state, use_verifier, use_repair)
 
     def repair_rejected(
-        self, verdicts: Sequence[Verdict], state: State, use_verifier: bool = True
+        self,
+        verdicts: Sequence[Verdict],
+        state: State,
+        use_verifier: bool = True,
+        max_repaired: int | None = None,
     ) -> list[Verdict | None]:
         """Repair the kinematic rejects among earlier verdicts of this filter, and verify the repairs in one call.
 
@@ -176,12 +190,18 @@ class SafetyFilter:
             verdicts: Verdicts that :meth:`check` or :meth:`check_many` gave for ``state`` with ``use_repair=False``.
             state: The same state.
             use_verifier: Run the learned layer on the repaired chunks.
+            max_repaired: Stop once this many repairs have succeeded, taking the rejects in the order given (a
+                failed repair does not count; most fail in microseconds, a successful collision repair can take
+                milliseconds). None: repair every reject.
 
         Returns:
-            One entry per verdict: None where there was nothing to repair (the kinematic layer passed it, or no
-            repair is set); otherwise the repaired chunk's verdict, or a rejection saying why the repair failed. Their
-            ``timings["kinematic"]`` is 0: that check was spent (and counted) in the earlier verdict.
+            One entry per verdict: None where there was nothing to repair (the kinematic layer passed it, no repair
+            is set, or ``max_repaired`` was reached before it); otherwise the repaired chunk's verdict, or a
+            rejection saying why the repair failed. Their ``timings["kinematic"]`` is 0: that check was spent (and
+            counted) in the earlier verdict.
         """
+        if max_repaired is not None:
+            max_repaired = check_int(max_repaired, "max_repaired", minimum=1)
         out: list[Verdict | None] = [None] * len(verdicts)
         if self.repair is None:
             return out
@@ -192,18 +212,58 @@ class SafetyFilter:
             if not v.info.get("kinematic_passed", True) and "kinematic_verdict" in v.info
         ]
         kinematic = [verdicts[i].info["kinematic_verdict"] for i in indices]
-        repaired = self._after_kinematics(kinematic, state, use_verifier, True, kinematic_counted=True)
-        for i, verdict in zip(indices, repaired):
-            out[i] = verdict
+        repairs, repair_time = self._repair_rejects(kinematic, state, max_repaired)
+        tried = [j for j, r in enumerate(repairs) if r is not None]
+        repaired = self._verify_and_compose(
+            [kinematic[j] for j in tried],
+            [repairs[j] for j in tried],
+            repair_time[tried],
+            state,
+            use_verifier,
+            kinematic_counted=True,
+        )
+        for j, verdict in zip(tried, repaired):
+            out[indices[j]] = verdict
         return out
 
     # ------------------------------------------------------------------------------------------- layers
     def _after_kinematics(
+        self, kinematic: list[Verdict], state: State, use_verifier: bool, use_repair: bool
+    ) -> list[Verdict]:
+        if use_repair:
+            repairs, repair_time = self._repair_rejects(kinematic, state, None)
+        else:
+            repairs, repair_time = [None] * len(kinematic), np.zeros(len(kinematic))
+        return self._verify_and_compose(kinematic, repairs, repair_time, state, use_verifier)
+
+    def _repair_rejects(
+        self, kinematic: list[Verdict], state: State, max_repaired: int | None
+    ) -> tuple[list[Verdict | None], np.ndarray]:
+        """The repair of each kinematic reject, in order, until ``max_repaired`` succeeded; and their seconds."""
+        n = len(kinematic)
+        repairs: list[Verdict | None] = [None] * n
+        repair_time = np.zeros(n)
+        if self.repair is None:
+            return repairs, repair_time
+        succeeded = 0
+        for i, verdict in enumerate(kinematic):
+            if verdict.passed:
+                continue
+            if max_repaired is not None and succeeded >= max_repaired:
+                break
+            start = time.perf_counter()
+            repairs[i] = self._repair(verdict, state)
+            repair_time[i] = time.perf_counter() - start
+            succeeded += repairs[i].status == Status.REPAIRED
+        return repairs, repair_time
+
+    def _verify_and_compose(
         self,
         kinematic: list[Verdict],
+        repairs: list[Verdict | None],
+        repair_time: np.ndarray,
         state: State,
         use_verifier: bool,
-        use_repair: bool,
         kinematic_counted: bool = False,
     ) -> list[Verdict]:
         if use_verifier and self.verifier is not None:
@@ -215,14 +275,6 @@ class SafetyFilter:
                 if verdict.chunk is not None:
                     check_chunk_len(self._verifier_chunk_len, len(verdict.chunk), "the verifier")
         n = len(kinematic)
-        repairs: list[Verdict | None] = [None] * n
-        repair_time = np.zeros(n)
-        if use_repair and self.repair is not None:
-            for i, verdict in enumerate(kinematic):
-                if not verdict.passed:
-                    start = time.perf_counter()
-                    repairs[i] = self._repair(verdict, state)
-                    repair_time[i] = time.perf_counter() - start
         admissible: list[Verdict | None] = [
             v if v.passed else (r if r is not None and r.status == Status.REPAIRED else None)
             for v, r in zip(kinematic, repairs)

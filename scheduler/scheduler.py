@@ -7,8 +7,8 @@ At planning step t, with warm-up horizon :math:`T_w`, budget N and threshold :ma
 2. **Preemptive resampling.** Candidates :math:`a^K_{t,i} \\sim \\pi_\\theta(\\cdot \\mid x_t; \\xi_i)`,
    i = 0..N-1, are drawn and filtered in turn; the first that passes every layer that runs (p ≥ τ_p with the
    verifier on) is accepted.
-3. **Fallback.** When none of the N passes, the kinematic near-misses are repaired (and the repairs scored), then
-   the scheduler takes
+3. **Fallback.** When none of the N passes, the kinematic near-misses are repaired in draw order until
+   ``max_repairs`` repairs have succeeded (one by default; the repairs scored), then the scheduler takes
 
    .. math::
 
@@ -45,6 +45,10 @@ Sampler = Callable[[State, int], np.ndarray]
 BatchSampler = Callable[[State, int], np.ndarray]
 MODES = ("execute", "imagine")
 TIMING_KEYS = ("sample", "kinematic", "verifier", "repair", "world_model")
+#: The fallback stops after one successful repair (None: every kinematic reject is repaired). On 200 validation
+#: layouts (docs/results.md, "Capping the fallback's repairs") one repair kept the success rate (84.0 % against 83.5 %)
+#: and cut the decision p99 of `safefilter bench scheduler` from 41.8 to 19.8 ms.
+DEFAULT_MAX_REPAIRS: int | None = 1
 
 
 @runtime_checkable
@@ -71,7 +75,9 @@ class LayeredFilter(Protocol):
         self, chunks: Any, state: State, use_verifier: bool = True, use_repair: bool = True
     ) -> list[Verdict]: ...
 
-    def repair_rejected(self, verdicts: Any, state: State, use_verifier: bool = True) -> list[Verdict | None]: ...
+    def repair_rejected(
+        self, verdicts: Any, state: State, use_verifier: bool = True, max_repaired: int | None = None
+    ) -> list[Verdict | None]: ...
 
     def hold(self, state: State, n_steps: int) -> np.ndarray: ...
 
@@ -197,6 +203,9 @@ class Scheduler:
         batched: ``step``'s sampler is a batch sampler ``sample_batch(state, n) -> (n, K, A)``, all N candidates
             drawn at once and scored in one verifier call. Default: sequential ``sample(state, i) -> (K, A)``.
         rng_seed: Seeds the generator that breaks exact ties of Â at random (ties are otherwise rare).
+        max_repairs: Fallback: stop repairing once this many kinematic rejects, taken in draw order, were repaired
+            (failed repairs do not count). It bounds the fallback's time: a successful collision repair can take
+            milliseconds. Default :data:`DEFAULT_MAX_REPAIRS` (1); None: repair every reject.
     """
 
     def __init__(
@@ -209,6 +218,7 @@ class Scheduler:
         tau_trunc: float | None = None,
         batched: bool = False,
         rng_seed: int | None = None,
+        max_repairs: int | None = DEFAULT_MAX_REPAIRS,
     ) -> None:
         if not isinstance(filter, LayeredFilter):
             raise InputError(f"filter: expected a SafetyFilter, got {type(filter).__name__}")
@@ -222,6 +232,8 @@ class Scheduler:
             check_world_model_fits(filter.checker, filter.verifier, world_model)
         if tau_trunc is not None:
             tau_trunc = check_real(tau_trunc, "tau_trunc")
+        if max_repairs is not None:
+            max_repairs = check_int(max_repairs, "max_repairs", minimum=1)
         self.filter = filter
         self.n_max = int(n_max)
         self.warmup = int(warmup)
@@ -229,6 +241,7 @@ class Scheduler:
         self.world_model = world_model
         self.tau_trunc = None if tau_trunc is None else float(tau_trunc)
         self.batched = bool(batched)
+        self.max_repairs = max_repairs
         self.rng = np.random.default_rng(rng_seed)
         self.gate = GateCounter()
 
@@ -323,7 +336,7 @@ class Scheduler:
         use_verifier: bool,
         timings: dict[str, float],
     ) -> Decision:
-        repairs = self.filter.repair_rejected(verdicts, state, use_verifier=use_verifier)
+        repairs = self.filter.repair_rejected(verdicts, state, use_verifier=use_verifier, max_repaired=self.max_repairs)
         pool: list[tuple[int, Verdict]] = [(i, v) for i, v in enumerate(verdicts)]
         for i, repaired in enumerate(repairs):
             if repaired is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -101,6 +102,10 @@ def test_bench_verifier_and_scheduler_quick(capsys: pytest.CaptureFixture[str]) 
     assert main(["bench", "scheduler", "--quick"]) == 0
     out = capsys.readouterr().out
     assert "sequential" in out and "batched" in out and "same decisions in both modes: 100.0 %" in out
+    assert main(["bench", "scheduler", "--quick", "--max-repairs", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "every reject repaired (reference; the rows above stop after 1 successful repair)" in out
+    assert re.search(r"the cap changes \d+ of 20 decisions", out)
 
 
 def test_critic_widths_option() -> None:

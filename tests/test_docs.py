@@ -131,6 +131,32 @@ def test_compare_runs_prints_one_row_per_run(
     assert lines[2].split("|")[2:] == lines[3].split("|")[2:]  # the same table scores the same
 
 
+def test_compare_closed_loop_pairs_the_episodes_of_two_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def episode(seed: int, success: bool, times_s: list[float]) -> dict:
+        outcomes = ["accept"] * len(times_s)
+        return {"family": "reach", "method": "layered", "seed": seed, "success": success, "fallbacks": 1,
+                "repairs": 0, "decision_time_s": times_s, "outcomes": outcomes}  # fmt: skip
+
+    runs = {
+        "ref": [episode(0, True, [0.001, 0.002]), episode(1, False, [0.001, 0.030]), episode(2, True, [0.001])],
+        "new": [episode(0, True, [0.001, 0.002]), episode(1, True, [0.001, 0.004]), episode(2, True, [0.001])],
+    }
+    for name, episodes in runs.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "closed_loop.json").write_text(json.dumps({"episodes": episodes}))
+    files = [str(tmp_path / name / "closed_loop.json") for name in runs]
+    _run_example(monkeypatch, ["compare_closed_loop.py", *files])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[2].startswith("| ref | 3 | 66.7 % | 5 | 1.00 |") and lines[3].startswith("| new | 3 | 100.0 % | 5 |")
+    assert (
+        "3 paired episodes, 3 with identical decisions; succeeds where the reference fails 1, fails where it"
+        in (lines[4])
+    )
+    assert lines[4].endswith("succeeds 0 (sign test p = 1.00)")
+
+
 def test_the_verifier_profile_and_backend_scripts_print_their_tables(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:

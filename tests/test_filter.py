@@ -202,6 +202,27 @@ def test_repair_rejected_repairs_only_kinematic_rejects(setup: tuple) -> None:
     assert SafetyFilter(checker, verifier).repair_rejected(verdicts, state) == [None, None, None]
 
 
+def test_repair_rejected_stops_after_max_repaired_successes(setup: tuple) -> None:
+    checker, repair, q0 = setup
+    state = sf.State(q0)
+    verifier = FixedVerifier(0.2, 0.5)
+    flt = SafetyFilter(checker, verifier, repair)
+    chunks = [far_miss(q0), near_miss(checker.robot, q0), still(q0), near_miss(checker.robot, q0), far_miss(q0)]
+    verdicts = flt.check_many(chunks, state, use_repair=False)
+    capped = flt.repair_rejected(verdicts, state, max_repaired=1)
+    # The far miss before the first success is tried (a failure does not count); nothing after the success is.
+    assert capped[0] is not None and capped[0].info["repair_failure"] == "not a near-miss"
+    assert capped[1] is not None and capped[1].info["repaired"] and capped[1].a_hat == 0.5
+    assert capped[2:] == [None, None, None]
+    assert len(verifier.batches[-1]) == 1  # only the repair is scored
+    every = flt.repair_rejected(verdicts, state)
+    assert every[3] is not None and every[3].info["repaired"] and every[4] is not None
+    np.testing.assert_array_equal(every[1].chunk, capped[1].chunk)
+    for bad in (0, -1, 1.5, "1"):
+        with pytest.raises(sf.InputError, match="max_repaired"):
+            flt.repair_rejected(verdicts, state, max_repaired=bad)  # type: ignore[arg-type]
+
+
 def test_without_verifier_or_with_it_off(setup: tuple) -> None:
     checker, _, q0 = setup
     verdict = SafetyFilter(checker).check(still(q0), sf.State(q0))

@@ -193,6 +193,25 @@ def test_fallback_repairs_then_takes_argmax_a_hat_over_admissible(setup: tuple) 
     np.testing.assert_array_equal(decision.chunk, chunks[2])
 
 
+def test_max_repairs_stops_the_fallback_after_the_first_successful_repair(setup: tuple) -> None:
+    checker, repair, q0 = setup
+    spec = [("far", 1), ("near", 3), ("ok", 0), ("near", 4), ("ok", 2)]
+    table = {0: (0.1, 0.1), 1: (0.2, 9.0), 2: (0.2, 0.3), 3: (0.1, 0.5), 4: (0.1, 0.9)}
+    sample, _, _, _ = samplers(checker, q0, spec)
+    verifier = TableVerifier(q0, table)
+    every = scheduler(checker, repair, verifier, warmup=0, max_repairs=None).step(sample, sf.State(q0))
+    assert every.info == {"reason": "argmax_a_hat", "index": 3} and every.used_repair  # the repair of code 4
+    verifier.batches.clear()
+    capped = scheduler(checker, repair, verifier, warmup=0).step(sample, sf.State(q0))  # the default: one repair
+    # The far miss fails its repair and does not count; candidate 1's repair ends the repairs, so 3 is never tried.
+    assert capped.info == {"reason": "argmax_a_hat", "index": 1} and capped.used_repair
+    assert [(c.index, c.repaired) for c in capped.candidates][5:] == [(1, 1)]
+    assert [verifier.code(c) for c in verifier.batches[-1]] == [3]
+    assert is_admissible(checker, capped, sf.State(q0))
+    with pytest.raises(sf.InputError, match="max_repairs"):
+        scheduler(checker, repair, verifier, max_repairs=0)
+
+
 def test_a_repaired_candidate_that_passes_the_verifier_is_not_accepted_early(setup: tuple) -> None:
     checker, repair, q0 = setup
     table = {0: (0.1, 0.5), 3: (0.99, 0.4)}

@@ -5,6 +5,7 @@ Runs ``safefilter bench scheduler``'s states (the shipped filter, N = 5, T_w = 0
 latencies by violation kind::
 
     .venv/bin/python docs/examples/decision_tail.py --states 200
+    .venv/bin/python docs/examples/decision_tail.py --states 200 --max-repairs 1
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from safefilter.cli.names import max_repairs_option
 from safefilter.eval.bench import scheduler as bench
 from safefilter.filter import SafetyFilter
 from safefilter.paths import DEFAULT_FILTER
@@ -26,6 +28,7 @@ def main() -> None:
     parser.add_argument("--states", type=int, default=200)
     parser.add_argument("--checkpoint", default=str(DEFAULT_FILTER))
     parser.add_argument("--top", type=int, default=8)
+    parser.add_argument("--max-repairs", default="all", help="the scheduler's cap on successful repairs, or 'all'")
     args = parser.parse_args()
     repairs: list[tuple[float, bool, str]] = []
     decisions: list[tuple[float, int, dict[str, float]]] = []
@@ -40,6 +43,8 @@ def main() -> None:
         return out
 
     def recorded(factory: Any, sample: Any, sample_batch: Any, states: list, repeats: int = 1) -> dict:
+        if sample_batch is None:  # the bench's uncapped reference pass: not recorded
+            return batching(factory, sample, sample_batch, states, repeats)
         scheduler = factory(False)
         for state in states:
             decision = scheduler.step(sample, state)
@@ -50,7 +55,7 @@ def main() -> None:
     SafetyFilter._repair = timed_repair  # type: ignore[method-assign]
     bench.bench_scheduler_batching = recorded  # type: ignore[assignment]
     try:
-        bench.bench_scheduler(args.checkpoint, n_states=args.states)
+        bench.bench_scheduler(args.checkpoint, n_states=args.states, max_repairs=max_repairs_option(args.max_repairs))
     finally:
         SafetyFilter._repair = repair  # type: ignore[method-assign]
         bench.bench_scheduler_batching = batching  # type: ignore[assignment]

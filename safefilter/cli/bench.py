@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from safefilter.cli.names import DEFAULT_PROFILE, PROFILE_NAMES, check_counts
+from safefilter.cli.names import DEFAULT_PROFILE, PROFILE_NAMES, check_counts, max_repairs_option
 from safefilter.paths import DEFAULT_FILTER
+from safefilter.scheduler.scheduler import DEFAULT_MAX_REPAIRS
 
 TARGETS = ("kinematic", "wide", "repair", "retime", "data", "verifier", "scheduler")
 
@@ -23,6 +24,11 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", help="also write the Markdown report to this file")
     parser.add_argument(
         "--checkpoint", default=str(DEFAULT_FILTER), help="verifier / filter folder (verifier, scheduler)"
+    )
+    parser.add_argument(
+        "--max-repairs",
+        default=str(DEFAULT_MAX_REPAIRS or "all"),
+        help="scheduler: the fallback stops after this many successful repairs; 'all': every reject (no reference)",
     )
     parser.set_defaults(run=run)
 
@@ -55,7 +61,7 @@ def _report(args: argparse.Namespace) -> str:
         return bench_verifier(args.checkpoint, quick=args.quick)
     from safefilter.eval.bench.scheduler import bench_scheduler
 
-    return bench_scheduler(args.checkpoint, quick=args.quick)
+    return bench_scheduler(args.checkpoint, quick=args.quick, max_repairs=max_repairs_option(args.max_repairs))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -13,11 +13,13 @@ from safefilter.cli.names import (
     add_suite_option,
     check_counts,
     int_list,
+    max_repairs_option,
     options,
     suite_families,
 )
 from safefilter.core import InputError
 from safefilter.paths import DEFAULT_FILTER
+from safefilter.scheduler.scheduler import DEFAULT_MAX_REPAIRS
 
 #: The default first layout seed, :data:`safefilter.eval.closed_loop.EVAL_SEED_OFFSET` (not imported here: that
 #: module loads torch, and the parser must not).
@@ -80,6 +82,12 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="noise of a LeRobot base policy's candidates 1..N-1, in its normalised action units",
     )
     parser.add_argument("--batched", action="store_true", help="score the N candidates in one verifier pass")
+    parser.add_argument(
+        "--max-repairs",
+        default=str(DEFAULT_MAX_REPAIRS or "all"),
+        help="layered, kinematic: the fallback stops after this many successful repairs; 'all': repair every reject"
+        f" (default: {DEFAULT_MAX_REPAIRS or 'all'})",
+    )
     parser.add_argument("--budgets", default="1,3,5,10", help="N values of the decision-time sweep ('' to skip)")
     parser.add_argument("--budget-episodes", type=int, default=25, help="episodes per family in the sweep")
     parser.add_argument(
@@ -112,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         args.seed_offset = LIBERO_SEED_OFFSET if libero else SEED_OFFSET
     check_counts(args, 1, "episodes", "n_max", "workers", "budget_episodes")
     check_counts(args, 0, "warmup", "seed_offset")
+    args.max_repairs = max_repairs_option(args.max_repairs)
     budgets = int_list(args.budgets, "--budgets")
     earlier = [_earlier_episodes(path) for path in args.merge]  # before the long run, not after it
     from safefilter.eval.closed_loop import ClosedLoopConfig, run_closed_loop
@@ -123,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         retime=not args.no_retime,
         **options(args, "episodes", "n_max", "warmup", "checkpoint", "workers", "batched"),
         **options(args, "seed_offset", "limits", "blend_s", "profile", "tau_p", "suite"),
-        **options(args, "base_policy", "perturbation_std"),
+        **options(args, "base_policy", "perturbation_std", "max_repairs"),
     )
     records = run_closed_loop(config)
     for previous in earlier:

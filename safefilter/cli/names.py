@@ -78,6 +78,23 @@ def int_list(text: str, option: str) -> list[int]:
     return values
 
 
+def max_repairs_option(text: str | int | None, option: str = "--max-repairs") -> int | None:
+    """``--max-repairs``: a positive int, or ``all`` (None: every reject is repaired).
+
+    Raises:
+        InputError: naming ``option``.
+    """
+    if text is None or (isinstance(text, str) and text.strip().lower() == "all"):
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise InputError(f"{option}: expected a positive int or 'all', got {text!r}") from None
+    if value < 1:
+        raise InputError(f"{option}: expected a positive int or 'all', got {text!r}")
+    return value
+
+
 def options(args: argparse.Namespace, *names: str) -> dict[str, Any]:
     """The parsed options ``names`` as keyword arguments (option ``--batch-size`` is ``batch_size``)."""
     return {name: getattr(args, name) for name in names}

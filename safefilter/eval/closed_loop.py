@@ -44,7 +44,7 @@ from safefilter.kinematic.repair import Repair
 from safefilter.learned.checkpoint import read_checkpoint_json
 from safefilter.learned.verifier import LearnedVerifier
 from safefilter.pretrained import FILTER_FORMAT, read_filter_config
-from safefilter.scheduler.scheduler import Scheduler
+from safefilter.scheduler.scheduler import DEFAULT_MAX_REPAIRS, Scheduler
 
 METHODS = ("base", "random", "best_of_n", "verifier", "layered", "kinematic")
 #: Methods that need the learned verifier.
@@ -91,6 +91,8 @@ class ClosedLoopConfig:
             (:class:`~safefilter.integrations.lerobot.base_policy.LeRobotBasePolicy`; ``""``: the scripted one), or
             a folder of one such folder per task family, named by the family (:func:`base_policy_folder`).
         perturbation_std: Noise of a LeRobot base policy's candidates 1..N-1, in its normalised action units.
+        max_repairs: The layered and kinematic schedulers' ``max_repairs`` (:class:`~safefilter.Scheduler`): the
+            fallback stops repairing after this many successful repairs. None: every reject is repaired.
     """
 
     families: tuple[str, ...] = ("pick_place", "push", "reach", "two_stage")
@@ -113,6 +115,7 @@ class ClosedLoopConfig:
     suite: str = PYBULLET_SUITE
     base_policy: str = ""
     perturbation_std: float = 0.1
+    max_repairs: int | None = DEFAULT_MAX_REPAIRS
 
     def __post_init__(self) -> None:
         if self.suite not in SUITES:
@@ -137,6 +140,8 @@ class ClosedLoopConfig:
             raise InputError(f"limits: expected one of {list(LIMIT_MODES)}, got {self.limits!r}")
         if not self.blend_s > 0:
             raise InputError(f"blend_s: expected a blend time > 0 [s], got {self.blend_s!r}")
+        if self.max_repairs is not None and not self.max_repairs >= 1:
+            raise InputError(f"max_repairs: expected None or >= 1, got {self.max_repairs!r}")
         if self.episodes < 1 or self.n_max < 1 or self.warmup < 0 or self.workers < 1:
             raise InputError("episodes, n_max, workers: expected >= 1; warmup >= 0")
         if any(m in NEEDS_VERIFIER for m in self.methods) and not self.checkpoint:
@@ -210,7 +215,12 @@ class _Method:
             repair = Repair(checker, retime=config.retime) if layered else None
             safety = SafetyFilter(checker, verifier=verifier if layered else None, repair=repair)
             self.scheduler = Scheduler(
-                safety, n_max=config.n_max, warmup=config.warmup, batched=config.batched, rng_seed=0
+                safety,
+                n_max=config.n_max,
+                warmup=config.warmup,
+                batched=config.batched,
+                rng_seed=0,
+                max_repairs=config.max_repairs,
             )
 
     def decide(self, sample: Callable[[State, int], np.ndarray], state: State) -> tuple[np.ndarray, dict[str, Any]]:

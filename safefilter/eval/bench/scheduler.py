@@ -16,16 +16,22 @@ from safefilter.eval.bench.verifier import bench_profile, bench_verifier_model, 
 from safefilter.filter import SafetyFilter
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.repair import Repair
-from safefilter.scheduler.scheduler import BatchSampler, Sampler, Scheduler
+from safefilter.scheduler.scheduler import DEFAULT_MAX_REPAIRS, BatchSampler, Sampler, Scheduler
 
 
-def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -> str:
+def bench_scheduler(
+    checkpoint: str, quick: bool = False, n_states: int = 200, max_repairs: int | None = DEFAULT_MAX_REPAIRS
+) -> str:
     """Sequential against batched candidate scoring in the layered filter's scheduler, on recorded states.
+
+    With a cap on the fallback's repairs, the sequential scheduler that repairs every reject runs on the same
+    states beside it, as the reference: its decision times and how many decisions the cap changes.
 
     Args:
         checkpoint: A pretrained filter folder (without a verifier in it, an untrained model scores).
         quick: 20 states, for smoke tests.
         n_states: Recorded states to decide on.
+        max_repairs: The schedulers' ``max_repairs`` (None: every reject repaired, no reference run).
 
     Returns:
         A Markdown report (also printed by the CLI).
@@ -49,11 +55,16 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
         def sample_batch(state: sf.State, n: int, sample: object = sample) -> np.ndarray:
             return np.stack([sample(state, i) for i in range(n)])  # type: ignore[operator]
 
-        def factory(batched: bool, checker: KinematicChecker = checker) -> Scheduler:
+        def factory(batched: bool, cap: int | None = max_repairs, checker: KinematicChecker = checker) -> Scheduler:
             layered = SafetyFilter(checker, verifier=verifier, repair=Repair(checker))
-            return Scheduler(layered, n_max=5, warmup=0, batched=batched)
+            return Scheduler(layered, n_max=5, warmup=0, batched=batched, max_repairs=cap)
 
         results.append(bench_scheduler_batching(factory, sample, sample_batch, [s for s, _ in states]))
+        if max_repairs is not None:
+            reference = bench_scheduler_batching(
+                lambda batched, factory=factory: factory(batched, None), sample, None, [s for s, _ in states]
+            )
+            results[-1]["uncapped"] = reference["sequential"]
     for mode in ("sequential", "batched"):
         decisions = np.concatenate([r[mode]["decision_ms"] for r in results])  # every state of every family
         calls = np.mean([r[mode]["verifier_calls_mean"] for r in results])
@@ -61,6 +72,16 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
         lines.append(
             f"- {mode:10s}: decision p50 {np.median(decisions):.2f} ms, p99 {np.percentile(decisions, 99):.2f} ms"
             f" (sampling excluded), verifier calls / step {calls:.2f}, attempts / step {attempts:.2f}"
+        )
+    if max_repairs is not None:
+        decisions = np.concatenate([r["uncapped"]["decision_ms"] for r in results])
+        same = [a for r in results for a in r["uncapped"]["chunks"]]
+        capped = [a for r in results for a in r["sequential"]["chunks"]]
+        changed = sum(not np.allclose(a, b) for a, b in zip(same, capped))
+        lines.append(
+            f"- sequential, every reject repaired (reference; the rows above stop after {max_repairs} successful"
+            f" repair{'s' if max_repairs > 1 else ''}): decision p50 {np.median(decisions):.2f} ms,"
+            f" p99 {np.percentile(decisions, 99):.2f} ms; the cap changes {changed} of {len(same)} decisions"
         )
     close_envs(recorded)
     same = np.mean([r["same_decisions"] for r in results])
@@ -71,7 +92,7 @@ def bench_scheduler(checkpoint: str, quick: bool = False, n_states: int = 200) -
 def bench_scheduler_batching(
     scheduler_factory: Callable[[bool], Scheduler],
     sample: Sampler,
-    sample_batch: BatchSampler,
+    sample_batch: BatchSampler | None,
     states: list[State],
     repeats: int = 1,
 ) -> dict[str, Any]:
@@ -80,19 +101,22 @@ def bench_scheduler_batching(
     Args:
         scheduler_factory: ``factory(batched)`` builds a scheduler (so both runs get fresh, equal ones).
         sample: Sequential sampler ``sample(state, i)``.
-        sample_batch: Batch sampler ``sample_batch(state, n)``; its row i must equal ``sample(state, i)``.
+        sample_batch: Batch sampler ``sample_batch(state, n)``; its row i must equal ``sample(state, i)``. None:
+            the sequential mode only (no ``batched``, ``same_decisions`` or ``speedup_p50`` entries).
         states: The states to decide at.
         repeats: Passes over ``states``.
 
     Returns:
         Per mode (``sequential``, ``batched``): every decision time (``decision_ms``), their p50 and mean [ms]
-        (sampling excluded), mean total time [ms], mean verifier calls and attempts per step; plus
+        (sampling excluded), mean total time [ms], mean verifier calls and attempts per step, the chosen chunks
+        (``chunks``); plus
         ``speedup_p50`` (sequential / batched) and ``same_decisions``, the fraction of steps whose chosen chunks
         agree.
     """
     results: dict[str, Any] = {}
     chosen: dict[str, list[np.ndarray]] = {}
-    for name, batched in (("sequential", False), ("batched", True)):
+    modes = (("sequential", False), ("batched", True)) if sample_batch is not None else (("sequential", False),)
+    for name, batched in modes:
         scheduler = scheduler_factory(batched)
         decision_ms, total_ms, calls, attempts, chunks = [], [], [], [], []
         for _ in range(repeats):
@@ -110,8 +134,11 @@ def bench_scheduler_batching(
             "total_ms_mean": float(np.mean(total_ms)),
             "verifier_calls_mean": float(np.mean(calls)),
             "attempts_mean": float(np.mean(attempts)),
+            "chunks": chunks,
         }
         chosen[name] = chunks
+    if sample_batch is None:
+        return results
     same = [np.allclose(a, b) for a, b in zip(chosen["sequential"], chosen["batched"])]
     results["same_decisions"] = float(np.mean(same)) if same else 1.0
     results["speedup_p50"] = results["sequential"]["decision_ms_p50"] / max(
