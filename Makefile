@@ -13,13 +13,15 @@ STAMP := $(VENV)/.installed
 # 30 s), which is what lets a small CI disk hold the install. The cache lives in .venv so that it is on
 # the same file system (a copy, not a link, otherwise) and goes with `make clean`. --system-certs: uv's built-in CA
 # roots reject a TLS-inspecting proxy (as here) that pip, through the system bundle, accepts.
-# pybullet has no wheel for Python 3.12 and builds from its sdist (most of a fresh install's time): CFLAGS=-g0
-# drops the debug information Python's own flags ask for, which cuts the compile by a third (35-48 s -> 27 s for
-# its largest file) and the library from 108 MB to ~30 MB, with the same machine code.
+# pybullet has no wheel for Python 3.12 and builds from its sdist (most of a fresh install's time). Python's own
+# compile flags with -g0 appended drop the debug information they ask for: the compile takes a third less (35-48 s
+# -> 27 s for its largest file) and the library 18 MB instead of 108, with the same machine code. The flags are given
+# whole because setuptools' compiler replaces its defaults (-O3 included) by CFLAGS rather than adding to them.
+BUILD_CFLAGS := $(shell $(PYTHON) -c 'import sysconfig; print(sysconfig.get_config_var("CFLAGS") or "")') -g0
 $(STAMP): pyproject.toml install-overrides.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q uv==0.13.8
-	CFLAGS="-g0" CXXFLAGS="-g0" UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --system-certs --python $(PY) --override install-overrides.txt -e ".[dev,libero]"
+	CFLAGS="$(BUILD_CFLAGS)" CXXFLAGS="$(BUILD_CFLAGS)" UV_CACHE_DIR=$(VENV)/uv-cache UV_LINK_MODE=hardlink $(VENV)/bin/uv pip install -q --system-certs --python $(PY) --override install-overrides.txt -e ".[dev,libero]"
 	touch $(STAMP)
 
 demo: $(STAMP)
