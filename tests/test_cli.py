@@ -102,6 +102,7 @@ def test_bench_verifier_and_scheduler_quick(capsys: pytest.CaptureFixture[str]) 
     assert main(["bench", "scheduler", "--quick"]) == 0
     out = capsys.readouterr().out
     assert "sequential" in out and "batched" in out and "same decisions in both modes: 100.0 %" in out
+    assert "- sequential, first pass (untimed above" in out
     assert main(["bench", "scheduler", "--quick", "--max-repairs", "1"]) == 0
     out = capsys.readouterr().out
     assert "every reject repaired (reference; the rows above stop after 1 successful repair)" in out

@@ -5,7 +5,7 @@ Runs ``safefilter bench scheduler``'s states (the shipped filter, N = 5, T_w = 0
 latencies by violation kind::
 
     .venv/bin/python docs/examples/decision_tail.py --states 200
-    .venv/bin/python docs/examples/decision_tail.py --states 200 --max-repairs 1
+    .venv/bin/python docs/examples/decision_tail.py --states 200 --max-repairs all   # every reject repaired
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from safefilter.cli.names import max_repairs_option
 from safefilter.eval.bench import scheduler as bench
 from safefilter.filter import SafetyFilter
 from safefilter.paths import DEFAULT_FILTER
-from safefilter.scheduler.scheduler import TIMING_KEYS
+from safefilter.scheduler.scheduler import DEFAULT_MAX_REPAIRS, TIMING_KEYS
 
 
 def main() -> None:
@@ -28,7 +28,9 @@ def main() -> None:
     parser.add_argument("--states", type=int, default=200)
     parser.add_argument("--checkpoint", default=str(DEFAULT_FILTER))
     parser.add_argument("--top", type=int, default=8)
-    parser.add_argument("--max-repairs", default="all", help="the scheduler's cap on successful repairs, or 'all'")
+    parser.add_argument(
+        "--max-repairs", default=str(DEFAULT_MAX_REPAIRS or "all"), help="the scheduler's cap on repairs, or 'all'"
+    )
     args = parser.parse_args()
     repairs: list[tuple[float, bool, str]] = []
     decisions: list[tuple[float, int, dict[str, float]]] = []
@@ -46,6 +48,8 @@ def main() -> None:
         if sample_batch is None:  # the bench's uncapped reference pass: not recorded
             return batching(factory, sample, sample_batch, states, repeats)
         scheduler = factory(False)
+        for state in states:  # untimed, as in the bench: the repair's QP workspaces are built here
+            scheduler.step(sample, state)
         for state in states:
             decision = scheduler.step(sample, state)
             layers = {k: round(1e3 * v, 2) for k, v in decision.timings.items() if k in TIMING_KEYS}

@@ -24,8 +24,10 @@ def bench_scheduler(
 ) -> str:
     """Sequential against batched candidate scoring in the layered filter's scheduler, on recorded states.
 
-    With a cap on the fallback's repairs, the sequential scheduler that repairs every reject runs on the same
-    states beside it, as the reference: its decision times and how many decisions the cap changes.
+    Each scheduler decides every state once before the timed pass, as a running control loop has (its repair's QP
+    workspaces built); that first pass is reported on its own line. With a cap on the fallback's repairs, the
+    sequential scheduler that repairs every reject runs on the same states beside it, as the reference: its decision
+    times and how many decisions the cap changes.
 
     Args:
         checkpoint: A pretrained filter folder (without a verifier in it, an untrained model scores).
@@ -73,6 +75,11 @@ def bench_scheduler(
             f"- {mode:10s}: decision p50 {np.median(decisions):.2f} ms, p99 {np.percentile(decisions, 99):.2f} ms"
             f" (sampling excluded), verifier calls / step {calls:.2f}, attempts / step {attempts:.2f}"
         )
+    first = np.concatenate([r["sequential"]["first_pass_ms"] for r in results])
+    lines.append(
+        f"- sequential, first pass (untimed above: the repair's QP workspaces are built in it): decision p50"
+        f" {np.median(first):.2f} ms, p99 {np.percentile(first, 99):.2f} ms"
+    )
     if max_repairs is not None:
         decisions = np.concatenate([r["uncapped"]["decision_ms"] for r in results])
         same = [a for r in results for a in r["uncapped"]["chunks"]]
@@ -104,10 +111,12 @@ def bench_scheduler_batching(
         sample_batch: Batch sampler ``sample_batch(state, n)``; its row i must equal ``sample(state, i)``. None:
             the sequential mode only (no ``batched``, ``same_decisions`` or ``speedup_p50`` entries).
         states: The states to decide at.
-        repeats: Passes over ``states``.
+        repeats: Timed passes over ``states``, after one pass that builds what a running control loop has built
+            (the repair's QP workspaces, first-call costs), timed on its own as ``first_pass_ms``.
 
     Returns:
-        Per mode (``sequential``, ``batched``): every decision time (``decision_ms``), their p50 and mean [ms]
+        Per mode (``sequential``, ``batched``): every timed decision time (``decision_ms``) and those of the
+        first pass (``first_pass_ms``), their p50 and mean [ms]
         (sampling excluded), mean total time [ms], mean verifier calls and attempts per step, the chosen chunks
         (``chunks``); plus
         ``speedup_p50`` (sequential / batched) and ``same_decisions``, the fraction of steps whose chosen chunks
@@ -118,10 +127,12 @@ def bench_scheduler_batching(
     modes = (("sequential", False), ("batched", True)) if sample_batch is not None else (("sequential", False),)
     for name, batched in modes:
         scheduler = scheduler_factory(batched)
+        step_sample = sample_batch if batched else sample
+        first_pass = [1e3 * scheduler.step(step_sample, state).timings["decision"] for state in states]
         decision_ms, total_ms, calls, attempts, chunks = [], [], [], [], []
         for _ in range(repeats):
             for state in states:
-                decision = scheduler.step(sample_batch if batched else sample, state)
+                decision = scheduler.step(step_sample, state)
                 decision_ms.append(1e3 * decision.timings["decision"])
                 total_ms.append(1e3 * decision.timings["total"])
                 calls.append(decision.verifier_calls)
@@ -129,6 +140,7 @@ def bench_scheduler_batching(
                 chunks.append(decision.chunk)
         results[name] = {
             "decision_ms": np.array(decision_ms),
+            "first_pass_ms": np.array(first_pass),
             "decision_ms_p50": float(np.median(decision_ms)),
             "decision_ms_mean": float(np.mean(decision_ms)),
             "total_ms_mean": float(np.mean(total_ms)),
