@@ -330,10 +330,11 @@ class KinematicChecker:
             distance, centers, origins = collision.broadphase(path)
             start = self._start = _StartState(key, distance[0], centers[:, :1], origins[:1])
         # The chain bounds first (one product); the start-tightened bounds only when they leave a segment open.
-        motion = collision.pair_motion_bounds(collision.pair_coefficients_for_path(path), np.abs(np.diff(path, axis=0)))
+        steps = np.abs(path[1:] - path[:-1])
+        motion = collision.pair_motion_bounds(collision.pair_coefficients_for_path(path), steps)
         # Comparisons are written as "not certified free" (not x > m): a NaN bound then opens, never clears.
         if self.sweep and np.any(~(distance[:-1] + distance[1:] - motion > 2.0 * margin)):
-            motion = np.minimum(motion, collision.segment_motion_bounds(path, centers, origins))  # (K, P)
+            motion = np.minimum(motion, collision.segment_motion_bounds(path, centers, origins, steps))  # (K, P)
 
         # Exact distances only where the sphere bounds cannot decide: the waypoint itself, or a segment into or
         # out of it.

@@ -361,12 +361,10 @@ class CollisionModel:
         """Exact signed distances [m] of the given pair indices at q (coal GJK/EPA)."""
         self.place(q)
         geometry_model, geometry_data = self.geometry_model, self.geometry_data
-        out = np.array(
-            [pin.computeDistance(geometry_model, geometry_data, pair).min_distance for pair in pairs.tolist()],
-            dtype=np.float64,
-        )
-        # Fail closed: a distance that could not be computed counts as a collision, never as clearance.
-        return np.where(np.isnan(out), -np.inf, out)
+        values = [pin.computeDistance(geometry_model, geometry_data, pair).min_distance for pair in pairs.tolist()]
+        # Fail closed: a distance that could not be computed counts as a collision, never as clearance. (A list
+        # test, not np.where: the calls carry one to a few pairs, where NumPy's per-call cost dominates.)
+        return np.array([d if d == d else -np.inf for d in values], dtype=np.float64)
 
     def witness_points(self, q: np.ndarray, pair: int) -> WitnessPoints:
         """Signed distance and closest points of one pair at q."""
@@ -428,7 +426,9 @@ class CollisionModel:
             witnesses.append(witness)
         return distances, gradients, witnesses
 
-    def segment_motion_bounds(self, path: np.ndarray, centers: np.ndarray, origins: np.ndarray) -> np.ndarray:
+    def segment_motion_bounds(
+        self, path: np.ndarray, centers: np.ndarray, origins: np.ndarray, steps: np.ndarray | None = None
+    ) -> np.ndarray:
         """Per-pair motion bounds M (K, P) [m] of each segment, tightened by the configuration at its start.
 
         A revolute joint j's coefficient r_{j,g} bounds |p - o_j| over the segment. Besides the chain bound of
@@ -443,12 +443,13 @@ class CollisionModel:
             path: q_0..q_K, shape (K+1, nq).
             centers: Bounding-sphere centres at q_0..q_K, shape (3, K+1, G) (from :meth:`broadphase`).
             origins: Joint origins at q_0..q_K, shape (K+1, J, 3).
+            steps: :math:`|q_k - q_{k-1}|`, shape (K, nq), when the caller has it (computed here otherwise).
         """
         # The joint axes at each segment's start: one compiled forward kinematics over q_0..q_{K-1} (the buffer
         # it writes is the broadphase's, whose results are copies).
         placements = self.joint_placements(path[:-1])
         return _kernels.segment_motion_bounds(
-            np.abs(np.diff(path, axis=0)),
+            np.abs(path[1:] - path[:-1]) if steps is None else steps,
             centers,
             origins,
             self.coefficients_for_path(path),

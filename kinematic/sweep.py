@@ -150,9 +150,12 @@ def sweep_segments(
         if len(exact_index):
             # The intervals come sorted by midpoint: each midpoint's exact rows are one contiguous run.
             groups = inverse[exact_index]
-            cuts = np.nonzero(np.diff(groups))[0] + 1
-            for rows in np.split(exact_index, cuts):
-                d_mid[rows] = collision.distances(q_mid[inverse[rows[0]]], pair[rows])
+            ends = [*(np.flatnonzero(groups[1:] != groups[:-1]) + 1).tolist(), len(groups)]
+            begin = 0
+            for end in ends:  # slices, not np.split: a few microseconds less per level
+                rows = exact_index[begin:end]
+                d_mid[rows] = collision.distances(q_mid[groups[begin]], pair[rows])
+                begin = end
             stats.min_distance = min(stats.min_distance, float(d_mid[exact_index].min()))
             colliding = np.zeros(len(segment), dtype=bool)
             colliding[exact_index] = ~(d_mid[exact_index] >= margin[exact_index])
