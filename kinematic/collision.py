@@ -140,8 +140,10 @@ class CollisionModel:
             request.enable_signed_distance = True
 
         centers, radii = [], []
-        for g in objects:
-            local = g.placement.act(np.asarray(g.geometry.aabb_center, dtype=np.float64))
+        # Each geometry's bounding-sphere centre in its own frame, kept: a scene object's `geometry` is a clone.
+        self._aabb_center = np.array([np.asarray(g.geometry.aabb_center, dtype=np.float64) for g in objects])
+        for g, aabb_center in zip(objects, self._aabb_center):
+            local = g.placement.act(aabb_center)
             centers.append(local)
             radii.append(float(g.geometry.aabb_radius))
         self.sphere_center = np.array(centers).reshape(-1, 3)
@@ -277,16 +279,18 @@ class CollisionModel:
                 continue
             self._object_versions[gid] = obj.version
             if obj.attached_to is None:
+                rotation, translation = obj.pose[:3, :3], obj.pose[:3, 3]
                 self.geometry_model.geometryObjects[gid].placement = pin.SE3(obj.pose)
-                self.sphere_center[gid] = obj.pose[:3, :3] @ obj.geometry.aabb_center + obj.pose[:3, 3]
-                self._sphere_center_h[gid, :3] = self.sphere_center[gid]
-                self._box_rotation[gid] = obj.pose[:3, :3]
-                self._box_translation[gid] = obj.pose[:3, 3] + obj.pose[:3, :3] @ self._box_center[gid]
+                center = rotation @ self._aabb_center[gid] + translation
+                self.sphere_center[gid] = center
+                self._sphere_center_h[gid, :3] = center
+                self._box_rotation[gid] = rotation
+                self._box_translation[gid] = translation + rotation @ self._box_center[gid]
             else:
                 frame = model.frames[model.getFrameId(obj.attached_to)]
                 placement = frame.placement * pin.SE3(obj.pose)
                 self.geometry_model.geometryObjects[gid].placement = placement
-                self.sphere_center[gid] = placement.act(np.asarray(obj.geometry.aabb_center, dtype=np.float64))
+                self.sphere_center[gid] = placement.act(self._aabb_center[gid])
                 self._sphere_center_h[gid, :3] = self.sphere_center[gid]
                 moved_attached = True
         if moved_attached:
