@@ -110,3 +110,19 @@ def test_a_segment_grazing_inside_the_margin_is_rejected(fast_panda: sf.Robot) -
     # The clearance is real: at a 5 mm margin the same segment is certified.
     loose = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(dt=0.05), margin=0.005)
     assert loose.check(q_right[None], sf.State(q_left)).passed
+
+
+def test_the_level_kernel_certified_only_above_twice_the_margin() -> None:
+    # One level of the sweep's bisection on hand-made intervals of one segment, margin m = 10 mm: an interval is
+    # certified (dropped) only when d_lo + d_hi - M w > 2 m; at or below, or NaN, it stays open and is bisected.
+    from safefilter.kinematic import _kernels
+
+    ends = np.array([0.02, 0.02, 0.02, np.nan])
+    motion = np.array([[0.019, 0.020, 0.021, 0.001]])  # M of the segment for pairs 0..3 [m]
+    pairs = np.arange(4, dtype=np.int64)
+    level = (np.zeros(4, dtype=np.int64), pairs, np.zeros(4), np.ones(4), ends, ends)
+    found = np.zeros((1, 4), dtype=bool)
+    selected = _kernels.sweep_select(*level, motion, np.full(4, 0.01), found, 1e-4)
+    unresolved, kept_pairs = selected[0], selected[3]
+    assert len(unresolved) == 0
+    assert kept_pairs.tolist() == [1, 2, 3]  # 0.021 > 0.02: certified; 0.020 (equal), 0.019 and NaN stay open

@@ -57,9 +57,9 @@ MUTANTS = (
     ),
     Mutant(
         "sweep certifies to margin/2",
-        "kinematic/sweep.py",
-        "margin = collision.pair_margin[pairs]",
-        "margin = collision.pair_margin[pairs] / 2.0",
+        "kinematic/_kernels.py",
+        "if d_lo[i] + d_hi[i] - b > 2.0 * pair_margin[p]:",
+        "if d_lo[i] + d_hi[i] - b > pair_margin[p]:",
         ("tests/test_sweep.py",),
         "grazing or certified",
     ),
@@ -117,8 +117,15 @@ MUTANTS = (
     Mutant(
         "limit tolerance: NaN excess compares false",
         "kinematic/limits.py",
-        "over = ~(excess <= _TOLERANCE)",
-        "over = excess > _TOLERANCE",
+        "over = ~(excess <= LIMIT_TOLERANCE)",
+        "over = excess > LIMIT_TOLERANCE",
+        ("tests/test_limits.py",),
+    ),
+    Mutant(
+        "compiled limit pass: acceleration unchecked",
+        "kinematic/_kernels.py",
+        "if has_dq0 or k >= 2:",
+        "if False:",
         ("tests/test_limits.py",),
     ),
     # Collision and sweep.
@@ -133,8 +140,8 @@ MUTANTS = (
     Mutant(
         "sweep off in the checker",
         "kinematic/checker.py",
-        "for s in np.nonzero(open_.any(axis=1))[0]:",
-        "for s in np.nonzero(open_.any(axis=1))[0][:0]:",
+        "open_ = ~(distance[:-1] + distance[1:] - motion > 2.0 * margin) & ~in_collision[:-1] & ~in_collision[1:]",
+        "open_ = ~(distance[:-1] + distance[1:] - motion > 2.0 * margin) & ~in_collision[:-1] & False",
         ("tests/test_sweep.py",),
     ),
     Mutant(
