@@ -62,6 +62,7 @@ def _refused(capsys: pytest.CaptureFixture[str], argv: list[str], message: str) 
         (["evaluate-closed-loop", "--budgets", "1,x"], "--budgets: expected comma-separated positive ints"),
         (["evaluate-closed-loop", "--merge", "{tmp}/none.json"], "--merge: "),
         (["evaluate-closed-loop", "--max-repairs", "0"], "--max-repairs: expected a positive int or 'all', got '0'"),
+        (["bench", "scheduler", "--states", "0"], "--states: expected an int >= 1, got 0"),
         (["bench", "scheduler", "--max-repairs", "x"], "--max-repairs: expected a positive int or 'all', got 'x'"),
         (["evaluate-world-model", "--horizon", "0"], "--horizon: expected an int >= 1, got 0"),
         (["evaluate-world-model", "--checkpoint", "{empty}"], "verifier.json not found"),

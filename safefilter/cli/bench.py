@@ -19,6 +19,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--reference-chunks", type=int, default=200, help="chunks run through the PyBullet route")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=10, help="episodes per family (retime)")
+    parser.add_argument(
+        "--states", type=int, default=200, help="recorded states to decide on (scheduler; its p99 is their 2nd slowest)"
+    )
     parser.add_argument("--quick", action="store_true", help="a small run, for smoke tests")
     parser.add_argument("--profile", default=DEFAULT_PROFILE, choices=PROFILE_NAMES, help="base-policy pace (data)")
     parser.add_argument("--out", help="also write the Markdown report to this file")
@@ -61,12 +64,14 @@ def _report(args: argparse.Namespace) -> str:
         return bench_verifier(args.checkpoint, quick=args.quick)
     from safefilter.eval.bench.scheduler import bench_scheduler
 
-    return bench_scheduler(args.checkpoint, quick=args.quick, max_repairs=max_repairs_option(args.max_repairs))
+    return bench_scheduler(
+        args.checkpoint, quick=args.quick, n_states=args.states, max_repairs=max_repairs_option(args.max_repairs)
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Print the target's report (and write it to ``--out``)."""
-    check_counts(args, 1, "chunks")
+    check_counts(args, 1, "chunks", "states")
     check_counts(args, 0, "reference_chunks")
     from safefilter.io import write_text
 
