@@ -177,7 +177,8 @@ def load_kernels() -> None:
     level = (segment, pair, np.zeros(1), np.ones(1), np.zeros(1), np.zeros(1))
     motion, pair_margin = np.ones((1, 1)), np.zeros(1)
     selected = _kernels.sweep_select(*level, motion, pair_margin, np.zeros((1, 1), dtype=bool), 1e-4)
-    _kernels.sweep_children(*selected[2:8], np.zeros(len(selected[2])))
+    kept = selected[2:8]  # the bisected intervals' (segment, pair, s_lo, width, d_lo, d_hi)
+    _kernels.sweep_children(*kept, np.zeros(len(kept[0])))
 
 
 def _report(

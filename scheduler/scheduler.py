@@ -46,8 +46,8 @@ BatchSampler = Callable[[State, int], np.ndarray]
 MODES = ("execute", "imagine")
 TIMING_KEYS = ("sample", "kinematic", "verifier", "repair", "world_model")
 #: The fallback stops after one successful repair (None: every kinematic reject is repaired). On 200 validation
-#: layouts (docs/results.md, "Capping the fallback's repairs") one repair kept the success rate (84.0 % against 83.5 %)
-#: and cut the decision p99 of `safefilter bench scheduler` from 41.8 to 19.8 ms.
+#: layouts (docs/results.md, "Capping the fallback's repairs") one repair kept the success rate (84.0 % against 83.5 %);
+#: `safefilter bench scheduler` puts the uncapped reference beside it (p99 about halved, docs/performance.md).
 DEFAULT_MAX_REPAIRS: int | None = 1
 
 
