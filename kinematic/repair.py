@@ -242,14 +242,9 @@ class Repair:
                 if timed is not None:
                     timed.timings["repair"] = time.perf_counter() - t_start
                     return timed
-        if original.info.get("stopped_at") == "limits":
-            # The check stopped at the limits: a limit far beyond its radius refuses the repair before the
-            # collision stages run (a 1e30 chunk costs microseconds); otherwise the QP needs every reason.
-            if far := self.beyond_radii(original):
-                return self._fail(
-                    original, "not a near-miss", f"{len(far)} violation(s) beyond the radii: {far[0]}", t_start
-                )
-            original = self.checker.check(array, state, complete=True)
+        # A check that stopped at the limits skipped the collision stages. The QP does not need their reasons (it
+        # linearises every pair near the clipped target itself, and each candidate gets the complete check), so
+        # they are not computed here: a limit near-miss that also collides deeply fails at its candidates' check.
         if original.passed:
             return original
         if far := self.beyond_radii(original):
