@@ -157,6 +157,16 @@ def test_compare_closed_loop_pairs_the_episodes_of_two_runs(
     assert lines[4].endswith("succeeds 0 (sign test p = 1.00)")
 
 
+def test_compare_repair_versions_finds_a_version_identical_to_itself(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    same = str(ROOT / "kinematic" / "repair.py")
+    _run_example(monkeypatch, ["compare_repair_versions.py", same, "--cases", "8"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-2].startswith("8 near-misses: repaired 8 (installed) / 8 (")
+    assert lines[-1] == "same outcome, bit-identical chunk: 8"
+
+
 def test_the_verifier_profile_and_backend_scripts_print_their_tables(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
