@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg import lapack
 
 from safefilter.core import InputError, State, as_float_array, check_int, check_real
 from safefilter.kinematic.robot import Robot
@@ -204,36 +205,42 @@ class EEDelta(ActionSpace):
         spec = robot.gripper
         assert spec is not None
         idx = robot.gripper_indices
-        g = float(np.clip(command, -1.0, 1.0))
+        # min/max rather than np.clip: the same numbers at a fraction of np.clip's call overhead (three per action).
+        g = min(max(float(command), -1.0), 1.0)
         target = spec.open_position + (spec.closed_position - spec.open_position) * (g + 1.0) / 2.0
         v_max = robot.velocity_limit[idx]
         a_max = robot.acceleration_limit[idx]
-        v_desired = np.clip((target - q_fingers) / self.dt, -v_max, v_max)
-        v = np.clip(v_desired, v_fingers - a_max * self.dt, v_fingers + a_max * self.dt)
+        v_desired = np.minimum(np.maximum((target - q_fingers) / self.dt, -v_max), v_max)
+        v = np.minimum(np.maximum(v_desired, v_fingers - a_max * self.dt), v_fingers + a_max * self.dt)
         return q_fingers + v * self.dt
 
     def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
         model, data = robot.model, self._robot_data(robot)
         fid, arm = robot.ee_frame_id, robot.arm_indices
-        damping2 = self.damping**2
+        damping = self.damping**2 * np.eye(6)
         out = np.empty((chunk.shape[0], robot.nq))
         q = q0.copy()
-        v_fingers = np.zeros(len(robot.gripper_indices)) if dq0 is None else dq0[robot.gripper_indices].copy()
+        idx = robot.gripper_indices
+        v_fingers = np.zeros(len(idx)) if dq0 is None else dq0[idx].copy()
+        error = np.empty(6)
         for k, action in enumerate(chunk):
-            pin.framesForwardKinematics(model, data, q)
-            pose = data.oMf[fid]
-            p_target = pose.translation + self.translation_scale * action[:3]
-            r_target = pin.exp3(self.rotation_scale * action[3:6]) @ pose.rotation
             q_prev = q.copy()
-            for _ in range(self.ik_iterations):
-                pin.framesForwardKinematics(model, data, q)
-                pose = data.oMf[fid]
-                error = np.concatenate([p_target - pose.translation, pin.log3(r_target @ pose.rotation.T)])
+            for iteration in range(self.ik_iterations):
+                # computeFrameJacobian runs the forward kinematics of the frame's chain and places data.oMf[fid]:
+                # the pose at q comes with the Jacobian, and the first one is the pose the target starts from.
                 jacobian = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:, arm]
-                step = jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + damping2 * np.eye(6), error)
-                q[arm] += step
+                pose = data.oMf[fid]
+                if iteration == 0:
+                    p_target = pose.translation + self.translation_scale * action[:3]
+                    r_target = pin.exp3(self.rotation_scale * action[3:6]) @ pose.rotation
+                error[:3] = p_target - pose.translation
+                error[3:] = pin.log3(r_target @ pose.rotation.T)
+                # LAPACK's gesv, as np.linalg.solve calls it, without its per-call error-state set-up.
+                _, _, step, info = lapack.dgesv(jacobian @ jacobian.T + damping, error)
+                if info != 0:
+                    raise np.linalg.LinAlgError("Singular matrix")
+                q[arm] += jacobian.T @ step
             if robot.gripper is not None:
-                idx = robot.gripper_indices
                 q[idx] = self.gripper_step(robot, q_prev[idx], v_fingers, action[6])
                 v_fingers = (q[idx] - q_prev[idx]) / self.dt
             out[k] = q

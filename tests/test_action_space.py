@@ -128,3 +128,51 @@ def test_ee_delta_copies_map_chunks_like_the_original(panda: sf.Robot) -> None:
     expected = space.waypoints(chunk, panda.home, panda)
     for clone in (copy.deepcopy(space), pickle.loads(pickle.dumps(space))):
         np.testing.assert_array_equal(clone.waypoints(chunk, panda.home, panda), expected)
+
+
+def _textbook_dls(space: sf.EEDelta, chunk: np.ndarray, q0: np.ndarray, robot: sf.Robot, dq0: np.ndarray) -> np.ndarray:
+    """EEDelta's controller model written plainly: forward kinematics, Jacobian and np.linalg.solve per step."""
+    model, data = robot.model, robot.model.createData()
+    fid, arm, idx = robot.ee_frame_id, robot.arm_indices, robot.gripper_indices
+    out, q, v_fingers = np.empty((len(chunk), robot.nq)), q0.copy(), dq0[idx].copy()
+    for k, action in enumerate(chunk):
+        pin.framesForwardKinematics(model, data, q)
+        pose = data.oMf[fid]
+        p_target = pose.translation + space.translation_scale * action[:3]
+        r_target = pin.exp3(space.rotation_scale * action[3:6]) @ pose.rotation
+        q_prev = q.copy()
+        for _ in range(space.ik_iterations):
+            pin.framesForwardKinematics(model, data, q)
+            pose = data.oMf[fid]
+            error = np.concatenate([p_target - pose.translation, pin.log3(r_target @ pose.rotation.T)])
+            jacobian = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:, arm]
+            q[arm] += jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + space.damping**2 * np.eye(6), error)
+        g = float(np.clip(action[6], -1.0, 1.0))
+        spec = robot.gripper
+        target = spec.open_position + (spec.closed_position - spec.open_position) * (g + 1.0) / 2.0
+        v_max, a_max = robot.velocity_limit[idx], robot.acceleration_limit[idx]
+        v = np.clip(
+            np.clip((target - q_prev[idx]) / space.dt, -v_max, v_max),
+            v_fingers - a_max * space.dt,
+            v_fingers + a_max * space.dt,
+        )
+        q[idx] = q_prev[idx] + v * space.dt
+        v_fingers = (q[idx] - q_prev[idx]) / space.dt
+        out[k] = q
+    return out
+
+
+def test_ee_delta_maps_chunks_exactly_like_the_textbook_controller(panda: sf.Robot, rng: np.random.Generator) -> None:
+    """The mapping's shortcuts (the pose from the Jacobian's pass, LAPACK's gesv called directly, min/max for
+    np.clip) give the plain controller's waypoints bit for bit, on small and wide chunks and with the fingers moving."""
+    space = sf.EEDelta(dt=0.05)
+    for scale in (0.005, 0.02, 0.08):
+        for _ in range(20):
+            chunk = np.hstack(
+                [rng.normal(0, scale, (5, 3)), rng.normal(0, 3 * scale, (5, 3)), rng.uniform(-1.5, 1.5, (5, 1))]
+            )
+            q0 = np.clip(panda.home + rng.normal(0, 0.3, panda.nq), panda.lower, panda.upper)
+            dq0 = rng.normal(0, 0.05, panda.nq)
+            np.testing.assert_array_equal(
+                space.waypoints(chunk, q0, panda, dq0), _textbook_dls(space, chunk, q0, panda, dq0)
+            )
