@@ -16,6 +16,8 @@ import pinocchio as pin
 from scipy.linalg import lapack
 
 from safefilter.core import InputError, State, as_float_array, check_int, check_real
+from safefilter.kinematic import _ik_kernels
+from safefilter.kinematic.chain import compiled_chain
 from safefilter.kinematic.robot import Robot
 
 
@@ -215,6 +217,45 @@ class EEDelta(ActionSpace):
         return q_fingers + v * self.dt
 
     def waypoints(self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None) -> np.ndarray:
+        """The controller model's waypoints, compiled (:func:`_ik_kernels.ee_delta_waypoints`) for a chain of 1-dof
+        joints, else :meth:`waypoints_pinocchio`. The two agree within 1e-12 rad on chunks within the velocity
+        limits (``tests/test_action_space.py``); far beyond them the IK amplifies rounding differently.
+        """
+        compiled = _compiled_arm(robot)
+        if compiled is None:
+            return self.waypoints_pinocchio(chunk, q0, robot, dq0)
+        chain, frame = compiled
+        idx = robot.gripper_indices
+        spec = robot.gripper
+        fingers = (
+            float(spec.open_position) if spec is not None else 0.0,
+            float(spec.closed_position) if spec is not None else 0.0,
+            np.array(robot.velocity_limit[idx], dtype=np.float64),
+            np.array(robot.acceleration_limit[idx], dtype=np.float64),
+        )
+        controller = (
+            float(self.translation_scale),
+            float(self.rotation_scale),
+            float(self.damping) ** 2,
+            int(self.ik_iterations),
+            float(self.dt),
+            _RUNAWAY,
+        )
+        v_fingers = np.zeros(len(idx)) if dq0 is None else np.array(dq0[idx], dtype=np.float64)
+        out = np.empty((chunk.shape[0], robot.nq))
+        # Writable C-contiguous float64 copies: one argument type, so one compiled signature (a read-only state
+        # array would be another numba type and compile again in the loop).
+        array = np.array(chunk, dtype=np.float64, order="C")
+        start = np.array(q0, dtype=np.float64)
+        if not _ik_kernels.ee_delta_waypoints(array, start, v_fingers, chain, frame, fingers, controller, out):
+            raise np.linalg.LinAlgError("Singular matrix")
+        return out
+
+    def waypoints_pinocchio(
+        self, chunk: np.ndarray, q0: np.ndarray, robot: Robot, dq0: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The same controller model through Pinocchio and NumPy: the reference, and the path of robots whose
+        joints the compiled chain does not cover."""
         model, data = robot.model, self._robot_data(robot)
         fid, arm = robot.ee_frame_id, robot.arm_indices
         damping = self.damping**2 * np.eye(6)
@@ -250,6 +291,30 @@ class EEDelta(ActionSpace):
                 out[k + 1 :] = q
                 break
         return out
+
+
+# Per robot: the compiled kernel's chain and end-effector description (None: a joint it does not cover). Keyed by the
+# robot object, weakly, as the Pinocchio Data above.
+_COMPILED_ARMS: weakref.WeakKeyDictionary[Robot, tuple | None] = weakref.WeakKeyDictionary()
+
+
+def _compiled_arm(robot: Robot) -> tuple | None:
+    if robot in _COMPILED_ARMS:
+        return _COMPILED_ARMS[robot]
+    model = robot.model
+    chain = compiled_chain(model)
+    compiled = None
+    if chain is not None:
+        frame = model.frames[robot.ee_frame_id]
+        ee_joint = int(frame.parentJoint)
+        carries = set(model.supports[ee_joint])  # the joints from the root to the frame's joint
+        joint_of_q = {int(model.joints[j].idx_q): j for j in range(1, model.njoints)}
+        arm_q = np.array(robot.arm_indices, dtype=np.int64)
+        arm_joint = np.array([joint_of_q[i] if joint_of_q[i] in carries else -1 for i in arm_q], dtype=np.int64)
+        placement = np.array(frame.placement.homogeneous, dtype=np.float64)
+        compiled = (chain, (ee_joint, placement, arm_q, arm_joint, np.array(robot.gripper_indices, dtype=np.int64)))
+    _COMPILED_ARMS[robot] = compiled
+    return compiled
 
 
 _ACTION_SPACES: dict[str, type[ActionSpace]] = {

@@ -146,6 +146,8 @@ class KinematicChecker:
         _ = self.collision  # compile the pairs and load the kernels here, not in the first check of a loop
         self._limits_pass(np.vstack([robot.home, robot.home]), None)
         load_sweep_kernels()
+        # A compiled action-space model (EEDelta's) loads here too, for the same reason.
+        self.action_space.waypoints(np.zeros((1, self.action_space.action_dim(robot))), robot.home, robot)
 
     # ------------------------------------------------------------------------------------------- plumbing
     @property

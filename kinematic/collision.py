@@ -14,6 +14,7 @@ import pinocchio as pin
 
 from safefilter.core import InputError, ViolationKind
 from safefilter.kinematic import _kernels
+from safefilter.kinematic.chain import compiled_chain
 from safefilter.kinematic.robot import Robot
 from safefilter.kinematic.scene import Scene
 
@@ -162,7 +163,7 @@ class CollisionModel:
             self._box_center[gid] = 0.5 * (np.array(box.min_) + np.array(box.max_))
             self._box_half[gid] = 0.5 * (np.array(box.max_) - np.array(box.min_))
         self._placements = np.tile(np.eye(4), (1, model.njoints, 1, 1))
-        self._chain = _compiled_chain(model)
+        self._chain = compiled_chain(model)
         # Without the compiled chain the axes are unknown (zero): the motion bounds then measure from joint origins.
         self._local_axes = self._chain[3].copy() if self._chain is not None else np.zeros((model.njoints, 3))
         self._build_motion_bounds()
@@ -481,34 +482,6 @@ class CollisionModel:
             Shape (P,) or (S, P).
         """
         return dq_abs @ pair_coefficients.T
-
-
-_AXES = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
-
-
-def _compiled_chain(model: pin.Model) -> tuple[np.ndarray, ...] | None:
-    """The joint description of :func:`_kernels.joint_placements`, or None when a joint is not 1-dof R / P."""
-    njoints = model.njoints
-    parents = np.array(model.parents, dtype=np.int64)
-    static = np.array([model.jointPlacements[j].homogeneous for j in range(njoints)])
-    kinds = np.zeros(njoints, dtype=np.int64)
-    axes = np.zeros((njoints, 3))
-    idx_q = np.zeros(njoints, dtype=np.int64)
-    for j in range(1, njoints):
-        joint = model.joints[j]
-        name = joint.shortname().removeprefix("JointModel")
-        if joint.nq != 1 or joint.nv != 1:
-            return None
-        if name in ("RX", "RY", "RZ", "PX", "PY", "PZ"):
-            kinds[j] = _kernels.REVOLUTE if name[0] == "R" else _kernels.PRISMATIC
-            axes[j] = _AXES[name[1]]
-        elif name in ("RevoluteUnaligned", "PrismaticUnaligned"):
-            kinds[j] = _kernels.REVOLUTE if name[0] == "R" else _kernels.PRISMATIC
-            axes[j] = np.asarray(joint.extract().axis, dtype=np.float64)
-        else:
-            return None
-        idx_q[j] = joint.idx_q
-    return parents, static, kinds, axes, idx_q
 
 
 def _object_margins(margins: Mapping[str, float] | None, static_names: set[str]) -> dict[str, float]:

@@ -162,17 +162,86 @@ def _textbook_dls(space: sf.EEDelta, chunk: np.ndarray, q0: np.ndarray, robot: s
     return out
 
 
-def test_ee_delta_maps_chunks_exactly_like_the_textbook_controller(panda: sf.Robot, rng: np.random.Generator) -> None:
-    """The mapping's shortcuts (the pose from the Jacobian's pass, LAPACK's gesv called directly, min/max for
-    np.clip) give the plain controller's waypoints bit for bit, on small and wide chunks and with the fingers moving."""
+def _random_chunks(robot: sf.Robot, rng: np.random.Generator, scale: float, n: int):
+    """(chunk, q0, dq0): EEDelta chunks with translations of about ``scale`` [m] a step, fingers moving."""
+    for _ in range(n):
+        translation, rotation = rng.normal(0, scale, (5, 3)), rng.normal(0, 3 * scale, (5, 3))
+        chunk = np.hstack([translation, rotation, rng.uniform(-1.5, 1.5, (5, 1))])
+        q0 = np.clip(robot.home + rng.normal(0, 0.3, robot.nq), robot.lower, robot.upper)
+        yield chunk, q0, rng.normal(0, 0.05, robot.nq)
+
+
+def test_the_pinocchio_controller_is_the_textbook_loop_bit_for_bit(panda: sf.Robot, rng: np.random.Generator) -> None:
+    """Its shortcuts (the pose from the Jacobian's pass, LAPACK's gesv called directly, min/max for np.clip) give
+    the plain loop's waypoints bit for bit, on small and wide chunks and with the fingers moving."""
     space = sf.EEDelta(dt=0.05)
     for scale in (0.005, 0.02, 0.08):
-        for _ in range(20):
-            chunk = np.hstack(
-                [rng.normal(0, scale, (5, 3)), rng.normal(0, 3 * scale, (5, 3)), rng.uniform(-1.5, 1.5, (5, 1))]
+        for chunk, q0, dq0 in _random_chunks(panda, rng, scale, 20):
+            expected = _textbook_dls(space, chunk, q0, panda, dq0)
+            np.testing.assert_array_equal(space.waypoints_pinocchio(chunk, q0, panda, dq0), expected)
+
+
+def _first_difference(a: np.ndarray, b: np.ndarray, tolerance: float) -> int | None:
+    rows = np.nonzero(np.abs(a - b).max(axis=1) > tolerance)[0]
+    return int(rows[0]) if len(rows) else None
+
+
+@pytest.mark.parametrize("robot_name", ["panda", "ur5"])
+def test_the_compiled_controller_matches_pinocchio(robot_name: str, request, rng: np.random.Generator) -> None:
+    """Within 1e-12 rad wherever the chunk is executable; where a wide chunk's waypoints differ by more (the DLS
+    amplifies rounding far beyond the limits), a velocity or position limit has already failed, so the checker's
+    verdict is the same."""
+    robot: sf.Robot = request.getfixturevalue(robot_name)
+    space = sf.EEDelta(dt=0.05)
+    differed = 0
+    for scale in (0.005, 0.02, 0.08, 0.3):
+        for chunk, q0, dq0 in _random_chunks(robot, rng, scale, 40):
+            compiled, reference = (
+                space.waypoints(chunk, q0, robot, dq0),
+                space.waypoints_pinocchio(chunk, q0, robot, dq0),
             )
-            q0 = np.clip(panda.home + rng.normal(0, 0.3, panda.nq), panda.lower, panda.upper)
-            dq0 = rng.normal(0, 0.05, panda.nq)
-            np.testing.assert_array_equal(
-                space.waypoints(chunk, q0, panda, dq0), _textbook_dls(space, chunk, q0, panda, dq0)
-            )
+            k = _first_difference(compiled, reference, 1e-12)
+            if k is None:
+                continue
+            differed += 1
+            path = np.vstack([q0, reference])[: k + 2]
+            too_fast = np.abs(np.diff(path, axis=0)) > robot.velocity_limit * space.dt
+            outside = (path[1:] < robot.lower) | (path[1:] > robot.upper)
+            assert too_fast.any() or outside.any(), (scale, k, np.abs(compiled - reference).max())
+    assert differed < 80  # the small chunks (half of them) all agree
+
+
+def test_the_compiled_rotation_maps_match_pinocchio(rng: np.random.Generator) -> None:
+    from safefilter.kinematic import _ik_kernels
+
+    matrix, vector = np.empty((3, 3)), np.empty(3)
+    for angle in (0.0, 1e-9, 1e-5, 1e-3, 0.5, 2.0, np.pi - 1e-2, np.pi - 1e-4, np.pi - 1e-7):
+        for _ in range(50):
+            axis = rng.normal(size=3)
+            v = angle * axis / np.linalg.norm(axis)
+            rotation = pin.exp3(v)
+            _ik_kernels.exp3(v, matrix)
+            np.testing.assert_allclose(matrix, rotation, atol=1e-14)
+            _ik_kernels.log3(rotation, vector)
+            np.testing.assert_allclose(vector, pin.log3(rotation), atol=1e-9 if angle > 3 else 1e-13)
+    _ik_kernels.log3(pin.exp3(np.array([np.pi, 0.0, 0.0])), vector)  # at pi the sign is either
+    np.testing.assert_allclose(np.abs(vector), [np.pi, 0.0, 0.0], atol=1e-12)
+
+
+def test_a_chain_the_kernel_does_not_cover_maps_through_pinocchio(panda: sf.Robot, monkeypatch) -> None:
+    from safefilter.kinematic import action_space
+
+    space, chunk = sf.EEDelta(), np.tile([0.01, 0.0, -0.01, 0.0, 0.0, 0.05, 1.0], (3, 1))
+    monkeypatch.setattr(action_space, "_COMPILED_ARMS", type(action_space._COMPILED_ARMS)())
+    monkeypatch.setattr(action_space, "compiled_chain", lambda model: None)
+    np.testing.assert_array_equal(
+        space.waypoints(chunk, panda.home, panda), space.waypoints_pinocchio(chunk, panda.home, panda)
+    )
+
+
+def test_a_diverging_ik_holds_its_last_configuration_in_both_paths(panda: sf.Robot) -> None:
+    space = sf.EEDelta(translation_scale=1e4)
+    chunk = np.tile([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0], (5, 1))
+    for path in (space.waypoints(chunk, panda.home, panda), space.waypoints_pinocchio(chunk, panda.home, panda)):
+        ran_away = np.nonzero(~np.all(np.abs(path) <= 100.0, axis=1))[0]
+        assert len(ran_away) and np.all(path[ran_away[0] :] == path[ran_away[0]])
