@@ -403,14 +403,18 @@ class CollisionModel:
         pin.computeJointJacobians(model, data, q)
         jacobians: dict[int, np.ndarray] = {}
 
-        def point_jacobian(joint: int, point: np.ndarray) -> np.ndarray:
+        def normal_row(joint: int, point: np.ndarray, normal: np.ndarray) -> np.ndarray:
+            """:math:`n^\\top J_x(p) = n^\\top J^v - (n \\times (p - o))^\\top J^\\omega`: one cross product of
+            3-vectors instead of one per column."""
             if joint == 0:
-                return np.zeros((3, model.nv))
+                return np.zeros(model.nv)
             if joint not in jacobians:
                 jacobians[joint] = pin.getJointJacobian(model, data, joint, pin.LOCAL_WORLD_ALIGNED)
             jacobian = jacobians[joint]
-            lever = point - data.oMi[joint].translation
-            return jacobian[:3] - np.cross(lever, jacobian[3:].T).T
+            lx, ly, lz = (point - data.oMi[joint].translation).tolist()
+            nx, ny, nz = normal.tolist()
+            moment = np.array([ny * lz - nz * ly, nz * lx - nx * lz, nx * ly - ny * lx])
+            return normal @ jacobian[:3] - moment @ jacobian[3:]
 
         distances = np.empty(len(pairs))
         gradients = np.empty((len(pairs), model.nv))
@@ -424,10 +428,10 @@ class CollisionModel:
                 np.array(result.normal),
             )
             a, b = self.pair_a[pair], self.pair_b[pair]
-            j_a = point_jacobian(int(self.parent_joint[a]), witness.point_a)
-            j_b = point_jacobian(int(self.parent_joint[b]), witness.point_b)
+            row_a = normal_row(int(self.parent_joint[a]), witness.point_a, witness.normal)
+            row_b = normal_row(int(self.parent_joint[b]), witness.point_b, witness.normal)
             distances[i] = witness.distance
-            gradients[i] = witness.normal @ (j_b - j_a)
+            gradients[i] = row_b - row_a
             witnesses.append(witness)
         return distances, gradients, witnesses
 

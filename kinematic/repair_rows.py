@@ -113,6 +113,7 @@ class RepairRows:
         self.buffer_m = buffer_m
         self.cache = cache
         self._bounds_maps: OrderedDict[tuple[int, bool], tuple[np.ndarray, ...] | None] = OrderedDict()
+        self._finger_cache: tuple | None = None
 
     # ------------------------------------------------------------------------------------- objective, limits
     def objective(self, waypoints: np.ndarray, target: np.ndarray) -> float:
@@ -171,18 +172,36 @@ class RepairRows:
             # EEDelta drives the fingers from the gripper command, not from the joints: keep them as commanded, and
             # let their own rows admit that command (the action space already keeps it within the finger limits).
             nq = len(q0)
-            columns = np.zeros(n_steps * nq, dtype=bool)
             for k in range(n_steps):
-                columns[k * nq + fixed] = True
                 lower[k * nq + fixed] = upper[k * nq + fixed] = target[k, fixed]
-            magnitude = abs(a_matrix)
-            outside = np.asarray(magnitude[:, ~columns].sum(axis=1)).ravel()
-            inside = np.asarray(magnitude[:, columns].sum(axis=1)).ravel()
-            only_fixed = (outside == 0) & (inside > 0)
-            value = a_matrix[only_fixed] @ target.ravel()
+            only_fixed, rows = self._finger_rows(a_matrix, fixed, n_steps, nq)
+            value = rows @ target.ravel()
             lower[only_fixed] = np.minimum(lower[only_fixed], value)
             upper[only_fixed] = np.maximum(upper[only_fixed], value)
         return lower, upper
+
+    def _finger_rows(
+        self, a_matrix: sparse.csr_matrix, fixed: np.ndarray, n_steps: int, nq: int
+    ) -> tuple[np.ndarray, sparse.csr_matrix]:
+        """The limit rows that read only the fixed joints (mask) and those rows, cached for the last matrix.
+
+        The analysis takes a few sparse passes over A; A is the same object for every repair of one chunk shape
+        (the QP workspace keeps it), so it is redone only when another matrix comes (held, so its id stays its own).
+        """
+        key = (n_steps, nq, fixed.tobytes())
+        cached = self._finger_cache
+        if cached is not None and cached[0] is a_matrix and cached[1] == key:
+            return cached[2], cached[3]
+        columns = np.zeros(n_steps * nq, dtype=bool)
+        for k in range(n_steps):
+            columns[k * nq + fixed] = True
+        magnitude = abs(a_matrix)
+        outside = np.asarray(magnitude[:, ~columns].sum(axis=1)).ravel()
+        inside = np.asarray(magnitude[:, columns].sum(axis=1)).ravel()
+        only_fixed = (outside == 0) & (inside > 0)
+        rows = a_matrix[only_fixed]
+        self._finger_cache = (a_matrix, key, only_fixed, rows)
+        return only_fixed, rows
 
     def _raw_bounds(self, q0: np.ndarray, dq0: np.ndarray | None, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
         blocks = self.limit_blocks(q0, dq0, n_steps)

@@ -194,3 +194,30 @@ def test_compiled_joint_placements_match_pinocchio(preset: str, rng: np.random.G
         pin.forwardKinematics(robot.model, data, q)
         for j in range(robot.model.njoints):
             np.testing.assert_allclose(got[s, j], data.oMi[j].homogeneous, atol=1e-12)
+
+
+def test_distance_gradients_match_the_point_jacobian_formula(panda: sf.Robot, rng: np.random.Generator) -> None:
+    """The gradient's one-cross-product form equals :math:`n^\\top (J_b(p_b) - J_a(p_a))` with each point's full
+    3 x nv Jacobian :math:`J^v - [p - o]_\\times J^\\omega`, self pairs and scene pairs alike."""
+    pose = np.eye(4)
+    pose[:3, 3] = (0.45, 0.0, 0.35)
+    scene = sf.Scene().add_box("box", (0.2, 0.2, 0.2), pose)
+    model = _model(panda, scene)
+    data = model.data
+    pairs = np.arange(len(model.pair_names))
+    for _ in range(5):
+        q = np.clip(panda.home + rng.normal(0, 0.4, panda.nq), panda.lower, panda.upper)
+        distances, gradients, witnesses = model.distance_gradients(q, pairs)
+
+        def point_jacobian(joint: int, point: np.ndarray) -> np.ndarray:
+            if joint == 0:
+                return np.zeros((3, panda.nq))
+            jacobian = pin.getJointJacobian(panda.model, data, joint, pin.LOCAL_WORLD_ALIGNED)
+            return jacobian[:3] - np.cross(point - data.oMi[joint].translation, jacobian[3:].T).T
+
+        for i, witness in enumerate(witnesses):
+            a, b = model.pair_a[i], model.pair_b[i]
+            j_a = point_jacobian(int(model.parent_joint[a]), witness.point_a)
+            j_b = point_jacobian(int(model.parent_joint[b]), witness.point_b)
+            np.testing.assert_allclose(gradients[i], witness.normal @ (j_b - j_a), atol=1e-12)
+        assert np.all(np.isfinite(distances))
