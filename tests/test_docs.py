@@ -227,3 +227,13 @@ def test_the_repair_profile_prints_its_phases(
     ):
         assert row in out
     assert "## cProfile:" in out and "tottime" in out
+
+
+def test_the_ee_mapping_script_times_both_paths(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _run_example(monkeypatch, ["ee_mapping_speed.py", "--states", "3", "--candidates", "2", "--repeats", "1"])
+    out = capsys.readouterr().out
+    assert "6 chunks of EEDelta (K = 5) from 3 states" in out and "waypoints_pinocchio :" in out
+    largest = float(re.search(r"largest difference  : (\S+) rad", out).group(1))  # type: ignore[union-attr]
+    assert largest < 1e-12
