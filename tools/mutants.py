@@ -258,6 +258,22 @@ MUTANTS = (
         "pass",
         ("tests/test_compatibility.py",),
     ),
+    # The compiled EEDelta controller (issue 17): the simulator runs it too, so only the Pinocchio reference can
+    # tell a wrong kernel from the controller.
+    Mutant(
+        "compiled EE Jacobian lever sign",
+        "kinematic/_ik_kernels.py",
+        "jacobian[0, i] = w1 * d2 - w2 * d1",
+        "jacobian[0, i] = w1 * d2 + w2 * d1",
+        ("tests/test_action_space.py",),
+    ),
+    Mutant(
+        "compiled EE runaway hold off",
+        "kinematic/_ik_kernels.py",
+        "runaway_now = True",
+        "runaway_now = False",
+        ("tests/test_action_space.py",),
+    ),
 )
 
 
