@@ -2,7 +2,8 @@
 
 Runs ``safefilter bench scheduler``'s states (the shipped filter, N = 5, T_w = 0, sequential mode) with every
 ``SafetyFilter._repair`` call timed, and prints the slowest decisions with their per-layer times and the repair
-latencies by violation kind::
+latencies by violation kind, then where the slowest tenth of all kinematic checks spend their time (the
+checker's own stage timings)::
 
     .venv/bin/python docs/examples/decision_tail.py --states 200
     .venv/bin/python docs/examples/decision_tail.py --states 200 --max-repairs all   # every reject repaired
@@ -19,6 +20,7 @@ import numpy as np
 from safefilter.cli.names import max_repairs_option
 from safefilter.eval.bench import scheduler as bench
 from safefilter.filter import SafetyFilter
+from safefilter.kinematic.checker import KinematicChecker
 from safefilter.paths import DEFAULT_FILTER
 from safefilter.scheduler.scheduler import DEFAULT_MAX_REPAIRS, TIMING_KEYS
 
@@ -34,7 +36,15 @@ def main() -> None:
     args = parser.parse_args()
     repairs: list[tuple[float, bool, str]] = []
     decisions: list[tuple[float, int, dict[str, float]]] = []
-    repair = SafetyFilter._repair
+    checks: list[tuple[float, dict[str, float]]] = []
+    repair, check = SafetyFilter._repair, KinematicChecker.check
+
+    def timed_check(self: KinematicChecker, *args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        verdict = check(self, *args, **kwargs)
+        checks.append((1e3 * (time.perf_counter() - start), {k: 1e3 * v for k, v in verdict.timings.items()}))
+        return verdict
+
     batching = bench.bench_scheduler_batching
 
     def timed_repair(self: SafetyFilter, verdict: Any, state: Any) -> Any:
@@ -57,11 +67,13 @@ def main() -> None:
         return batching(factory, sample, sample_batch, states[:2], repeats)
 
     SafetyFilter._repair = timed_repair  # type: ignore[method-assign]
+    KinematicChecker.check = timed_check  # type: ignore[method-assign]
     bench.bench_scheduler_batching = recorded  # type: ignore[assignment]
     try:
         bench.bench_scheduler(args.checkpoint, n_states=args.states, max_repairs=max_repairs_option(args.max_repairs))
     finally:
         SafetyFilter._repair = repair  # type: ignore[method-assign]
+        KinematicChecker.check = check  # type: ignore[method-assign]
         bench.bench_scheduler_batching = batching  # type: ignore[assignment]
     times = np.array([d[0] for d in decisions])
     print(
@@ -75,6 +87,18 @@ def main() -> None:
     for kind in sorted({r[2] for r in repairs}):
         ms = np.array([r[0] for r in repairs if r[2] == kind])
         print(f"  {kind or '(none)'}: {len(ms)}, {np.median(ms):.2f} / {ms.max():.2f}")
+
+    _print_check_stages(checks)
+
+
+def _print_check_stages(checks: list[tuple[float, dict[str, float]]]) -> None:
+    times = np.array([c[0] for c in checks])
+    p50, p90, p99 = np.percentile(times, [50, 90, 99])
+    print(f"{len(checks)} kinematic checks: p50 {p50:.3f} ms, p90 {p90:.3f} ms, p99 {p99:.3f} ms")
+    slowest = [stages for total, stages in checks if total > p90]
+    print(f"slowest tenth ({len(slowest)} checks), mean ms per stage:")
+    for stage in dict.fromkeys(k for stages in slowest for k in stages):
+        print(f"  {stage}: {np.mean([stages.get(stage, 0.0) for stages in slowest]):.3f}")
 
 
 if __name__ == "__main__":
