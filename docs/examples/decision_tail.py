@@ -3,7 +3,7 @@
 Runs ``safefilter bench scheduler``'s states (the shipped filter, N = 5, T_w = 0, sequential mode) with every
 ``SafetyFilter._repair`` call timed, and prints the slowest decisions with their per-layer times and the repair
 latencies by violation kind, then where the slowest tenth of all kinematic checks spend their time (the
-checker's own stage timings)::
+checker's own stage timings), and the verifier calls' latency::
 
     .venv/bin/python docs/examples/decision_tail.py --states 200
     .venv/bin/python docs/examples/decision_tail.py --states 200 --max-repairs all   # every reject repaired
@@ -37,7 +37,14 @@ def main() -> None:
     repairs: list[tuple[float, bool, str]] = []
     decisions: list[tuple[float, int, dict[str, float]]] = []
     checks: list[tuple[float, dict[str, float]]] = []
-    repair, check = SafetyFilter._repair, KinematicChecker.check
+    verifier_calls: list[float] = []
+    repair, check, score = SafetyFilter._repair, KinematicChecker.check, SafetyFilter._score_batch
+
+    def timed_score(self: SafetyFilter, *args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        out = score(self, *args, **kwargs)
+        verifier_calls.append(1e3 * (time.perf_counter() - start))
+        return out
 
     def timed_check(self: KinematicChecker, *args: Any, **kwargs: Any) -> Any:
         start = time.perf_counter()
@@ -68,12 +75,14 @@ def main() -> None:
 
     SafetyFilter._repair = timed_repair  # type: ignore[method-assign]
     KinematicChecker.check = timed_check  # type: ignore[method-assign]
+    SafetyFilter._score_batch = timed_score  # type: ignore[method-assign]
     bench.bench_scheduler_batching = recorded  # type: ignore[assignment]
     try:
         bench.bench_scheduler(args.checkpoint, n_states=args.states, max_repairs=max_repairs_option(args.max_repairs))
     finally:
         SafetyFilter._repair = repair  # type: ignore[method-assign]
         KinematicChecker.check = check  # type: ignore[method-assign]
+        SafetyFilter._score_batch = score  # type: ignore[method-assign]
         bench.bench_scheduler_batching = batching  # type: ignore[assignment]
     times = np.array([d[0] for d in decisions])
     print(
@@ -89,6 +98,8 @@ def main() -> None:
         print(f"  {kind or '(none)'}: {len(ms)}, {np.median(ms):.2f} / {ms.max():.2f}")
 
     _print_check_stages(checks)
+    calls = np.array(verifier_calls)
+    print(f"{len(calls)} verifier calls: p50 {np.median(calls):.3f} ms, p90 {np.percentile(calls, 90):.3f} ms")
 
 
 def _print_check_stages(checks: list[tuple[float, dict[str, float]]]) -> None:
