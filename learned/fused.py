@@ -7,8 +7,7 @@ state it encodes the one camera image, the one instruction and the one state N t
 function with 68 operations (54), doing the shared work once:
 
 - the context (instruction, image, state) is encoded once and broadcast over the N rows;
-- the token embeddings of an instruction are cached per instruction string, and the patch tokens of the last
-  single camera image by its pixels (the scheduler scores its N candidates of one state in N calls);
+- the token embeddings of an instruction are cached per instruction string;
 - the position and modality-type embeddings are folded into the biases of the token embeddings;
 - the image's [0, 1] scaling and centring are folded into the first stem stage, and the stem's three patch
   merges become one gather of its pixels;
@@ -135,8 +134,6 @@ class FusedForward:
         self._texts: dict[str, torch.Tensor] = {}
         self._pools: dict[int, torch.Tensor] = {}
         self._action_biases: dict[int, torch.Tensor] = {}
-        # (pixels, patch tokens) of the last single image: reused only for an image with the very same pixels.
-        self._last_image: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def _fold_inputs(self, model: VerifierModel) -> None:
         """The token embeddings, with the position and type embeddings folded into their biases."""
@@ -244,9 +241,6 @@ class FusedForward:
         """(1 or B, P, D) patch tokens with their positions, from (B, H, W, 3) uint8 images."""
         images = _shared(self.backbone.check_images(images, size)).to(self.device)
         count = images.shape[0]
-        last = self._last_image
-        if count == 1 and last is not None and last[0].shape == images.shape and torch.equal(last[0], images):
-            return last[1]
         order = self._pixel_orders.get(count)
         if order is None:  # B distinct images: image i's values follow image i − 1's
             order = torch.cat([self.pixel_order + index * self.pixel_order.numel() for index in range(count)])
@@ -256,11 +250,7 @@ class FusedForward:
         (w1, b1), (w2, b2), (w3, b3) = self.stem
         x = torch.addmm(b1, x, w1).relu_().view(-1, w2.shape[0])
         x = torch.addmm(b2, x, w2).relu_().view(count, self.n_patches, w3.shape[0])
-        tokens = torch.baddbmm(b3, x, w3.expand(count, -1, -1))
-        if count == 1:
-            # A copy of the pixels, not the caller's array: a camera buffer refilled in place must miss the cache.
-            self._last_image = (images.clone(), tokens)
-        return tokens
+        return torch.baddbmm(b3, x, w3.expand(count, -1, -1))
 
     def _pool(self, text_length: int, length: int) -> torch.Tensor:
         """(4, T): row m averages the tokens of modality m (mask / (count + ε)), the eager pooling as one matrix."""

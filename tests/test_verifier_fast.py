@@ -169,25 +169,3 @@ def test_the_fast_path_fails_closed(precheck_verifier: LearnedVerifier) -> None:
     assert verifier.fast_path is not None
     p, a_hat = verifier.score(np.zeros((2, 5, 7)), state, precheck_features=features)
     assert p.tolist() == [0.0, 0.0] and a_hat.tolist() == [-np.inf, -np.inf]
-
-
-def test_the_last_image_is_encoded_once_and_never_reused_for_other_pixels() -> None:
-    """Candidates of one state share their camera image: its patch tokens are kept for the next call, and a camera
-    buffer refilled in place (the same array, new pixels) is encoded again, as a fresh verifier encodes it."""
-    fast = LearnedVerifier.from_checkpoint(DEFAULTS / "filter")
-    rng = np.random.default_rng(7)
-    image = rng.integers(0, 256, size=(64, 64, 3), dtype=np.uint8)
-    state, chunks = state_like_training(fast, rng, image=image), chunks_like_training(fast, rng, 3)
-    first = [fast.score_logits(fast.make_batch(chunks[i : i + 1], state)) for i in range(3)]
-    cached = fast.fast_path._last_image  # type: ignore[union-attr]
-    assert cached is not None
-    assert fast.score_logits(fast.make_batch(chunks[:1], state))[0] == pytest.approx(first[0][0], abs=0.0)
-    assert fast.fast_path._last_image[1] is cached[1]  # type: ignore[union-attr]  # a hit: the same tokens
-    image[:] = rng.integers(0, 256, size=image.shape, dtype=np.uint8)  # the same buffer, refilled
-    refilled = State(q=state.q, obs=dict(state.obs), image=image, instruction=state.instruction)
-    got = fast.score_logits(fast.make_batch(chunks[:1], refilled))
-    want = LearnedVerifier.from_checkpoint(DEFAULTS / "filter").score_logits(fast.make_batch(chunks[:1], refilled))
-    for g, w in zip(got, want, strict=True):
-        np.testing.assert_array_equal(g, w)
-    assert fast.fast_path._last_image[1] is not cached[1]  # type: ignore[union-attr]
-    assert_paths_agree(fast, fast.make_batch(chunks[:1], refilled))
