@@ -85,6 +85,25 @@ def hold_chunk(action_space: ActionSpace, robot: Robot, state: State, n_steps: i
     return best
 
 
+def hold_chunks(action_space: ActionSpace, robot: Robot, state: State, n_steps: int) -> list[np.ndarray]:
+    """The hold of :func:`hold_chunk` first, then the alternatives to take when it is not admissible.
+
+    An EEDelta hold that repeats the last gripper command keeps moving fingers that were closing or opening, and
+    a finger can run into what lies beside it (a bin wall the gripper straddles). The alternative is the same
+    motion with the fingers held at their current opening: the gripper command of :func:`hold_chunk`'s opening
+    rule, which brakes them within their acceleration limit. For other action spaces, and when the two coincide,
+    the list holds :func:`hold_chunk` alone.
+    """
+    first = hold_chunk(action_space, robot, state, n_steps)
+    chunks = [first]
+    if isinstance(action_space, EEDelta) and "gripper_command" in state.obs:
+        held = first.copy()
+        held[:, 6] = _opening_command(robot, state.q)
+        if not np.array_equal(held, first):
+            chunks.append(held)
+    return chunks
+
+
 def braking_factors(speed: np.ndarray, change: np.ndarray, n_steps: int) -> np.ndarray:
     """:math:`f_1, \\dots, f_K`: the common speed factor per period, each period's change at most ``change``.
 
@@ -151,14 +170,21 @@ def _standing_hold(action_space: ActionSpace, robot: Robot, state: State, n_step
         return np.zeros((n_steps, robot.nq))
     if isinstance(action_space, EEDelta):
         chunk = np.zeros((n_steps, 7))
-        spec = robot.gripper
         if "gripper_command" in state.obs:
             # A controller whose grasp follows the command (e.g. a magnetic or binary gripper) is held by
             # repeating the last command, which the finger opening cannot tell.
             chunk[:, 6] = float(state.obs["gripper_command"][0])
-        elif spec is not None and spec.closed_position != spec.open_position:
-            opening = float(np.mean(q0[robot.gripper_indices]))
-            command = 2.0 * (opening - spec.open_position) / (spec.closed_position - spec.open_position) - 1.0
-            chunk[:, 6] = float(np.clip(command, -1.0, 1.0))
+        else:
+            chunk[:, 6] = _opening_command(robot, q0)
         return chunk
     raise InputError(f"action_space: no safe hold is defined for {type(action_space).__name__}")
+
+
+def _opening_command(robot: Robot, q: np.ndarray) -> float:
+    """The gripper command whose finger target is the current mean opening (0 without a gripper)."""
+    spec = robot.gripper
+    if spec is None or spec.closed_position == spec.open_position:
+        return 0.0
+    opening = float(np.mean(q[robot.gripper_indices]))
+    command = 2.0 * (opening - spec.open_position) / (spec.closed_position - spec.open_position) - 1.0
+    return float(np.clip(command, -1.0, 1.0))

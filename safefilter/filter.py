@@ -50,7 +50,7 @@ from safefilter.deadline import DeadlineRunner, Outcome
 from safefilter.kinematic.action_space import ActionSpace
 from safefilter.kinematic.checker import KinematicChecker
 from safefilter.kinematic.features import features_of_many
-from safefilter.kinematic.hold import hold_chunk
+from safefilter.kinematic.hold import hold_chunks
 from safefilter.kinematic.repair import Repair
 from safefilter.kinematic.robot import Robot
 from safefilter.paths import DEFAULT_FILTER
@@ -472,8 +472,14 @@ class SafetyFilter:
         return Verdict(passed=True, status=status, p=p, a_hat=a_hat, info=info, **common)
 
     def hold(self, state: State, n_steps: int) -> np.ndarray:
-        """The safe-hold chunk in this filter's action space (see :func:`hold_chunk`)."""
-        return hold_chunk(self.action_space, self.robot, state, n_steps)
+        """The safe-hold chunk in this filter's action space: :func:`hold_chunk`, or, when it fails the kinematic
+        check, the first of its alternatives that passes (:func:`hold_chunks`: the fingers held where they are)."""
+        chunks = hold_chunks(self.action_space, self.robot, state, n_steps)
+        if len(chunks) > 1 and not self.checker.check(chunks[0], state).passed:
+            for chunk in chunks[1:]:
+                if self.checker.check(chunk, state).passed:
+                    return chunk
+        return chunks[0]
 
     # ------------------------------------------------------------------------------------------- checkpoints
     @classmethod

@@ -18,7 +18,8 @@ At planning step t, with warm-up horizon :math:`T_w`, budget N and threshold :ma
    included. During warm-up (no scores) it takes the first admissible repair.
 4. **Safe hold.** When :math:`\\mathcal{A}` is empty: stay at the current joints, gripper unchanged, or brake
    along the last step within the acceleration limit when the robot is too fast to stop at once
-   (:func:`safefilter.kinematic.hold.hold_chunk`).
+   (:func:`safefilter.kinematic.hold.hold_chunk`); when that hold fails the kinematic check, the filter takes an
+   alternative that passes, the fingers held at their opening (:func:`safefilter.kinematic.hold.hold_chunks`).
 5. **Imagine mode.** The chosen chunk, and only it, goes to ``world_model.predict``; when the fallback's best
    :math:`\\hat A` is below ``tau_trunc``, or when the scheduler holds, the imagined rollout is truncated instead.
 

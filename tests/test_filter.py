@@ -379,3 +379,27 @@ def test_a_repair_breaking_its_contract_is_not_believed(setup: tuple) -> None:
     verdict = _near_miss_through(setup, ContractBreakingRepair)
     assert not verdict.passed and verdict.status == sf.Status.REJECT
     assert verdict.info["repair_failure"] == "contract"
+
+
+def test_a_hold_whose_closing_fingers_would_collide_holds_them_where_they_are(panda: sf.Robot) -> None:
+    """The gripper straddles a thin plate with its fingers closing: repeating the close command runs a finger into
+    the plate, so the filter holds with the fingers braked at their opening, which the check passes."""
+    from safefilter.kinematic.hold import hold_chunks
+
+    q = panda.home.copy()
+    q[panda.gripper_indices] = 0.03
+    tcp = panda.frame_pose(q)
+    plate = tcp.copy()
+    plate[:3, 3] = tcp[:3, 3] - 0.01 * tcp[:3, 2]  # between the finger pads, thin across the closing direction
+    scene = sf.Scene().add_box("plate", (0.02, 0.004, 0.02), plate)  # 28 mm from each finger, 17 mm from the hand
+    checker = sf.KinematicChecker(panda, scene, sf.EEDelta(), margin=0.005)
+    dq = np.zeros(panda.nq)
+    dq[panda.gripper_indices] = -0.2  # closing at 0.2 m/s
+    state = sf.State(q, dq=dq, obs={"gripper_command": [1.0]})
+    repeated, held = hold_chunks(checker.action_space, panda, state, 5)
+    assert np.all(repeated[:, 6] == 1.0) and np.allclose(held[:, 6], -0.5)  # opening 0.03 of 0.04: g = -0.5
+    assert not checker.check(repeated, state).passed and checker.check(held, state).passed
+    np.testing.assert_array_equal(SafetyFilter(checker).hold(state, 5), held)
+    # Where the repeated command is admissible it stays the hold.
+    free = sf.KinematicChecker(panda, sf.Scene(), sf.EEDelta(), margin=0.005)
+    np.testing.assert_array_equal(SafetyFilter(free).hold(state, 5), repeated)
