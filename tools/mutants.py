@@ -268,6 +268,14 @@ MUTANTS = (
         ("tests/test_action_space.py",),
     ),
     Mutant(
+        "a colliding hold kept when the fingers' hold passes",
+        "safefilter/filter.py",
+        "if len(chunks) > 1 and not self.checker.check(chunks[0], state).passed:",
+        "if False:",
+        ("tests/test_filter.py",),
+        "hold",
+    ),
+    Mutant(
         "compiled EE runaway hold off",
         "kinematic/_ik_kernels.py",
         "runaway_now = True",
