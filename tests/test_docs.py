@@ -137,7 +137,8 @@ def test_compare_closed_loop_pairs_the_episodes_of_two_runs(
     def episode(seed: int, success: bool, times_s: list[float]) -> dict:
         outcomes = ["accept"] * len(times_s)
         return {"family": "reach", "method": "layered", "seed": seed, "success": success, "fallbacks": 1,
-                "repairs": 0, "decision_time_s": times_s, "outcomes": outcomes}  # fmt: skip
+                "repairs": 0, "holds": int(not success), "violations": 0, "decision_time_s": times_s,
+                "outcomes": outcomes}  # fmt: skip
 
     runs = {
         "ref": [episode(0, True, [0.001, 0.002]), episode(1, False, [0.001, 0.030]), episode(2, True, [0.001])],
@@ -150,6 +151,7 @@ def test_compare_closed_loop_pairs_the_episodes_of_two_runs(
     _run_example(monkeypatch, ["compare_closed_loop.py", *files])
     lines = capsys.readouterr().out.splitlines()
     assert lines[2].startswith("| ref | 3 | 66.7 % | 5 | 1.00 |") and lines[3].startswith("| new | 3 | 100.0 % | 5 |")
+    assert lines[2].endswith("| 3 | 0 | 1 | 0 |") and lines[3].endswith("| 3 | 0 | 0 | 0 |")  # fallbacks ... violating
     assert (
         "3 paired episodes, 3 with identical decisions; succeeds where the reference fails 1, fails where it"
         in (lines[4])

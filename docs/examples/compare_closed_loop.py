@@ -38,10 +38,12 @@ def summary(name: str, runs: dict[tuple[str, int], dict]) -> str:
     success = np.mean([e["success"] for e in runs.values()])
     fallbacks = sum(e["fallbacks"] for e in runs.values())
     repairs = sum(e["repairs"] for e in runs.values())
+    holds = sum(e["holds"] for e in runs.values())
+    violating = sum(e["violations"] for e in runs.values())
     return (
         f"| {name} | {len(runs)} | {100 * success:.1f} % | {len(times)} | {np.median(times):.2f} |"
         f" {np.percentile(times, 99):.2f} | {np.percentile(times, 99.9):.2f} | {times.max():.2f} |"
-        f" {fallbacks} | {repairs} |"
+        f" {fallbacks} | {repairs} | {holds} | {violating} |"
     )
 
 
@@ -52,8 +54,8 @@ def main() -> None:
     args = parser.parse_args()
     runs = [_load(path, args.method) for path in args.files]
     header = "| run | episodes | success | decisions | decision p50 [ms] | p99 | p99.9 | max | fallbacks |"
-    print(header + " repaired chunks run |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(header + " repaired chunks run | holds | violating chunks |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for path, run in zip(args.files, runs):
         print(summary(Path(path).parent.name, run))
     reference = runs[0]
