@@ -91,8 +91,9 @@ def hold_chunks(action_space: ActionSpace, robot: Robot, state: State, n_steps: 
     An EEDelta hold that repeats the last gripper command keeps moving fingers that were closing or opening, and
     a finger can run into what lies beside it (a bin wall the gripper straddles). The alternative is the same
     motion with the fingers held at their current opening: the gripper command of :func:`hold_chunk`'s opening
-    rule, which brakes them within their acceleration limit. For other action spaces, and when the two coincide,
-    the list holds :func:`hold_chunk` alone.
+    rule, which brakes them within their acceleration limit. It trades a firm grasp for clearance: fingers stalled
+    on a held object stop squeezing it. For other action spaces, and when the two coincide, the list holds
+    :func:`hold_chunk` alone.
     """
     first = hold_chunk(action_space, robot, state, n_steps)
     chunks = [first]

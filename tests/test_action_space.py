@@ -193,7 +193,6 @@ def test_the_compiled_controller_matches_pinocchio(robot_name: str, request, rng
     verdict is the same."""
     robot: sf.Robot = request.getfixturevalue(robot_name)
     space = sf.EEDelta(dt=0.05)
-    differed = 0
     for scale in (0.005, 0.02, 0.08, 0.3):
         for chunk, q0, dq0 in _random_chunks(robot, rng, scale, 40):
             compiled, reference = (
@@ -201,14 +200,14 @@ def test_the_compiled_controller_matches_pinocchio(robot_name: str, request, rng
                 space.waypoints_pinocchio(chunk, q0, robot, dq0),
             )
             k = _first_difference(compiled, reference, 1e-12)
+            if scale <= 0.02:
+                assert k is None, (scale, np.abs(compiled - reference).max())  # policy-sized steps: always agree
             if k is None:
                 continue
-            differed += 1
             path = np.vstack([q0, reference])[: k + 2]
             too_fast = np.abs(np.diff(path, axis=0)) > robot.velocity_limit * space.dt
             outside = (path[1:] < robot.lower) | (path[1:] > robot.upper)
             assert too_fast.any() or outside.any(), (scale, k, np.abs(compiled - reference).max())
-    assert differed < 80  # the small chunks (half of them) all agree
 
 
 def test_the_compiled_rotation_maps_match_pinocchio(rng: np.random.Generator) -> None:
