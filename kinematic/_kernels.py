@@ -87,19 +87,115 @@ def tighten_with_boxes(
         for i in range(box_pairs.shape[0]):
             p = box_pairs[i]
             a = pair_a[p]
-            d0 = centers[0, s, a] - box_translation[i, 0]
-            d1 = centers[1, s, a] - box_translation[i, 1]
-            d2 = centers[2, s, a] - box_translation[i, 2]
-            squared = 0.0
-            for axis in range(3):
-                # R^T delta: the sphere centre in the box's frame.
-                offset = box_rotation[i, 0, axis] * d0 + box_rotation[i, 1, axis] * d1 + box_rotation[i, 2, axis] * d2
-                outside = abs(offset) - box_half[i, axis]
-                if outside > 0.0:
-                    squared += outside * outside
-            box_bound = math.sqrt(squared) - sphere_radius[a]
+            box_bound = _sphere_box_bound(
+                centers[0, s, a],
+                centers[1, s, a],
+                centers[2, s, a],
+                sphere_radius[a],
+                i,
+                box_rotation,
+                box_translation,
+                box_half,
+            )
             if box_bound > bounds[s, p]:
                 bounds[s, p] = box_bound
+
+
+@numba.njit(cache=True, fastmath=False, inline="always")
+def _sphere_box_bound(
+    x: float,
+    y: float,
+    z: float,
+    radius: float,
+    i: int,
+    box_rotation: np.ndarray,
+    box_translation: np.ndarray,
+    box_half: np.ndarray,
+) -> float:
+    """Distance from the sphere (centre (x, y, z), radius) to box i, a lower bound of any geometry inside both."""
+    d0 = x - box_translation[i, 0]
+    d1 = y - box_translation[i, 1]
+    d2 = z - box_translation[i, 2]
+    squared = 0.0
+    for axis in range(3):
+        # R^T delta: the sphere centre in the box's frame.
+        offset = box_rotation[i, 0, axis] * d0 + box_rotation[i, 1, axis] * d1 + box_rotation[i, 2, axis] * d2
+        outside = abs(offset) - box_half[i, axis]
+        if outside > 0.0:
+            squared += outside * outside
+    return math.sqrt(squared) - radius
+
+
+@numba.njit(cache=True, fastmath=False)
+def listed_pair_bounds(placements: np.ndarray, config: np.ndarray, pair: np.ndarray, geometry: tuple) -> np.ndarray:
+    """The bounds of :func:`sphere_bounds` at listed entries only: pair ``pair[i]`` at configuration ``config[i]``.
+
+    The same arithmetic in the same order, so the values are bitwise those of :func:`sphere_bounds`; only the two
+    spheres of each listed pair are placed.
+
+    Args:
+        placements: Joint placements (S, J, 4, 4) in the world frame.
+        config: Configuration index of each entry (n,).
+        pair: Pair index of each entry (n,).
+        geometry: ``(parent_joint, sphere_center_h, pair_a, pair_b, sphere_radius, pair_radius, box_row,
+            box_rotation, box_translation, box_half)``, as in :func:`sphere_bounds`; ``box_row[p]`` is pair p's row
+            in the box arrays, or -1.
+    """
+    parent_joint, sphere_center_h, pair_a, pair_b, sphere_radius, pair_radius = geometry[:6]
+    box_row, box_rotation, box_translation, box_half = geometry[6:]
+    n = pair.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        s, p = config[i], pair[i]
+        a, b = pair_a[p], pair_b[p]
+        ma, ca = placements[s, parent_joint[a]], sphere_center_h[a]
+        mb, cb = placements[s, parent_joint[b]], sphere_center_h[b]
+        ax = ma[0, 0] * ca[0] + ma[0, 1] * ca[1] + ma[0, 2] * ca[2] + ma[0, 3] * ca[3]
+        ay = ma[1, 0] * ca[0] + ma[1, 1] * ca[1] + ma[1, 2] * ca[2] + ma[1, 3] * ca[3]
+        az = ma[2, 0] * ca[0] + ma[2, 1] * ca[1] + ma[2, 2] * ca[2] + ma[2, 3] * ca[3]
+        bx = mb[0, 0] * cb[0] + mb[0, 1] * cb[1] + mb[0, 2] * cb[2] + mb[0, 3] * cb[3]
+        by = mb[1, 0] * cb[0] + mb[1, 1] * cb[1] + mb[1, 2] * cb[2] + mb[1, 3] * cb[3]
+        bz = mb[2, 0] * cb[0] + mb[2, 1] * cb[1] + mb[2, 2] * cb[2] + mb[2, 3] * cb[3]
+        dx, dy, dz = ax - bx, ay - by, az - bz
+        bound = math.sqrt(dx * dx + dy * dy + dz * dz) - pair_radius[p]
+        row = box_row[p]
+        if row >= 0:
+            box_bound = _sphere_box_bound(ax, ay, az, sphere_radius[a], row, box_rotation, box_translation, box_half)
+            if box_bound > bound:
+                bound = box_bound
+        out[i] = bound
+    return out
+
+
+@numba.njit(cache=True, fastmath=False)
+def interval_bounds(
+    path: np.ndarray,
+    segment: np.ndarray,
+    fraction: np.ndarray,
+    config: np.ndarray,
+    pair: np.ndarray,
+    chain: tuple,
+    placements: np.ndarray,
+    geometry: tuple,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Configurations on path segments and listed pair bounds there, in one pass (the sweep's midpoints).
+
+    :math:`q_m = q_{k_m} + s_m (q_{k_m + 1} - q_{k_m})` for ``k = segment``, ``s = fraction``; then
+    :func:`joint_placements` at every :math:`q_m` (``chain`` is its joint description, written into
+    ``placements``) and :func:`listed_pair_bounds` of pair ``pair[i]`` at :math:`q_{config[i]}`.
+
+    Returns:
+        ``(q (M, nq), bounds (n,))``.
+    """
+    n_configs, nq = segment.shape[0], path.shape[1]
+    q = np.empty((n_configs, nq))
+    for m in range(n_configs):
+        k, s = segment[m], fraction[m]
+        for j in range(nq):
+            q[m, j] = path[k, j] + s * (path[k + 1, j] - path[k, j])
+    parents, static_placements, kinds, axes, idx_q = chain
+    joint_placements(q, parents, static_placements, kinds, axes, idx_q, placements)
+    return q, listed_pair_bounds(placements, config, pair, geometry)
 
 
 @numba.njit(cache=True, fastmath=False)
@@ -344,6 +440,47 @@ def sweep_select(
         midpoint_s[:n_mid],
         inverse,
     )
+
+
+@numba.njit(cache=True, fastmath=False)
+def sweep_exact(
+    d_mid: np.ndarray,
+    bound: np.ndarray,
+    d_lo: np.ndarray,
+    d_hi: np.ndarray,
+    pair: np.ndarray,
+    pair_margin: np.ndarray,
+    inverse: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The bisected intervals whose midpoint bound settles neither half, grouped by midpoint.
+
+    The bound :math:`\\underline{d}_{mid}` of interval i (width w, bound M w) settles both halves when
+    :math:`\\underline{d}_{mid} > 2m + M w / 2 - \\min(d_{lo}, d_{hi})`; a NaN anywhere settles nothing.
+
+    Returns:
+        ``(exact, ends)``: the intervals that need coal at their midpoint, in order, and the end of each run of
+        them that shares a midpoint (``inverse`` is sorted, so each midpoint's intervals are one run).
+    """
+    n = d_mid.shape[0]
+    exact = np.empty(n, np.int64)
+    ends = np.empty(n, np.int64)
+    n_exact = n_ends = 0
+    for i in range(n):
+        lo, hi = d_lo[i], d_hi[i]
+        settled = False
+        if lo == lo and hi == hi:
+            settled = d_mid[i] > 2.0 * pair_margin[pair[i]] + 0.5 * bound[i] - (lo if lo <= hi else hi)
+        if settled:
+            continue
+        if n_exact > 0 and inverse[i] != inverse[exact[n_exact - 1]]:
+            ends[n_ends] = n_exact
+            n_ends += 1
+        exact[n_exact] = i
+        n_exact += 1
+    if n_exact > 0:
+        ends[n_ends] = n_exact
+        n_ends += 1
+    return exact[:n_exact], ends[:n_ends]
 
 
 @numba.njit(cache=True, fastmath=False)

@@ -154,6 +154,8 @@ class CollisionModel:
         # Pairs against a static object also get a sphere-to-box bound in the object's frame: far tighter than
         # two spheres for large flat objects such as a table top.
         self._box_pairs = np.nonzero(self.parent_joint[self.pair_b] == 0)[0]
+        self._box_row = np.full(len(self.pair_a), -1, dtype=np.int64)  # each pair's row in _pair_box, or -1
+        self._box_row[self._box_pairs] = np.arange(len(self._box_pairs))
         self._box_rotation = np.zeros((len(objects), 3, 3))
         self._box_translation = np.zeros((len(objects), 3))
         self._box_center = np.zeros((len(objects), 3))
@@ -174,6 +176,8 @@ class CollisionModel:
         path = np.vstack([robot.home, robot.home])
         _, centers, origins = self.broadphase(path)
         self.segment_motion_bounds(path, centers, origins)
+        first = np.zeros(min(1, self.n_pairs), dtype=np.int64)
+        self.interval_bounds(path, np.zeros(1, dtype=np.int64), np.full(1, 0.5), first, first)
 
     # ----------------------------------------------------------------------------------------- motion bounds
     def _build_motion_bounds(self) -> None:
@@ -307,11 +311,16 @@ class CollisionModel:
         )
         self._pose_version = self.scene.pose_version
 
+    def _placement_buffer(self, n: int) -> np.ndarray:
+        """The (>= n, J, 4, 4) placement buffer, joint 0 the identity in every row."""
+        if self._placements.shape[0] < n:
+            self._placements = np.tile(np.eye(4), (n, self.robot.model.njoints, 1, 1))
+        return self._placements
+
     def joint_placements(self, configurations: np.ndarray) -> np.ndarray:
         """World placements (S, J, 4, 4) of every joint for configurations (S, nq), joint 0 (the world) included."""
         n, njoints = configurations.shape[0], self.robot.model.njoints
-        if self._placements.shape[0] < n:
-            self._placements = np.tile(np.eye(4), (n, njoints, 1, 1))
+        self._placement_buffer(n)
         if self._chain is not None:
             _kernels.joint_placements(configurations, *self._chain, self._placements)
             return self._placements[:n]
@@ -340,6 +349,27 @@ class CollisionModel:
             self._pair_radius,
             *self._pair_box,
         )
+
+    def interval_bounds(
+        self, path: np.ndarray, segment: np.ndarray, fraction: np.ndarray, config: np.ndarray, pair: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Configurations on the segments of a path, and the broadphase bound of listed pairs there.
+
+        :math:`q_m = q_{k_m} + s_m (q_{k_m + 1} - q_{k_m})` for ``k = segment`` and ``s = fraction``; entry i is the
+        bound of pair ``pair[i]`` at :math:`q_{config[i]}`, bitwise the value of
+        ``broadphase(q)[0][config, pair]``, but only the listed pairs' spheres are placed (the sweep's midpoints).
+
+        Returns:
+            ``(q (M, nq), bounds (n,) [m])``.
+        """
+        box = self._pair_box
+        geometry = (self.parent_joint, self._sphere_center_h, self.pair_a, self.pair_b, self.sphere_radius)
+        geometry += (self._pair_radius, self._box_row, box[1], box[2], box[3])
+        if self._chain is not None:
+            placements = self._placement_buffer(len(segment))
+            return _kernels.interval_bounds(path, segment, fraction, config, pair, self._chain, placements, geometry)
+        q = path[segment] + fraction[:, None] * (path[segment + 1] - path[segment])
+        return q, _kernels.listed_pair_bounds(self.joint_placements(q), config, pair, geometry)
 
     def sphere_lower_bounds(self, configurations: np.ndarray) -> np.ndarray:
         """Lower bounds on every pair's signed distance [m], from bounding spheres and object boxes.

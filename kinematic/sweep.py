@@ -134,33 +134,32 @@ def sweep_segments(
             )
         if not len(segment):
             break
-        s_mid = s_lo + 0.5 * width
-        q_mid = path[mid_segment] + mid_s[:, None] * (path[mid_segment + 1] - path[mid_segment])
-        margin = pair_margin[pair]
-        d_mid = collision.broadphase(q_mid)[0][inverse, pair]
-        exact = ~(d_mid > 2.0 * margin + 0.5 * bound - np.minimum(d_lo, d_hi))
-        exact_index = np.nonzero(exact)[0]
+        # The midpoints and the open pairs' broadphase bounds there (only those pairs' spheres are placed).
+        q_mid, d_mid = collision.interval_bounds(path, mid_segment, mid_s, inverse, pair)
+        exact_index, ends = _kernels.sweep_exact(d_mid, bound, d_lo, d_hi, pair, pair_margin, inverse)
         if budget is not None and budget.used + len(exact_index) > budget.max_evaluations:
             lower = 0.5 * (d_lo + d_hi - bound)
+            exact = np.zeros(len(segment), dtype=bool)
+            exact[exact_index] = True
+            s_mid = s_lo + 0.5 * width
             _report(hits, found, segment, pair, s_mid, lower, exact, certified=False, budget_exhausted=True)
             budget.used = budget.max_evaluations
             exact_index = exact_index[:0]
         elif budget is not None:
             budget.used += len(exact_index)
         if len(exact_index):
-            # The intervals come sorted by midpoint: each midpoint's exact rows are one contiguous run.
-            groups = inverse[exact_index]
-            ends = [*(np.flatnonzero(groups[1:] != groups[:-1]) + 1).tolist(), len(groups)]
             begin = 0
-            for end in ends:  # slices, not np.split: a few microseconds less per level
+            for end in ends.tolist():  # one coal call per midpoint, over its run of intervals
                 rows = exact_index[begin:end]
-                d_mid[rows] = collision.distances(q_mid[groups[begin]], pair[rows])
+                d_mid[rows] = collision.distances(q_mid[inverse[rows[0]]], pair[rows])
                 begin = end
-            stats.min_distance = min(stats.min_distance, float(d_mid[exact_index].min()))
-            colliding = np.zeros(len(segment), dtype=bool)
-            colliding[exact_index] = ~(d_mid[exact_index] >= margin[exact_index])
-            if colliding.any():
-                _report(hits, found, segment, pair, s_mid, d_mid, colliding, certified=True)
+            evaluated = d_mid[exact_index]
+            stats.min_distance = min(stats.min_distance, float(evaluated.min()))
+            closer = ~(evaluated >= pair_margin[pair[exact_index]])
+            if closer.any():
+                colliding = np.zeros(len(segment), dtype=bool)
+                colliding[exact_index[closer]] = True
+                _report(hits, found, segment, pair, s_lo + 0.5 * width, d_mid, colliding, certified=True)
         # Both halves of every bisected interval; a reported pair drops out at the next level.
         segment, pair, s_lo, width, d_lo, d_hi = _kernels.sweep_children(segment, pair, s_lo, width, d_lo, d_hi, d_mid)
     return hits

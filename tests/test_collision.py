@@ -221,3 +221,26 @@ def test_distance_gradients_match_the_point_jacobian_formula(panda: sf.Robot, rn
             j_b = point_jacobian(int(model.parent_joint[b]), witness.point_b)
             np.testing.assert_allclose(gradients[i], witness.normal @ (j_b - j_a), atol=1e-12)
         assert np.all(np.isfinite(distances))
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_interval_bounds_are_the_broadphase_bounds_at_the_interpolated_configurations(
+    panda: sf.Robot, rng: np.random.Generator, compiled: bool
+) -> None:
+    """The sweep's midpoint bounds equal the full broadphase's at q_k + s (q_{k+1} - q_k), bit for bit, with the
+    compiled chain and through Pinocchio's placements alike, box pairs of moved objects included."""
+    model = _model(panda, sf.Scene.table_with_boxes(4, seed=2))
+    pose = np.eye(4)
+    pose[:3, 3] = (0.5, -0.1, 0.3)
+    model.scene.set_pose(list(model.scene.objects)[1], pose)
+    model.sync_poses()
+    if not compiled:
+        model._chain = None
+    path = rng.uniform(panda.lower, panda.upper, (6, panda.nq))
+    segment, fraction = rng.integers(0, 5, 30), rng.uniform(0.0, 1.0, 30)
+    config, pair = np.repeat(np.arange(30), 4), rng.integers(0, model.n_pairs, 120)
+    q, bounds = model.interval_bounds(path, segment, fraction, config, pair)
+    expected_q = path[segment] + fraction[:, None] * (path[segment + 1] - path[segment])
+    np.testing.assert_array_equal(q, expected_q)
+    np.testing.assert_array_equal(bounds, model.broadphase(expected_q)[0][config, pair])
+    assert np.any(model._box_row[pair] >= 0) and np.any(model._box_row[pair] < 0)  # both kinds of bound ran

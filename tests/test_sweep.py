@@ -126,3 +126,18 @@ def test_the_level_kernel_certified_only_above_twice_the_margin() -> None:
     unresolved, kept_pairs = selected[0], selected[3]
     assert len(unresolved) == 0
     assert kept_pairs.tolist() == [1, 2, 3]  # 0.021 > 0.02: certified; 0.020 (equal), 0.019 and NaN stay open
+
+
+def test_the_exact_kernel_evaluates_what_the_midpoint_bound_leaves_open() -> None:
+    # Margin m = 0.25, bound M w = 0.5 (binary-exact values): a midpoint bound d settles both halves only when
+    # d > 2 m + M w / 2 - min(d_lo, d_hi) = 0.75 - 0.5 = 0.25; equality, a NaN end or a NaN bound do not.
+    from safefilter.kinematic import _kernels
+
+    d_mid = np.array([0.375, 0.25, np.nan, 0.5, 0.5, 0.0625])
+    d_lo = np.array([0.5, 0.5, 0.5, np.nan, 0.5, 1.0])
+    d_hi = np.array([0.75, 0.75, 0.75, 0.75, 0.75, 0.5])
+    inverse = np.array([0, 0, 0, 1, 1, 2], dtype=np.int64)  # the midpoint of each interval, sorted
+    pair = np.zeros(6, dtype=np.int64)
+    exact, ends = _kernels.sweep_exact(d_mid, np.full(6, 0.5), d_lo, d_hi, pair, np.full(1, 0.25), inverse)
+    assert exact.tolist() == [1, 2, 3, 5]  # 0.375 and (0.5 over ends 0.5 / 0.75) are settled
+    assert ends.tolist() == [2, 3, 4]  # one run per midpoint: rows (1, 2) at midpoint 0, (3) at 1, (5) at 2
