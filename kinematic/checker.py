@@ -346,10 +346,11 @@ class KinematicChecker:
             need[:-1] |= segment_open
             need[1:] |= segment_open
         need[0] &= ~exact[0]
-        for k in np.nonzero(need.any(axis=1))[0]:
-            pairs = np.nonzero(need[k])[0]
-            distance[k, pairs] = collision.distances(path[k], pairs)
-            exact[k, pairs] = True
+        waypoint, pair = np.nonzero(need)  # row-major: one run per waypoint
+        if len(waypoint):
+            ends = np.append(np.flatnonzero(waypoint[1:] != waypoint[:-1]) + 1, len(waypoint))
+            distance[waypoint, pair] = collision.grouped_distances(path, waypoint, pair, ends)
+            exact[waypoint, pair] = True
         start.distance, start.exact = distance[0], exact[0]
 
         reasons: list[Violation] = []

@@ -395,11 +395,26 @@ class CollisionModel:
     def distances(self, q: np.ndarray, pairs: np.ndarray) -> np.ndarray:
         """Exact signed distances [m] of the given pair indices at q (coal GJK/EPA)."""
         self.place(q)
+        return _fail_closed(self._placed_distances(pairs.tolist()))
+
+    def grouped_distances(
+        self, configurations: np.ndarray, config: np.ndarray, pairs: np.ndarray, ends: np.ndarray
+    ) -> np.ndarray:
+        """Exact signed distances [m] of pair ``pairs[i]`` at ``configurations[config[i]]``, placing once per run.
+
+        The entries come in runs of one configuration each, run r ending before index ``ends[r]`` (as
+        ``np.nonzero`` of a (configuration, pair) mask gives them): :meth:`distances` for every run, in one call.
+        """
+        pair_list, values, begin = pairs.tolist(), [], 0
+        for end in ends.tolist():
+            self.place(configurations[config[begin]])
+            values += self._placed_distances(pair_list[begin:end])
+            begin = end
+        return _fail_closed(values)
+
+    def _placed_distances(self, pairs: list[int]) -> list[float]:
         geometry_model, geometry_data = self.geometry_model, self.geometry_data
-        values = [pin.computeDistance(geometry_model, geometry_data, pair).min_distance for pair in pairs.tolist()]
-        # Fail closed: a distance that could not be computed counts as a collision, never as clearance. (A list
-        # test, not np.where: the calls carry one to a few pairs, where NumPy's per-call cost dominates.)
-        return np.array([d if d == d else -np.inf for d in values], dtype=np.float64)
+        return [pin.computeDistance(geometry_model, geometry_data, pair).min_distance for pair in pairs]
 
     def witness_points(self, q: np.ndarray, pair: int) -> WitnessPoints:
         """Signed distance and closest points of one pair at q."""
@@ -534,3 +549,11 @@ def _object_margins(margins: Mapping[str, float] | None, static_names: set[str])
             raise InputError(f"object_margins[{name!r}]: expected a finite clearance >= 0 [m], got {value!r}")
         own[name] = float(value)
     return own
+
+
+def _fail_closed(distances: list[float]) -> np.ndarray:
+    """A distance that could not be computed (NaN) counts as a collision (-inf), never as clearance.
+
+    A list test, not np.where: the calls carry one to a few pairs, where NumPy's per-call cost dominates.
+    """
+    return np.array([d if d == d else -np.inf for d in distances], dtype=np.float64)

@@ -148,12 +148,8 @@ def sweep_segments(
         elif budget is not None:
             budget.used += len(exact_index)
         if len(exact_index):
-            begin = 0
-            for end in ends.tolist():  # one coal call per midpoint, over its run of intervals
-                rows = exact_index[begin:end]
-                d_mid[rows] = collision.distances(q_mid[inverse[rows[0]]], pair[rows])
-                begin = end
-            evaluated = d_mid[exact_index]
+            evaluated = collision.grouped_distances(q_mid, inverse[exact_index], pair[exact_index], ends)
+            d_mid[exact_index] = evaluated
             stats.min_distance = min(stats.min_distance, float(evaluated.min()))
             closer = ~(evaluated >= pair_margin[pair[exact_index]])
             if closer.any():

@@ -244,3 +244,18 @@ def test_interval_bounds_are_the_broadphase_bounds_at_the_interpolated_configura
     np.testing.assert_array_equal(q, expected_q)
     np.testing.assert_array_equal(bounds, model.broadphase(expected_q)[0][config, pair])
     assert np.any(model._box_row[pair] >= 0) and np.any(model._box_row[pair] < 0)  # both kinds of bound ran
+
+
+def test_grouped_distances_are_the_per_configuration_distances(panda: sf.Robot, rng: np.random.Generator) -> None:
+    model = _model(panda, sf.Scene.table_with_boxes(4, seed=3))
+    configurations = rng.uniform(panda.lower, panda.upper, (3, panda.nq))
+    runs = [(0, np.array([0, 5, 9])), (2, np.array([1])), (1, np.arange(model.n_pairs))]
+    config = np.concatenate([np.full(len(pairs), k) for k, pairs in runs])
+    pairs = np.concatenate([pairs for _, pairs in runs])
+    ends = np.cumsum([len(pairs) for _, pairs in runs])
+    got = model.grouped_distances(configurations, config, pairs, ends)
+    expected = np.concatenate([model.distances(configurations[k], p) for k, p in runs])
+    # Within GJK's relative tolerance, not bitwise: coal starts each pair's GJK from its previous call's result
+    # (measured: up to 1.7e-6 of the distance apart).
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9)
+    assert len(got) == 4 + model.n_pairs
