@@ -8,6 +8,7 @@ import io
 import json
 import re
 import runpy
+import shutil
 import sys
 from pathlib import Path
 
@@ -205,6 +206,20 @@ def test_the_wide_steady_script_prints_latency_stages_and_coal_work(
         runs[bool(option)] = (passed, pairs)
     # Reach from the axes is a tighter bound than from the origins: the same verdicts for no more coal work.
     assert runs[False][0] == runs[True][0] and runs[False][1] <= runs[True][1]
+
+
+def test_compare_check_versions_finds_the_installed_check_equal_to_a_copy_of_itself(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    for name in ("checker", "sweep"):  # not the compiled kernels: a copy of those would compile afresh (~10 s)
+        shutil.copy(ROOT / "kinematic" / f"{name}.py", tmp_path / f"{name}.py")
+    _run_example(monkeypatch, ["compare_check_versions.py", str(tmp_path), "--chunks", "2", "--states", "0"])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("wide, ")]
+    assert [line.split(":")[0] for line in lines] == ["wide, panda", "wide, ur10"]
+    other = sys.modules["other_kinematic.checker"]
+    assert Path(other.__file__).parent != ROOT / "kinematic"  # the copy ran, not the installed module
+    for line in lines:
+        assert "6 checks" in line and "same outcome 6/6" in line
 
 
 def test_the_decision_tail_script_prints_the_slowest_decisions(
