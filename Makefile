@@ -13,10 +13,11 @@ STAMP := $(VENV)/.installed
 # 30 s), which is what lets a small CI disk hold the install. The cache lives in .venv so that it is on
 # the same file system (a copy, not a link, otherwise) and goes with `make clean`. --system-certs: uv's built-in CA
 # roots reject a TLS-inspecting proxy (as here) that pip, through the system bundle, accepts.
-# pybullet has no wheel for Python 3.12 and builds from its sdist (most of a fresh install's time). Python's own
-# compile flags with -g0 appended drop the debug information they ask for: the compile takes a third less (35-48 s
-# -> 27 s for its largest file) and the library 18 MB instead of 108, with the same machine code. The flags are given
-# whole because setuptools' compiler replaces its defaults (-O3 included) by CFLAGS rather than adding to them.
+# Anything that builds from an sdist (pybullet-arm64 where it has no wheel: it ships them for CPython 3.10-3.13 on
+# Linux x86-64, macOS and Windows) builds with Python's own compile flags and -g0 appended, which drops the debug
+# information they ask for: pybullet's build takes a third less and its library is 18 MB instead of 108, with the
+# same machine code. The flags are given whole because setuptools' compiler replaces its defaults (-O3 included) by
+# CFLAGS rather than adding to them.
 BUILD_CFLAGS := $(shell $(PYTHON) -c 'import sysconfig; print(sysconfig.get_config_var("CFLAGS") or "")') -g0
 $(STAMP): pyproject.toml install-overrides.txt
 	$(PYTHON) -m venv $(VENV)
