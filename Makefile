@@ -28,8 +28,9 @@ $(STAMP): pyproject.toml install-overrides.txt
 demo: $(STAMP)
 	$(PY) -m safefilter demo
 
-# Two pytest workers (pytest-xdist) on CI's 2 cores; the slow cross-checks (2 000 chunks against PyBullet, ~2 min)
-# run in their own step, `make test-slow` (one per worker), which .ci/run calls after `make test`.
+# Two pytest workers (pytest-xdist) on CI's 2 cores; the slow tests run in their own step, `make test-slow`, which
+# .ci/run calls after `make test`: the two cross-checks (2 000 chunks against PyBullet, ~90 s each) and the three
+# tests that start Ray or torchrun or build and install the wheel (~25-30 s each).
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(PY) tools/import_contract.py

@@ -123,6 +123,8 @@ def test_run_json_and_a_resume_of_a_finished_run(tmp_path: Path, reference: Path
     assert not list(run.glob(".*tmp")) and json.loads((run / "run.json").read_text()) == SPEC.to_dict()
 
 
+# Starts a local Ray instance (~25 s): make test-slow.
+@pytest.mark.slow
 def test_local_ray_instance(tmp_path: Path, reference: Path) -> None:
     pytest.importorskip("ray")
     _assert_same(generate(SPEC, tmp_path, ray_address="local", progress=False), reference)

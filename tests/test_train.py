@@ -99,6 +99,8 @@ DDP_SCRIPT = textwrap.dedent(
 )
 
 
+# Two torchrun processes (~27 s): make test-slow.
+@pytest.mark.slow
 def test_torchrun_two_process_gloo(tmp_path: Path) -> None:
     script = tmp_path / "ddp_train.py"
     out = tmp_path / "run"

@@ -76,6 +76,8 @@ def _tracked_modules() -> set[str]:
     return modules
 
 
+# Builds and installs the wheel (~29 s): make test-slow.
+@pytest.mark.slow
 @pytest.mark.skipif(not (REPO / ".git").exists() or not UV.exists(), reason="needs the git checkout and .venv's uv")
 def test_the_wheel_ships_the_defaults_and_checks_outside_the_repo(tmp_path: Path) -> None:
     source, wheels, venv, elsewhere = (tmp_path / name for name in ("src", "wheels", "venv", "elsewhere"))
