@@ -396,7 +396,8 @@ def test_a_nan_distance_at_a_waypoint_is_a_collision(fast_panda: sf.Robot, monke
     hand = fast_panda.frame_pose(fast_panda.home, "panda_hand")[:3, 3]
     scene = sf.Scene().add_box("cube", (0.04, 0.04, 0.04), (hand, (0, 0, 0, 1)))
     checker = sf.KinematicChecker(fast_panda, scene, sf.JointPosition(), margin=0.0, sweep=False)
-    monkeypatch.setattr(type(checker.collision), "distances", lambda self, q, pairs: np.full(len(pairs), np.nan))
+    # The checker's own comparison, given NaN: its waypoint distances come from grouped_distances.
+    monkeypatch.setattr(type(checker.collision), "grouped_distances", lambda self, q, k, pairs, ends: pairs * np.nan)
     verdict = checker.check(fast_panda.home[None], sf.State(fast_panda.home))
     assert not verdict.passed and verdict.flags.tolist() == [True]
     assert any(v.kind == sf.ViolationKind.SCENE_COLLISION and v.pair[1] == "cube" for v in verdict.reasons)

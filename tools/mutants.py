@@ -138,6 +138,22 @@ MUTANTS = (
         "nan_distance",
     ),
     Mutant(
+        "coal's NaN distance kept as NaN",
+        "kinematic/collision.py",
+        "return np.array([d if d == d else -np.inf for d in distances], dtype=np.float64)",
+        "return np.array(distances, dtype=np.float64)",
+        ("tests/test_checker.py",),
+        "nan_distance",
+    ),
+    Mutant(
+        "sweep: a NaN end distance settles its interval",
+        "kinematic/_kernels.py",
+        "if lo == lo and hi == hi:",
+        "if True:",
+        ("tests/test_sweep.py",),
+        "exact_kernel",
+    ),
+    Mutant(
         "sweep off in the checker",
         "kinematic/checker.py",
         "open_ = ~(distance[:-1] + distance[1:] - motion > 2.0 * margin) & ~in_collision[:-1] & ~in_collision[1:]",
