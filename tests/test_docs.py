@@ -205,7 +205,7 @@ def test_the_wide_steady_script_prints_latency_stages_and_coal_work(
         pairs = float(re.search(r"placements, ([\d.]+) pair distances", out).group(1))  # type: ignore[union-attr]
         runs[bool(option)] = (passed, pairs)
     # Reach from the axes is a tighter bound than from the origins: the same verdicts for no more coal work.
-    assert runs[False][0] == runs[True][0] and runs[False][1] <= runs[True][1]
+    assert runs[False][0] == runs[True][0] and 0 < runs[False][1] <= runs[True][1]
 
 
 def test_compare_check_versions_finds_the_installed_check_equal_to_a_copy_of_itself(

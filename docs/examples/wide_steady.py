@@ -41,12 +41,15 @@ def main() -> None:
         sets.append((checker, wide_cases(checker, args.chunks, seed=n_obstacles)))
 
     work = {"placements": 0, "pairs": 0}
-    exact = CollisionModel.distances
+    place, placed_distances = CollisionModel.place, CollisionModel._placed_distances
 
-    def counted(model: CollisionModel, q: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    def counted_place(model: CollisionModel, q: np.ndarray) -> None:
         work["placements"] += 1
+        place(model, q)
+
+    def counted_distances(model: CollisionModel, pairs: list[int]) -> list[float]:
         work["pairs"] += len(pairs)
-        return exact(model, q, pairs)
+        return placed_distances(model, pairs)
 
     def run() -> tuple[np.ndarray, list[sf.Verdict]]:
         times, verdicts = [], []
@@ -60,9 +63,10 @@ def main() -> None:
 
     run()  # warm-up: kernels, caches
     times, verdicts = run()
-    CollisionModel.distances = counted  # type: ignore[method-assign]
+    # Every coal evaluation of the check goes through these two: one placement per configuration, then its pairs.
+    CollisionModel.place, CollisionModel._placed_distances = counted_place, counted_distances  # type: ignore[method-assign]
     run()
-    CollisionModel.distances = exact  # type: ignore[method-assign]
+    CollisionModel.place, CollisionModel._placed_distances = place, placed_distances  # type: ignore[method-assign]
     n = len(times)
     print(f"{args.robot}: {n} wide chunks, {sum(v.passed for v in verdicts)} pass")
     print(f"  check() p50 {1e3 * np.median(times):.3f} ms   p90 {1e3 * np.percentile(times, 90):.3f} ms")
