@@ -213,8 +213,12 @@ def test_compare_check_versions_finds_the_installed_check_equal_to_a_copy_of_its
 ) -> None:
     for name in ("checker", "sweep"):  # not the compiled kernels: a copy of those would compile afresh (~10 s)
         shutil.copy(ROOT / "kinematic" / f"{name}.py", tmp_path / f"{name}.py")
-    _run_example(monkeypatch, ["compare_check_versions.py", str(tmp_path), "--chunks", "2", "--states", "0"])
-    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("wide, ")]
+    argv = ["compare_check_versions.py", str(tmp_path), "--chunks", "2", "--states", "0", "--policy-chunks", "4"]
+    _run_example(monkeypatch, argv)
+    out = capsys.readouterr().out.splitlines()
+    policy = [line for line in out if line.startswith("policy-like")]
+    assert len(policy) == 1 and "12 checks" in policy[0] and "same outcome 12/12" in policy[0]  # 4 chunks, 3 passes
+    lines = [line for line in out if line.startswith("wide, ")]
     assert [line.split(":")[0] for line in lines] == ["wide, panda", "wide, ur10"]
     other = sys.modules["other_kinematic.checker"]
     assert Path(other.__file__).parent != ROOT / "kinematic"  # the copy ran, not the installed module

@@ -11,8 +11,9 @@ folder holding other copies of some of ``kinematic/``'s modules (``checker.py``,
     for m in checker collision sweep _kernels; do git show <commit>:kinematic/$m.py > runs/base_kinematic/$m.py; done
     .venv/bin/python docs/examples/compare_check_versions.py runs/base_kinematic --chunks 300
 
-Workloads: the wide-motion chunks of ``safefilter bench wide`` (Panda and UR10, 1-3 obstacles), and the near-contact
-checks of ``safefilter bench scheduler`` (every candidate the shipped filter tries to repair, and each repair).
+Workloads: the policy-like chunks of ``safefilter bench kinematic`` (its 1000 headline chunks), the wide-motion chunks
+of ``safefilter bench wide`` (Panda and UR10, 1-3 obstacles), and the near-contact checks of ``safefilter bench
+scheduler`` (every candidate the shipped filter tries to repair, and each repair).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import numpy as np
 
 import safefilter as sf
 from safefilter.eval.bench import scheduler as scheduler_bench
+from safefilter.eval.bench.kinematic import _checker, policy_like_cases
 from safefilter.eval.bench.wide import _place, wide_cases, wide_robot, wide_scene
 from safefilter.filter import SafetyFilter
 from safefilter.paths import DEFAULT_FILTER
@@ -92,6 +94,13 @@ def interleaved(cases: list[Case], label: str) -> None:
     )
 
 
+def policy_like(other_checker: type, chunks: int) -> list[Case]:
+    """The headline chunks of ``safefilter bench kinematic``: Panda, table + 10 boxes, K = 5."""
+    ours = _checker("panda", 10, 0)
+    other = other_checker(ours.robot, ours.scene, ours.action_space, margin=ours.margin)
+    return [(other, ours, case.chunk, case.state, None) for case in policy_like_cases(ours, chunks, K=5, seed=0)]
+
+
 def wide(other_checker: type, robot_name: str, chunks: int) -> list[Case]:
     robot, rng, cases = wide_robot(robot_name), np.random.default_rng(0), []
     for n_obstacles in (1, 2, 3):
@@ -133,10 +142,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("other", help="a folder with other versions of kinematic/ modules (checker.py, ...)")
     parser.add_argument("--chunks", type=int, default=300, help="wide chunks per obstacle count and robot")
+    parser.add_argument("--policy-chunks", type=int, default=1000, help="policy-like chunks (bench kinematic's)")
     parser.add_argument("--states", type=int, default=300, help="scheduler-bench states (0: skip)")
-    parser.add_argument("--repeats", type=int, default=3, help="passes over the near-contact checks")
+    parser.add_argument("--repeats", type=int, default=3, help="passes over the policy-like and near-contact checks")
     args = parser.parse_args()
     other_checker = load_other_checker(args.other)
+    interleaved(policy_like(other_checker, args.policy_chunks) * args.repeats, "policy-like (bench kinematic)")
     for robot_name in ("panda", "ur10"):
         interleaved(wide(other_checker, robot_name, args.chunks), f"wide, {robot_name}")
     if args.states:
