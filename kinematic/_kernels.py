@@ -214,12 +214,14 @@ def segment_motion_bounds(
     mask_b: np.ndarray,
     placements: np.ndarray,
     local_axes: np.ndarray,
+    entries: np.ndarray,
 ) -> np.ndarray:
     """Per-pair motion bounds (K, P) [m] of each segment, tightened by the configuration at its start.
 
     A revolute joint's reach is measured from its axis, not from its origin, where the joint's axis is known
     (``local_axes`` non-zero): a point turns about the axis on a circle whose radius is its distance from the axis,
-    and only the joints below can change that distance.
+    and only the joints below can change that distance. Only the ``entries`` asked for are computed, and only the
+    geometries of their pairs; the others read inf (no bound).
 
     Args:
         dq_abs: |q_k - q_{k-1}| of each segment (K, nq).
@@ -236,48 +238,88 @@ def segment_motion_bounds(
         mask_b: Joints on b's chain and not on a's (P, nq).
         placements: Joint placements at q_0..q_{K-1} (>= K, J, 4, 4) in the world frame.
         local_axes: Unit axis of each joint in its own frame (J, 3); zero where it is not known.
+        entries: The (segment, pair) entries wanted (K, P) bool.
     """
     n_steps, nq = dq_abs.shape
     n_geometries, n_pairs = coefficients.shape[0], pair_a.shape[0]
     motion = np.zeros((n_steps, n_geometries, nq))
-    for k in range(n_steps):
-        for g in range(n_geometries):
-            for j in range(nq):
-                chain = coefficients[g, j]
-                if chain <= 0.0:
-                    continue
-                tight = chain
-                if revolute_q[j]:
-                    o = joint_of_q[j]
-                    dx = centers[0, k, g] - origins[k, o, 0]
-                    dy = centers[1, k, g] - origins[k, o, 1]
-                    dz = centers[2, k, g] - origins[k, o, 2]
-                    r = placements[k, o]
-                    ax, ay, az = local_axes[o, 0], local_axes[o, 1], local_axes[o, 2]
-                    wx = r[0, 0] * ax + r[0, 1] * ay + r[0, 2] * az
-                    wy = r[1, 0] * ax + r[1, 1] * ay + r[1, 2] * az
-                    wz = r[2, 0] * ax + r[2, 1] * ay + r[2, 2] * az
-                    # |(c - o) x w|: the distance from the axis (|c - o| when the axis is unknown, w = 0).
-                    cx, cy, cz = dy * wz - dz * wy, dz * wx - dx * wz, dx * wy - dy * wx
-                    if wx * wx + wy * wy + wz * wz > 0.5:
-                        reach = math.sqrt(cx * cx + cy * cy + cz * cz) + sphere_radius[g]
-                    else:
-                        reach = math.sqrt(dx * dx + dy * dy + dz * dz) + sphere_radius[g]
-                    for i in range(nq):
-                        if below[g, j, i] != 0.0:
-                            reach += coefficients[g, i] * dq_abs[k, i]
-                    if reach < tight:
-                        tight = reach
-                motion[k, g, j] = tight * dq_abs[k, j]
-    out = np.zeros((n_steps, n_pairs))
+    done = np.zeros((n_steps, n_geometries), np.bool_)
+    out = np.full((n_steps, n_pairs), np.inf)
     for k in range(n_steps):
         for p in range(n_pairs):
+            if not entries[k, p]:
+                continue
             a, b = pair_a[p], pair_b[p]
+            for g in (a, b):
+                if not done[k, g]:
+                    done[k, g] = True
+                    _geometry_motion(
+                        k,
+                        g,
+                        dq_abs,
+                        centers,
+                        origins,
+                        coefficients,
+                        below,
+                        revolute_q,
+                        joint_of_q,
+                        sphere_radius,
+                        placements,
+                        local_axes,
+                        motion,
+                    )
             total = 0.0
             for j in range(nq):
                 total += motion[k, a, j] * mask_a[p, j] + motion[k, b, j] * mask_b[p, j]
             out[k, p] = total
     return out
+
+
+@numba.njit(cache=True, fastmath=False)
+def _geometry_motion(
+    k: int,
+    g: int,
+    dq_abs: np.ndarray,
+    centers: np.ndarray,
+    origins: np.ndarray,
+    coefficients: np.ndarray,
+    below: np.ndarray,
+    revolute_q: np.ndarray,
+    joint_of_q: np.ndarray,
+    sphere_radius: np.ndarray,
+    placements: np.ndarray,
+    local_axes: np.ndarray,
+    motion: np.ndarray,
+) -> None:
+    """How far geometry g can move on segment k through each joint, ``motion[k, g, :]`` [m] (the tightened bound)."""
+    nq = dq_abs.shape[1]
+    for j in range(nq):
+        chain = coefficients[g, j]
+        if chain <= 0.0:
+            continue
+        tight = chain
+        if revolute_q[j]:
+            o = joint_of_q[j]
+            dx = centers[0, k, g] - origins[k, o, 0]
+            dy = centers[1, k, g] - origins[k, o, 1]
+            dz = centers[2, k, g] - origins[k, o, 2]
+            r = placements[k, o]
+            ax, ay, az = local_axes[o, 0], local_axes[o, 1], local_axes[o, 2]
+            wx = r[0, 0] * ax + r[0, 1] * ay + r[0, 2] * az
+            wy = r[1, 0] * ax + r[1, 1] * ay + r[1, 2] * az
+            wz = r[2, 0] * ax + r[2, 1] * ay + r[2, 2] * az
+            # |(c - o) x w|: the distance from the axis (|c - o| when the axis is unknown, w = 0).
+            cx, cy, cz = dy * wz - dz * wy, dz * wx - dx * wz, dx * wy - dy * wx
+            if wx * wx + wy * wy + wz * wz > 0.5:
+                reach = math.sqrt(cx * cx + cy * cy + cz * cz) + sphere_radius[g]
+            else:
+                reach = math.sqrt(dx * dx + dy * dy + dz * dz) + sphere_radius[g]
+            for i in range(nq):
+                if below[g, j, i] != 0.0:
+                    reach += coefficients[g, i] * dq_abs[k, i]
+            if reach < tight:
+                tight = reach
+        motion[k, g, j] = tight * dq_abs[k, j]
 
 
 #: Joint kinds the compiled forward kinematics handles (a robot with any other joint uses Pinocchio's loop).

@@ -335,8 +335,11 @@ class KinematicChecker:
         steps = np.abs(path[1:] - path[:-1])
         motion = collision.pair_motion_bounds(collision.pair_coefficients_for_path(path), steps)
         # Comparisons are written as "not certified free" (not x > m): a NaN bound then opens, never clears.
-        if self.sweep and np.any(~(distance[:-1] + distance[1:] - motion > 2.0 * margin)):
-            motion = np.minimum(motion, collision.segment_motion_bounds(path, centers, origins, steps))  # (K, P)
+        chain_open = ~(distance[:-1] + distance[1:] - motion > 2.0 * margin) if self.sweep else None
+        if chain_open is not None and chain_open.any():
+            # Only where the chain bounds leave a segment open: a tighter bound cannot change a certified entry.
+            tight = collision.segment_motion_bounds(path, centers, origins, steps, entries=chain_open)
+            motion = np.minimum(motion, tight)  # (K, P); inf where not computed
 
         # Exact distances only where the sphere bounds cannot decide: the waypoint itself, or a segment into or
         # out of it.

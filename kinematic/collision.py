@@ -481,7 +481,12 @@ class CollisionModel:
         return distances, gradients, witnesses
 
     def segment_motion_bounds(
-        self, path: np.ndarray, centers: np.ndarray, origins: np.ndarray, steps: np.ndarray | None = None
+        self,
+        path: np.ndarray,
+        centers: np.ndarray,
+        origins: np.ndarray,
+        steps: np.ndarray | None = None,
+        entries: np.ndarray | None = None,
     ) -> np.ndarray:
         """Per-pair motion bounds M (K, P) [m] of each segment, tightened by the configuration at its start.
 
@@ -498,6 +503,7 @@ class CollisionModel:
             centers: Bounding-sphere centres at q_0..q_K, shape (3, K+1, G) (from :meth:`broadphase`).
             origins: Joint origins at q_0..q_K, shape (K+1, J, 3).
             steps: :math:`|q_k - q_{k-1}|`, shape (K, nq), when the caller has it (computed here otherwise).
+            entries: The (segment, pair) entries to bound, (K, P) bool; the others read inf. Default: all.
         """
         # The joint axes at each segment's start: one compiled forward kinematics over q_0..q_{K-1} (the buffer
         # it writes is the broadphase's, whose results are copies).
@@ -517,6 +523,7 @@ class CollisionModel:
             self._pair_mask_b,
             placements,
             self._local_axes,
+            np.ones((len(path) - 1, self.n_pairs), dtype=bool) if entries is None else entries,
         )
 
     @staticmethod

@@ -259,3 +259,19 @@ def test_grouped_distances_are_the_per_configuration_distances(panda: sf.Robot, 
     # (measured: up to 1.7e-6 of the distance apart).
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-9)
     assert len(got) == 4 + model.n_pairs
+
+
+def test_segment_bounds_of_chosen_entries_are_those_of_the_full_computation(
+    panda: sf.Robot, rng: np.random.Generator
+) -> None:
+    """Bounding only the entries asked for (the checker asks for those the chain bounds leave open) gives their
+    values bit for bit and inf (no bound) elsewhere."""
+    model = _model(panda, sf.Scene.table_with_boxes(6, seed=5))
+    path = np.clip(panda.home + np.cumsum(rng.normal(0, 0.05, (6, panda.nq)), axis=0), panda.lower, panda.upper)
+    _, centers, origins = model.broadphase(path)
+    full = model.segment_motion_bounds(path, centers, origins)
+    entries = rng.random(full.shape) < 0.05
+    entries[2, :] = False  # a segment with no entry at all
+    got = model.segment_motion_bounds(path, centers, origins, entries=entries)
+    np.testing.assert_array_equal(got[entries], full[entries])
+    assert np.all(got[~entries] == np.inf) and entries.sum() > 0
