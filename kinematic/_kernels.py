@@ -245,6 +245,7 @@ def segment_motion_bounds(
     motion = np.zeros((n_steps, n_geometries, nq))
     done = np.zeros((n_steps, n_geometries), np.bool_)
     out = np.full((n_steps, n_pairs), np.inf)
+    chain_model = (coefficients, below, revolute_q, joint_of_q, sphere_radius, local_axes)
     for k in range(n_steps):
         for p in range(n_pairs):
             if not entries[k, p]:
@@ -253,21 +254,7 @@ def segment_motion_bounds(
             for g in (a, b):
                 if not done[k, g]:
                     done[k, g] = True
-                    _geometry_motion(
-                        k,
-                        g,
-                        dq_abs,
-                        centers,
-                        origins,
-                        coefficients,
-                        below,
-                        revolute_q,
-                        joint_of_q,
-                        sphere_radius,
-                        placements,
-                        local_axes,
-                        motion,
-                    )
+                    _geometry_motion(k, g, dq_abs, centers, origins, placements, chain_model, motion)
             total = 0.0
             for j in range(nq):
                 total += motion[k, a, j] * mask_a[p, j] + motion[k, b, j] * mask_b[p, j]
@@ -282,16 +269,16 @@ def _geometry_motion(
     dq_abs: np.ndarray,
     centers: np.ndarray,
     origins: np.ndarray,
-    coefficients: np.ndarray,
-    below: np.ndarray,
-    revolute_q: np.ndarray,
-    joint_of_q: np.ndarray,
-    sphere_radius: np.ndarray,
     placements: np.ndarray,
-    local_axes: np.ndarray,
+    chain_model: tuple,
     motion: np.ndarray,
 ) -> None:
-    """How far geometry g can move on segment k through each joint, ``motion[k, g, :]`` [m] (the tightened bound)."""
+    """How far geometry g can move on segment k through each joint, ``motion[k, g, :]`` [m] (the tightened bound).
+
+    ``chain_model`` is ``(coefficients, below, revolute_q, joint_of_q, sphere_radius, local_axes)`` of
+    :func:`segment_motion_bounds`.
+    """
+    coefficients, below, revolute_q, joint_of_q, sphere_radius, local_axes = chain_model
     nq = dq_abs.shape[1]
     for j in range(nq):
         chain = coefficients[g, j]
