@@ -173,7 +173,9 @@ def load_kernels() -> None:
     motion, pair_margin = np.ones((1, 1)), np.zeros(1)
     selected = _kernels.sweep_select(*level, motion, pair_margin, np.zeros((1, 1), dtype=bool), 1e-4)
     kept = selected[2:8]  # the bisected intervals' (segment, pair, s_lo, width, d_lo, d_hi)
-    _kernels.sweep_children(*kept, np.zeros(len(kept[0])))
+    d_mid = np.zeros(len(kept[0]))
+    _kernels.sweep_exact(d_mid, selected[8], kept[4], kept[5], kept[1], pair_margin, selected[11])
+    _kernels.sweep_children(*kept, d_mid)
 
 
 def _report(

@@ -275,7 +275,14 @@ def test_a_built_checker_leaves_no_kernel_to_compile_in_its_first_check(panda: s
     from safefilter.kinematic import _kernels
 
     checker = sf.KinematicChecker(panda, sf.Scene.table_with_boxes(8, seed=0), sf.JointPosition())
-    kernels = (_kernels.sweep_select, _kernels.sweep_children, _kernels.limits_pass, _kernels.segment_motion_bounds)
+    kernels = (
+        _kernels.sweep_select,
+        _kernels.sweep_children,
+        _kernels.sweep_exact,
+        _kernels.interval_bounds,
+        _kernels.limits_pass,
+        _kernels.segment_motion_bounds,
+    )
     before = [len(kernel.signatures) for kernel in kernels]
     assert all(before)
     chunk = panda.home + np.arange(1, 6)[:, None] * np.linspace(0.01, 0.05, panda.nq)
