@@ -258,3 +258,55 @@ def test_the_ee_mapping_script_times_both_paths(
     assert "6 chunks of EEDelta (K = 5) from 3 states" in out and "waypoints_pinocchio :" in out
     largest = float(re.search(r"largest difference  : (\S+) rad", out).group(1))  # type: ignore[union-attr]
     assert largest < 1e-12
+
+
+def _scored_rollouts(path: Path, m: int = 1) -> Path:
+    """Two episodes (one successful, one failed at step 14) of two planning groups of N = 2 scored candidates."""
+    import h5py
+    import numpy as np
+
+    never = np.iinfo(np.int64).max
+    episodes = [  # (success, t_fail of the episode, executed per group, failure step of each candidate, never = none)
+        (True, -1, [0, 0], [[never, never], [never, never]]),
+        (False, 14, [0, 1], [[30, never], [3, 9]]),
+    ]
+    with h5py.File(path, "w") as handle:
+        for index, (success, t_fail, executed, steps) in enumerate(episodes):
+            demo = handle.create_group(f"data/demo_{index}")
+            demo.attrs.update(success=success, failed=not success, t_fail=t_fail)
+            cand = demo.create_group("candidates")
+            cand["t"] = np.array([0, 5])
+            cand["chunks"] = np.zeros((2, 2, 5, 7))
+            cand["executed"] = np.array(executed)
+            step = np.repeat(np.array(steps)[..., None], m, axis=-1)
+            step[..., 1:] = never  # the other continuations never fail
+            cand["outcomes/failed"] = step != never
+            cand["outcomes/t_fail"] = np.where(step == never, -1, step)
+    return path
+
+
+def test_label_horizon_prints_the_hand_computed_labels(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Hand computation (K = 5): at h = 0 only the own-chunk failure (step 3) is negative; at h = 20 the executed
+    # chunk failing at step 9 too, which leaves the failed episode's second step without a positive candidate.
+    # The window rule at h = 20 also marks the failed episode's first executed chunk (14 - 0 <= 25).
+    rollouts = _scored_rollouts(tmp_path / "rollouts.h5")
+    _run_example(monkeypatch, ["label_horizon.py", str(rollouts), "--horizons", "0,20"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "2 episodes, 4 executed chunks, K = 5"
+    assert lines[2:] == [
+        "causal | 0 | 12.5 % / 0.0 % | 1.000 / 1.000 | 0.000 | 0.0 % | 1.25",
+        "causal | 20 | 25.0 % / 25.0 % | 1.000 / 0.500 | 0.500 | 25.0 % | 1.25",
+        "window | 0 | 12.5 % / 0.0 % | 1.000 / 1.000 | 0.000 | 0.0 % | 1.25",
+        "window | 20 | 37.5 % / 50.0 % | 1.000 / 0.000 | 1.000 | 25.0 % | 1.50",
+    ]
+    # Cut to K + 0 steps, the h = 20 labels are the h = 0 ones.
+    _run_example(monkeypatch, ["label_horizon.py", str(rollouts), "--truncate", "0", str(tmp_path / "cut.h5")])
+    _run_example(monkeypatch, ["label_horizon.py", str(tmp_path / "cut.h5"), "--horizons", "20"])
+    assert (
+        capsys.readouterr().out.splitlines()[3] == "causal | 20 | 12.5 % / 0.0 % | 1.000 / 1.000 | 0.000 | 0.0 % | 1.25"
+    )
+    # With M = 2 continuations one failure of the two makes a negative (y = 1[F < 0.5]); the labels are the same.
+    _run_example(monkeypatch, ["label_horizon.py", str(_scored_rollouts(tmp_path / "m2.h5", m=2)), "--horizons", "20"])
+    assert capsys.readouterr().out.splitlines()[2] == lines[3]
