@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -121,3 +122,20 @@ def tiny_config() -> VerifierConfig:
         head_hidden=32,
         max_text_tokens=4,
     )
+
+
+def tiny_pipeline_run(data: Path, out: Path, **options: Any) -> dict[str, Any]:
+    """One epoch of ``run_training_pipeline`` on a tiny rollout file with :func:`tiny_config` (robot "abc123")."""
+    from safefilter.eval.training_run import run_training_pipeline
+    from safefilter.learned.train import TrainConfig
+
+    defaults: dict[str, Any] = {
+        "model_config": tiny_config(),
+        "train_config": TrainConfig(epochs=1, batch_size=16, num_threads=1),
+        "robot_hash": "abc123",
+        "action_space": {"kind": "ee_delta"},
+        "progress": False,
+        "log": lambda _: None,
+        "val_frac": 0.2,
+    }
+    return run_training_pipeline(data, out, **{**defaults, **options})

@@ -310,3 +310,47 @@ def test_label_horizon_prints_the_hand_computed_labels(
     # With M = 2 continuations one failure of the two makes a negative (y = 1[F < 0.5]); the labels are the same.
     _run_example(monkeypatch, ["label_horizon.py", str(_scored_rollouts(tmp_path / "m2.h5", m=2)), "--horizons", "20"])
     assert capsys.readouterr().out.splitlines()[2] == lines[3]
+
+
+def test_trajectory_gap_scores_the_executed_chunks_of_a_fresh_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import numpy as np
+    import torch
+    from _learned_data import tiny_pipeline_run
+
+    from safefilter.learned.chunk_table import ChunkTable
+    from safefilter.learned.metrics import trajectory_pass_rates
+
+    torch.set_num_threads(1)
+    monkeypatch.chdir(tmp_path)
+    data = tiny_rollouts(tmp_path / "tiny.h5")
+    tiny_pipeline_run(data, tmp_path / "run")
+    plot = tmp_path / "gap.png"
+    _run_example(
+        monkeypatch, ["trajectory_gap.py", str(data), f"a=b={tmp_path / 'run' / 'verifier'}", "--plot", str(plot)]
+    )
+    lines = capsys.readouterr().out.splitlines()
+    table = ChunkTable.from_files(data, progress=False)
+    executed = np.flatnonzero(table.candidate_index == -1)
+    episodes = table.context_episode[table.context[executed]]
+    rates = trajectory_pass_rates(table.binary[executed] == 1, episodes, table.episode_success[episodes])
+    ok, failed = rates["pass_rate_success_episodes"], rates["pass_rate_failed_episodes"]
+    assert lines[0].endswith(f"the labels' own pass rates {ok:.3f} / {failed:.3f}, gap {ok - failed:.3f}")
+    assert lines[2].startswith("a=b | ") and plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # At τ_p = 0 every chunk passes, so both pass rates are 1; with the precheck, a rejected chunk never passes.
+    namespace = runpy.run_path(str(ROOT / "docs" / "examples" / "trajectory_gap.py"))
+    for with_precheck in (False, True):
+        result = namespace["score"](str(data), "a", tmp_path / "run" / "verifier", with_precheck)
+        assert namespace["TAU_GRID"][0] == 0.0
+        prechecked = table.passes_precheck[executed]
+        expected = trajectory_pass_rates(
+            prechecked if with_precheck else np.ones_like(prechecked), episodes, table.episode_success[episodes]
+        )
+        assert tuple(result["sweep"][0]) == pytest.approx(
+            (
+                expected["pass_rate_success_episodes"],
+                expected["pass_rate_failed_episodes"],
+                expected["pass_rate_success_episodes"] - expected["pass_rate_failed_episodes"],
+            )
+        )

@@ -8,16 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _learned_data import synthetic_table, tiny_config, tiny_rollouts
+from _learned_data import synthetic_table, tiny_config, tiny_pipeline_run, tiny_rollouts
 
 from safefilter.core import InputError
 from safefilter.eval.ablation import AblationEntry, ablation_table
-from safefilter.eval.training_run import ROW_NAMES, evaluate_run, run_training_pipeline
+from safefilter.eval.training_run import ROW_NAMES, evaluate_run
 from safefilter.learned.calibrate import Calibration, calibration_from_dict
 from safefilter.learned.checkpoint import load_checkpoint
 from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.evaluate import deployed_tau_p, group_ranking_accuracy, precheck_mask, predict, training_files
-from safefilter.learned.train import TrainConfig
 from safefilter.learned.verifier import LearnedVerifier
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -83,18 +82,7 @@ def test_pipeline_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.chdir(tmp_path)  # the checkpoint records its data relative to the working directory
     data = tiny_rollouts(tmp_path / "tiny.h5")
     lines: list[str] = []
-    summary = run_training_pipeline(
-        data,
-        tmp_path / "run",
-        model_config=tiny_config(),
-        train_config=TrainConfig(epochs=1, batch_size=16, num_threads=1),
-        robot_hash="abc123",
-        action_space={"kind": "ee_delta"},
-        progress=False,
-        log=lines.append,
-        val_frac=0.2,
-        lambda_rank_compare=0.5,
-    )
+    summary = tiny_pipeline_run(data, tmp_path / "run", log=lines.append, lambda_rank_compare=0.5)
     run = tmp_path / "run"
     names = [row["name"] for row in summary["rows"]]
     assert names[:3] == list(ROW_NAMES) and len(names) == 5  # + conformal row + ranking row
