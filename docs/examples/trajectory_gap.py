@@ -21,7 +21,6 @@ Run (a fresh labelled rollout on layouts no verifier saw, e.g. ``safefilter roll
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import matplotlib
@@ -35,15 +34,15 @@ from safefilter.learned.checkpoint import load_checkpoint
 from safefilter.learned.chunk_table import ChunkTable
 from safefilter.learned.evaluate import predict
 from safefilter.learned.metrics import trajectory_pass_rates
+from safefilter.pretrained import read_filter_config
 
 #: τ_p grid of the sweep: dense near 1, where calibrated verifiers on rare negatives put their thresholds.
 TAU_GRID = np.unique(np.concatenate([np.linspace(0.0, 0.9, 91), 1.0 - np.geomspace(0.1, 1e-4, 60)]))
 
 
 def _deployed_tau(directory: Path, meta: dict) -> float:
-    filter_json = directory / "filter.json"
-    if filter_json.is_file():
-        return float(json.loads(filter_json.read_text())["tau_p"])
+    if (directory / "filter.json").is_file():
+        return float(read_filter_config(directory)["tau_p"])
     return float(meta["thresholds"]["tau_p"])
 
 
