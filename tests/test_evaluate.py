@@ -11,7 +11,7 @@ import torch
 from _learned_data import synthetic_table, tiny_config, tiny_pipeline_run, tiny_rollouts
 
 from safefilter.core import InputError
-from safefilter.eval.ablation import AblationEntry, ablation_table
+from safefilter.eval.ablation import AblationEntry, ablation_table, executed_mask
 from safefilter.eval.training_run import ROW_NAMES, evaluate_run
 from safefilter.learned.calibrate import Calibration, calibration_from_dict
 from safefilter.learned.checkpoint import load_checkpoint
@@ -68,6 +68,16 @@ def test_ablation_table_writes_json_and_pngs(tmp_path: Path) -> None:
     assert "| perfect | 1.0000 | 1.0000 [1.0000, 1.0000] | 1.0000 (" in (tmp_path / "ablation.md").read_text()
     for name in ("reliability.png", "score_histogram.png", "roc_pr.png"):
         assert (tmp_path / name).read_bytes()[:8] == PNG
+
+
+def test_executed_mask_takes_candidate_0_only_when_no_row_is_on_the_main_trajectory() -> None:
+    table = synthetic_table(contexts=4)  # per context: the executed chunk (-1), then candidates 0 and 1
+    rows = np.arange(len(table))
+    assert np.array_equal(executed_mask(table, rows), table.candidate_index == -1)
+    assert executed_mask(table, rows).sum() == 4
+    # Causal labels score every candidate and have no main-trajectory row: candidate 0 was executed.
+    causal = rows[table.candidate_index >= 0]
+    assert np.array_equal(executed_mask(table, causal), table.candidate_index[causal] == 0)
 
 
 def test_group_ranking_accuracy_by_hand() -> None:

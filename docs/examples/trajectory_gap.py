@@ -29,6 +29,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from safefilter.eval.ablation import executed_mask
 from safefilter.learned.calibrate import calibration_from_dict
 from safefilter.learned.checkpoint import load_checkpoint
 from safefilter.learned.chunk_table import ChunkTable
@@ -61,12 +62,11 @@ def score(rollouts: str, name: str, directory: Path, with_precheck: bool) -> dic
     model, meta = load_checkpoint(directory)
     images = bool(model.backbone.uses_image)
     table = ChunkTable.from_files(rollouts, state_spec=model.config.state_spec, with_images=images, progress=False)
-    rows = np.flatnonzero(table.candidate_index == -1)
-    if rows.size == 0:  # causal labels have no main-trajectory rows: the executed chunk is candidate 0
-        rows = np.flatnonzero(table.candidate_index == 0)
+    every = np.arange(len(table))
+    rows = every[executed_mask(table, every)]
     logits, _ = predict(model, table, rows)
     p = calibration_from_dict(meta["calibration"]).apply(logits)
-    episodes = table.context_episode[table.context[rows]]
+    episodes = table.episode[rows]
     success = table.episode_success[episodes]
     if with_precheck:
         p = np.where(table.passes_precheck[rows], p, -1.0)
@@ -119,7 +119,7 @@ def main() -> None:
     results = []
     for spec in args.verifiers:
         name, _, directory = spec.rpartition("=")
-        results.append(score(args.rollouts, name, Path(directory), args.with_precheck))
+        results.append(score(args.rollouts, name or directory, Path(directory), args.with_precheck))
     n_ok, n_failed = results[0]["episodes"]
     labels = results[0]["labels"]
     print(

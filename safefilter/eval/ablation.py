@@ -185,6 +185,16 @@ def _plots(
     save(figure, "roc_pr.png")
 
 
+def executed_mask(table: ChunkTable, rows: np.ndarray) -> np.ndarray:
+    """(len(rows),) bool: the chunks among ``rows`` that the episode executed, those its trajectory pass rate counts.
+
+    The main-trajectory rows where the labels have them (paper mode); causal labels have none, and there the
+    executed chunk is candidate 0.
+    """
+    executed = table.candidate_index[rows] < 0
+    return executed if executed.any() else table.candidate_index[rows] == 0
+
+
 def ablation_table(
     table: ChunkTable,
     rows: np.ndarray,
@@ -221,9 +231,7 @@ def ablation_table(
     if causes is not None and np.shape(causes) != rows.shape:
         raise InputError(f"causes: expected shape {rows.shape}, got {np.shape(causes)}")
     prechecked = precheck_mask(table, rows)
-    executed = table.candidate_index[rows] < 0
-    if not executed.any():  # causal labels have no main-trajectory rows: the executed chunk is candidate 0
-        executed = table.candidate_index[rows] == 0
+    executed = executed_mask(table, rows)
     episodes = table.episode[rows]
     success = table.episode_success[episodes]
     groups = table.context[rows]
